@@ -1,0 +1,1 @@
+"""Simulators and scene builders (Warp host code, no torch)."""

@@ -1,0 +1,1 @@
+"""Benchmarks: ``python -m warpavatar.bench ops --device cpu|cuda``."""

@@ -1,0 +1,115 @@
+"""Glue between torch tensors and Warp arrays.
+
+Every op in :mod:`warpavatar.ops` launches its kernels through these helpers, so device
+mapping, stream sharing and lazy initialisation live in one place.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+
+import torch
+
+__all__ = [
+    "init_warp",
+    "warp_device",
+    "torch_stream",
+    "to_warp",
+    "WarpMesh",
+]
+
+_init_lock = threading.Lock()
+_initialised = False
+
+
+def init_warp():
+    """Initialise Warp once (quietly) and return the ``warp`` module."""
+    global _initialised
+    import warp as wp
+
+    if not _initialised:
+        with _init_lock:
+            if not _initialised:
+                wp.config.quiet = True
+                wp.init()
+                _initialised = True
+    return wp
+
+
+def warp_device(device: torch.device | str):
+    """The Warp device matching a torch device (``cpu`` or ``cuda:N``)."""
+    wp = init_warp()
+    device = torch.device(device)
+    if device.type == "cpu":
+        return wp.get_device("cpu")
+    if device.type == "cuda":
+        index = device.index if device.index is not None else torch.cuda.current_device()
+        return wp.get_device(f"cuda:{index}")
+    raise ValueError(f"unsupported device {device}: expected cpu or cuda")
+
+
+def torch_stream(device: torch.device | str):
+    """Context manager that makes Warp launch on torch's current stream for ``device``.
+
+    On CPU it does nothing. On CUDA, kernels then order correctly with the surrounding torch
+    work without explicit synchronisation.
+    """
+    wp = init_warp()
+    device = torch.device(device)
+    if device.type != "cuda":
+        return contextlib.nullcontext()
+    stream = wp.stream_from_torch(torch.cuda.current_stream(device))
+    return wp.ScopedStream(stream)
+
+
+def to_warp(tensor: torch.Tensor, dtype=None, *, requires_grad: bool = False):
+    """A Warp view of a contiguous torch tensor (no copy).
+
+    ``dtype`` is a Warp type such as ``wp.vec3``; the tensor's trailing dimensions must match it.
+    The caller keeps ``tensor`` alive for as long as the view is used.
+    """
+    wp = init_warp()
+    tensor = tensor.detach()
+    if not tensor.is_contiguous():
+        tensor = tensor.contiguous()
+    return wp.from_torch(tensor, dtype=dtype, requires_grad=requires_grad)
+
+
+class WarpMesh:
+    """A ``wp.Mesh`` whose vertices follow a torch tensor, refitted instead of rebuilt.
+
+    ``vertices`` [V, 3] float32, ``faces`` [F, 3] integer. Call :meth:`update` with new
+    vertices of the same shape (a frame of a deforming mesh): the BVH is refitted, which is far
+    cheaper than a rebuild and keeps the mesh id stable.
+    """
+
+    def __init__(self, vertices: torch.Tensor, faces: torch.Tensor, *, support_winding_number: bool = True):
+        wp = init_warp()
+        if vertices.ndim != 2 or vertices.shape[1] != 3:
+            raise ValueError(f"vertices: expected shape [V, 3], got {list(vertices.shape)}")
+        if faces.ndim != 2 or faces.shape[1] != 3:
+            raise ValueError(f"faces: expected shape [F, 3], got {list(faces.shape)}")
+        self.device = vertices.device
+        wdev = warp_device(self.device)
+        self._points = wp.array(vertices.detach().to(torch.float32).cpu().numpy(), dtype=wp.vec3, device=wdev)
+        self._indices = wp.array(
+            faces.detach().to(torch.int32).reshape(-1).cpu().numpy(), dtype=wp.int32, device=wdev
+        )
+        self.mesh = wp.Mesh(points=self._points, indices=self._indices, support_winding_number=support_winding_number)
+        self.vertex_count = int(vertices.shape[0])
+        self.face_count = int(faces.shape[0])
+
+    @property
+    def id(self) -> int:
+        return int(self.mesh.id)
+
+    def update(self, vertices: torch.Tensor) -> None:
+        """Copy new vertex positions [V, 3] in and refit the BVH."""
+        wp = init_warp()
+        if tuple(vertices.shape) != (self.vertex_count, 3):
+            raise ValueError(f"vertices: expected shape [{self.vertex_count}, 3], got {list(vertices.shape)}")
+        src = to_warp(vertices.detach().to(device=self.device, dtype=torch.float32), dtype=wp.vec3)
+        with torch_stream(self.device):
+            wp.copy(self._points, src)
+            self.mesh.refit()

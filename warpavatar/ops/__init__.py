@@ -1,0 +1,1 @@
+"""Differentiable geometry ops: Warp kernels behind torch autograd functions (cpu and cuda)."""
