@@ -14,6 +14,31 @@ from .errors import UserError
 __all__ = ["main", "build_parser"]
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (no usage dump) and exit status 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _cmd_model(args) -> None:
+    from .models.loading import load_model
+
+    model = load_model(args.kind, path=args.file, landmarks=args.landmarks)
+    print(
+        f"{model.name}: {model.vertex_count} vertices, {int(model.faces.shape[0])} faces, "
+        f"{model.joint_count} joints, {model.shape_count} shape / {model.expression_count} expression "
+        f"components, {int(model.landmark_faces.shape[0])} landmarks, regions: {', '.join(sorted(model.regions)) or '-'}"
+    )
+    if args.out:
+        from .fileio import write_mesh_ply
+
+        with __import__("torch").no_grad():
+            out = model(skinning="torch")
+        write_mesh_ply(args.out, out.vertices[0].numpy(), model.faces.numpy())
+        print(f"wrote {args.out}")
+
+
 def _cmd_demo(args) -> None:
     from .demo import run_demo
 
@@ -21,8 +46,15 @@ def _cmd_demo(args) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="warpavatar", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    parser = _Parser(prog="warpavatar", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("model", help="load a head or hand model (procedural default, FLAME or MANO file), print it, export its mesh")
+    p.add_argument("kind", choices=["head", "hand"], help="which model")
+    p.add_argument("--file", default=None, help="FLAME generic_model.pkl (head) or MANO_RIGHT/LEFT.pkl (hand); default: procedural")
+    p.add_argument("--landmarks", default=None, help="FLAME landmark embedding (.npy or .pkl), head only")
+    p.add_argument("--out", default=None, help="write the template mesh as .ply")
+    p.set_defaults(func=_cmd_model)
 
     p = sub.add_parser("demo", help="build the default head and hand, pose a hand-on-cheek scene, write meshes and a picture")
     p.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")

@@ -1,0 +1,241 @@
+"""XPBD solver for :class:`~warpavatar.sims.tissue.TissueModel`, and a quasi-static press driver.
+
+One :meth:`SolverXPBD.step`:
+
+1. predict free particles x* = x + dt (v + dt g) (gravity off by default: the head is supported);
+   kinematic (skull) particles go to the head transform or to the explicit targets;
+2. reset the Lagrange multipliers, then ``iterations`` times: project the stable Neo-Hookean tet
+   constraints (coupled deviatoric + hydrostatic 2×2 solve per tet) colour by colour, then push
+   particles out of the hand colliders (contact margin, optional Coulomb friction against the
+   hand surface motion);
+3. v = (x − x_start) / dt, damped by ``max(0, 1 − damping · dt)``.
+
+Determinism: the tet sweep is Gauss-Seidel over a graph colouring (tets of one colour share no
+free particle) and contacts write only their own particle, so no step uses atomics and results
+are bitwise reproducible on CPU and GPU for a given input. On CPU, where Warp runs a launch's
+threads serially, all colours go in one launch (identical result, far fewer launches); on GPU one
+launch per colour. Copies never share particles, so a batched model gives per copy exactly the
+result of a single-copy model.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from ..kernels import pbd
+from .tissue import HandCollider, TissueControl, TissueModel, TissueState
+
+__all__ = ["SolverXPBD", "simulate_press"]
+
+
+class SolverXPBD:
+    """Extended position-based dynamics for soft tissue.
+
+    Args:
+        model: the tissue model.
+        iterations: constraint sweeps per step.
+        damping: velocity damping rate [1/s]; ``damping · dt >= 1`` zeroes velocities each step
+            (quasi-static stepping).
+        gravity: [m/s²] (default zero: the head's own support carries the tissue's weight).
+        contact_margin: particles are kept this far outside colliders [m].
+        friction: Coulomb coefficient against the collider surface (0: frictionless).
+        query_distance: colliders farther than this from a particle are ignored [m]; must exceed
+            the deepest a particle can get inside a collider within one step (the finger radius).
+        winding_number: inside test by winding number (open hand meshes; colliders must be built
+            with ``winding_number=True``) instead of angle-weighted normals.
+        color_launches: one launch per colour even on CPU (on GPU always).
+    """
+
+    def __init__(
+        self,
+        model: TissueModel,
+        *,
+        iterations: int = 10,
+        damping: float = 10.0,
+        gravity=(0.0, 0.0, 0.0),
+        contact_margin: float = 2.0e-4,
+        friction: float = 0.0,
+        query_distance: float = 0.02,
+        winding_number: bool = False,
+        color_launches: bool | None = None,
+    ):
+        if iterations < 1:
+            raise ValueError(f"iterations: expected >= 1, got {iterations}")
+        self.model = model
+        self.iterations = int(iterations)
+        self.damping = float(damping)
+        self.gravity = wp.vec3(*[float(g) for g in gravity])
+        self.contact_margin = float(contact_margin)
+        self.friction = float(friction)
+        self.query_distance = float(query_distance)
+        self.winding_number = bool(winding_number)
+        device = model.device
+        if color_launches is None:
+            color_launches = not device.is_cpu
+        self.tet_ranges = model.tet_color_ranges if color_launches else [(0, model.tet_count)]
+        self._q_start = wp.zeros(model.particle_count, dtype=wp.vec3, device=device)
+        self._lambda = wp.zeros(model.tet_count, dtype=wp.vec2, device=device)
+        self._no_targets = wp.zeros(1, dtype=wp.vec3, device=device)
+
+    def step(self, state_in: TissueState, state_out: TissueState, control: TissueControl | None, dt: float) -> None:
+        """Advance ``state_in`` by ``dt`` [s] into ``state_out`` (may be the same object)."""
+        m = self.model
+        dev = m.device
+        if control is None:
+            control = m.control()
+        n = m.particle_count
+        q = state_out.particle_q
+        wp.launch(
+            pbd.predict_positions,
+            dim=n,
+            inputs=[state_in.particle_q, state_in.particle_qd, m.particle_inv_mass, self.gravity, dt],
+            outputs=[self._q_start, q],
+            device=dev,
+        )
+        targets = control.kinematic_targets
+        wp.launch(
+            pbd.set_kinematic_positions,
+            dim=n,
+            inputs=[
+                m.particle_q,
+                m.particle_inv_mass,
+                m.particle_copy,
+                control.head_transforms,
+                targets if targets is not None else self._no_targets,
+                0 if targets is None else 1,
+            ],
+            outputs=[q],
+            device=dev,
+        )
+        self._lambda.zero_()
+        has_colliders = any(len(c) for c in control.colliders) if control.colliders else True
+        for _ in range(self.iterations):
+            for start, end in self.tet_ranges:
+                wp.launch(
+                    pbd.solve_tets_neo_hookean,
+                    dim=end - start,
+                    inputs=[
+                        m.tet_indices,
+                        m.tet_Dm_inv,
+                        m.tet_rest_volume,
+                        m.tet_compliance_volume,
+                        m.tet_compliance_deviatoric,
+                        m.particle_inv_mass,
+                        dt,
+                        start,
+                    ],
+                    outputs=[q, self._lambda],
+                    device=dev,
+                )
+            if has_colliders:
+                wp.launch(
+                    pbd.collide_particles_mesh,
+                    dim=n,
+                    inputs=[
+                        self._q_start,
+                        m.particle_inv_mass,
+                        m.particle_collide,
+                        m.particle_copy,
+                        control.collider_ids,
+                        self.contact_margin,
+                        self.query_distance,
+                        self.friction,
+                        dt,
+                        int(self.winding_number),
+                    ],
+                    outputs=[q],
+                    device=dev,
+                )
+        wp.launch(
+            pbd.update_velocities,
+            dim=n,
+            inputs=[q, self._q_start, dt, max(0.0, 1.0 - self.damping * dt)],
+            outputs=[state_out.particle_qd],
+            device=dev,
+        )
+
+
+def simulate_press(
+    model: TissueModel,
+    hand_frames,
+    hand_faces,
+    *,
+    substeps: int = 10,
+    iterations: int = 10,
+    dt: float = 0.01,
+    settle_steps: int = 200,
+    settle_tolerance: float = 1.0e-6,
+    friction: float = 0.5,
+    contact_margin: float = 2.0e-4,
+    winding_number: bool = False,
+    state: TissueState | None = None,
+) -> np.ndarray:
+    """Quasi-static skin response to a kinematic hand, frame by frame.
+
+    For every frame the hand moves linearly from its previous vertices to the frame's over
+    ``substeps`` solver steps (velocities zeroed each step), then the hand holds still for up to
+    ``settle_steps`` more steps until no skin particle moves more than ``settle_tolerance`` [m]
+    in a step.
+
+    Args:
+        model: tissue model with ``copies`` C.
+        hand_frames: hand vertices in the head frame [frames, Vh, 3] m (the same hand for every
+            copy) or [frames, C, Vh, 3] (one hand per copy). The tissue starts at rest with the
+            hand at frame 0's vertices (frame 0 should not touch, or touches from rest).
+        hand_faces: [Fh, 3] int, wound outward.
+        substeps, iterations, dt: solver steps per frame, sweeps per step, step length [s].
+        settle_steps, settle_tolerance: extra steps per frame and the stop criterion [m].
+        friction, contact_margin, winding_number: see :class:`SolverXPBD`. Friction defaults to
+            0.5 (finger on skin): without it a finger tip pressing a vertex of a coarse skin can
+            make the vertex slip around the tip instead of denting.
+        state: start state (default: the rest state); updated in place.
+
+    Returns:
+        skin displacement from rest [frames, V, 3] m when C == 1, else [frames, C, V, 3].
+    """
+    frames = np.asarray(hand_frames, dtype=np.float32)
+    C = model.copies
+    if frames.ndim == 3:
+        frames = np.repeat(frames[:, None], C, axis=1)
+    if frames.ndim != 4 or frames.shape[1] != C or frames.shape[3] != 3:
+        raise ValueError(f"hand_frames: expected shape [frames, Vh, 3] or [frames, {C}, Vh, 3], got {list(np.shape(hand_frames))}")
+    solver = SolverXPBD(
+        model,
+        iterations=iterations,
+        damping=1.0 / dt,
+        contact_margin=contact_margin,
+        friction=friction,
+        winding_number=winding_number,
+    )
+    control = model.control()
+    hands = []
+    for c in range(C):
+        hand = HandCollider(frames[0, c], hand_faces, device=model.device, winding_number=winding_number)
+        control.set_colliders(c, hand)
+        hands.append(hand)
+    if state is None:
+        state = model.state()
+    skin = np.concatenate([np.arange(model.skin_vertex_count) + c * model.particles_per_copy for c in range(C)])
+    rest = model.particle_q_np[skin]
+    out = np.zeros((len(frames), C, model.skin_vertex_count, 3), dtype=np.float32)
+    prev = frames[0]
+    for f in range(len(frames)):
+        for s in range(substeps):
+            alpha = (s + 1) / substeps
+            for c in range(C):
+                hands[c].update(prev[c] + (frames[f, c] - prev[c]) * alpha, dt)
+            solver.step(state, state, control, dt)
+        for c in range(C):
+            hands[c].update(frames[f, c], None)
+        last = state.particle_q.numpy()[skin]
+        for _ in range(settle_steps):
+            solver.step(state, state, control, dt)
+            now = state.particle_q.numpy()[skin]
+            moved = float(np.max(np.abs(now - last)))
+            last = now
+            if moved < settle_tolerance:
+                break
+        out[f] = (last - rest).reshape(C, model.skin_vertex_count, 3)
+        prev = frames[f]
+    return out[:, 0] if C == 1 else out

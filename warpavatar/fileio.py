@@ -1,0 +1,64 @@
+"""Writing outputs safely: every file appears complete or not at all.
+
+Outputs are written to a temporary name in the same folder and renamed into place when
+complete (a rename within one filesystem is atomic), so an interrupted job never leaves a
+half-written file that a later step, or a resume, would mistake for a finished one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import pathlib
+import tempfile
+
+import numpy as np
+
+__all__ = ["atomic_path", "write_json", "write_png", "write_mesh_ply"]
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike):
+    """Yield a temporary path beside ``path``; rename it to ``path`` if the block succeeds."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+    os.close(fd)
+    try:
+        yield pathlib.Path(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path, data) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
+
+
+def write_png(path, image: np.ndarray) -> None:
+    """``image`` [H, W, 3] RGB (uint8, or float in [0, 1]) or [H, W] grey."""
+    import cv2
+
+    img = np.asarray(image)
+    if img.dtype != np.uint8:
+        img = (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), img):
+            raise OSError(f"{path}: could not encode PNG")
+
+
+def write_mesh_ply(path, vertices: np.ndarray, faces: np.ndarray, *, vertex_colors: np.ndarray | None = None) -> None:
+    """Binary PLY of a triangle mesh; ``vertices`` [V, 3] m, ``faces`` [F, 3], colours [V, 3] uint8."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces), process=False)
+    if vertex_colors is not None:
+        mesh.visual.vertex_colors = np.asarray(vertex_colors)
+    with atomic_path(path) as tmp:
+        mesh.export(str(tmp), file_type="ply")

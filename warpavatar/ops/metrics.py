@@ -1,0 +1,261 @@
+"""Geometry metrics against a ground-truth mesh: Chamfer distance, F-score, normal consistency.
+
+Both meshes are sampled area-uniformly; every sample is matched to the other mesh either
+
+* ``distance="surface"`` (default): by its exact closest point on the other mesh's surface
+  (Warp BVH, ``wp.mesh_query_point_no_sign``), so the only sampling noise is which points are
+  tested, not where the target is; or
+* ``distance="points"``: by its nearest *sample* of the other mesh (Warp hash grid, exact nearest
+  neighbour), the classic point-cloud Chamfer of the reconstruction literature. It is biased
+  upwards by the sample spacing (≈ 0.3–0.5 × spacing on average).
+
+Definitions (distances d unsquared, in millimetres):
+
+* ``chamfer_pred_to_gt_mm`` = mean over pred samples of d(pred sample, gt) ("accuracy");
+  ``chamfer_gt_to_pred_mm`` = mean over gt samples of d(gt sample, pred) ("completeness");
+  ``chamfer_mm`` = their average, ½ (accuracy + completeness).
+* ``precision@t`` = % of pred samples with d < t mm; ``recall@t`` = % of gt samples with d < t mm;
+  ``fscore@t`` = 2PR / (P + R) in percent (0 when P + R = 0). Keys use ``f"{t:g}"``: ``fscore@5``.
+* ``normal_consistency`` = ½ (NC_pred→gt + NC_gt→pred) in percent, NC = mean |cos| between a
+  sample's face normal and the normal of the face it is matched to (orientation-free).
+
+Percent units follow the paper's tables (NC 75.06, F5 10.22, ...).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ..interop import WarpMesh, init_warp, to_warp, torch_stream, warp_device
+
+__all__ = ["mesh_metrics", "nearest_points", "closest_points_on_mesh"]
+
+
+def nearest_points(queries: torch.Tensor, points: torch.Tensor, *, cell_size: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Exact nearest neighbour of each query among ``points`` (Warp hash grid).
+
+    queries [N, 3], points [M, 3] (m), M ≥ 1. Returns (index [N] long, distance [N] float32 [m]);
+    ties go to the lower index. The grid search grows its radius from ``cell_size`` (default:
+    bounding-box diagonal · 2 / √M, about the spacing of points on a surface) by doubling four
+    times; queries still without a neighbour fall back to a brute-force scan, so the result is
+    exact for any input. Not differentiable.
+    """
+    _check_points(queries, "queries")
+    _check_points(points, "points")
+    if points.shape[0] == 0:
+        raise ValueError("points: expected at least one point, got shape [0, 3]")
+    wp = init_warp()
+    from warpavatar.kernels import nearest as kernels
+
+    device = queries.device
+    wdev = warp_device(device)
+    q = queries.detach().to(torch.float32).contiguous()
+    p = points.detach().to(device=device, dtype=torch.float32).contiguous()
+    N = q.shape[0]
+    index = torch.empty(N, dtype=torch.int32, device=device)
+    distance = torch.empty(N, dtype=torch.float32, device=device)
+    if N == 0:
+        return index.long(), distance
+
+    lo, hi = p.amin(0), p.amax(0)
+    diagonal = float((hi - lo).norm())
+    if cell_size is None:
+        cell_size = 2.0 * diagonal / math.sqrt(p.shape[0]) if diagonal > 0 else 1.0
+    if not cell_size > 0:
+        raise ValueError(f"cell_size: expected a positive length in metres, got {cell_size}")
+    # the grid hashes cells, so its dimensions only bound the memory, not the covered extent
+    dims = [int(min(128, max(1, math.ceil(float(e) / cell_size)))) for e in (hi - lo)]
+
+    qw, pw = to_warp(q, wp.vec3), to_warp(p, wp.vec3)
+    iw, dw = wp.from_torch(index), wp.from_torch(distance)
+    with torch_stream(device):
+        grid = wp.HashGrid(dims[0], dims[1], dims[2], device=wdev)
+        grid.build(points=pw, radius=cell_size)
+        wp.launch(kernels.hash_grid_nearest, dim=N, inputs=[grid.id, qw, pw, cell_size, 5], outputs=[iw, dw], device=wdev)
+        wp.launch(kernels.brute_force_nearest, dim=N, inputs=[qw, pw], outputs=[iw, dw], device=wdev)
+    result = index.long()  # forces completion before `grid` goes out of scope on cpu
+    if device.type == "cuda":
+        torch.cuda.current_stream(device).synchronize()
+    return result, distance
+
+
+def closest_points_on_mesh(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Unsigned distance from each point to a triangle mesh's surface (Warp BVH).
+
+    points [N, 3] (m); vertices [V, 3] (m); faces [F, 3] integer. Returns (distance [N] [m],
+    face [N] long id of the closest triangle, closest [N, 3] closest surface point). Not
+    differentiable.
+    """
+    _check_points(points, "points")
+    _check_points(vertices, "vertices")
+    if faces.ndim != 2 or faces.shape[1] != 3 or faces.shape[0] == 0:
+        raise ValueError(f"faces: expected shape [F, 3] with F > 0, got {list(faces.shape)}")
+    wp = init_warp()
+    from warpavatar.kernels import nearest as kernels
+
+    device = points.device
+    q = points.detach().to(torch.float32).contiguous()
+    N = q.shape[0]
+    face = torch.empty(N, dtype=torch.int32, device=device)
+    closest = torch.empty((N, 3), dtype=torch.float32, device=device)
+    distance = torch.empty(N, dtype=torch.float32, device=device)
+    mesh = WarpMesh(vertices.to(device), faces, support_winding_number=False)
+    if N:
+        with torch_stream(device):
+            wp.launch(
+                kernels.closest_point_on_mesh,
+                dim=N,
+                inputs=[mesh.id, to_warp(q, wp.vec3), 1.0e6],
+                outputs=[wp.from_torch(face), wp.from_torch(closest, wp.vec3), wp.from_torch(distance)],
+                device=warp_device(device),
+            )
+    face = face.long()
+    if device.type == "cuda":
+        torch.cuda.current_stream(device).synchronize()
+    return distance, face, closest
+
+
+def mesh_metrics(
+    pred_vertices: torch.Tensor,
+    pred_faces: torch.Tensor,
+    gt_vertices: torch.Tensor,
+    gt_faces: torch.Tensor,
+    *,
+    samples: int = 100_000,
+    thresholds_mm: tuple[float, ...] = (5.0, 10.0),
+    region_gt: torch.Tensor | None = None,
+    distance: str = "surface",
+    generator: torch.Generator | None = None,
+) -> dict[str, float]:
+    """Chamfer distance [mm], precision / recall / F-score [%] and normal consistency [%].
+
+    Args:
+        pred_vertices, gt_vertices: [V, 3] positions [m] (e.g. marching-cubes output and the
+            ground-truth scan); pred_faces, gt_faces: [F, 3] integer vertex ids.
+        samples: area-uniform samples drawn on each mesh.
+        thresholds_mm: F-score thresholds [mm].
+        region_gt: optional gt vertex mask (bool [V_gt]) or ids (long [R]) restricting the
+            evaluation to a region (e.g. the cheek under the hand). A gt face belongs to the
+            region when any of its vertices does. gt samples are drawn on the whole gt mesh and
+            only those on region faces are kept; pred samples are kept when their match on gt
+            (closest gt face, or the face of the nearest gt sample) is a region face. Each
+            direction is then measured against the *whole* other mesh.
+        distance: "surface" (point-to-surface) or "points" (point-to-nearest-sample); see the
+            module docstring.
+        generator: torch.Generator on the vertices' device, for reproducible samples.
+
+    Returns:
+        dict with chamfer_mm, chamfer_pred_to_gt_mm, chamfer_gt_to_pred_mm, for each t
+        precision@t, recall@t, fscore@t, then normal_consistency, normal_consistency_pred_to_gt,
+        normal_consistency_gt_to_pred, and the sample counts used, samples_pred and samples_gt.
+    """
+    for name, v, f in (("pred", pred_vertices, pred_faces), ("gt", gt_vertices, gt_faces)):
+        _check_points(v, f"{name}_vertices")
+        if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0:
+            raise ValueError(f"{name}_faces: expected shape [F, 3] with F > 0, got {list(f.shape)}")
+    if samples < 1:
+        raise ValueError(f"samples: expected >= 1, got {samples}")
+    if distance not in ("surface", "points"):
+        raise ValueError(f"distance: expected 'surface' or 'points', got {distance!r}")
+    device = pred_vertices.device
+    pv = pred_vertices.detach().to(torch.float32)
+    gv = gt_vertices.detach().to(device=device, dtype=torch.float32)
+    pf = pred_faces.to(device).long()
+    gf = gt_faces.to(device).long()
+
+    region_faces = None
+    if region_gt is not None:
+        if region_gt.dtype == torch.bool:
+            if tuple(region_gt.shape) != (gv.shape[0],):
+                raise ValueError(f"region_gt: expected a bool mask of shape [{gv.shape[0]}] or long ids [R], got {list(region_gt.shape)}")
+            vmask = region_gt.to(device)
+        else:
+            if region_gt.ndim != 1:
+                raise ValueError(f"region_gt: expected a bool mask of shape [{gv.shape[0]}] or long ids [R], got {list(region_gt.shape)}")
+            vmask = torch.zeros(gv.shape[0], dtype=torch.bool, device=device)
+            vmask[region_gt.to(device).long()] = True
+        region_faces = vmask[gf].any(1)  # [F_gt]
+
+    p_pts, p_face = _sample_surface(pv, pf, samples, generator)  # TODO(lead): share with ops.sampling
+    g_pts, g_face = _sample_surface(gv, gf, samples, generator)
+    p_normals = _face_normals(pv, pf)
+    g_normals = _face_normals(gv, gf)
+
+    if distance == "surface":
+        d_pg, match_pg, _ = closest_points_on_mesh(p_pts, gv, gf)  # pred sample → gt face
+        d_gp, match_gp, _ = closest_points_on_mesh(g_pts, pv, pf)  # gt sample → pred face
+    else:
+        idx_pg, d_pg = nearest_points(p_pts, g_pts)
+        idx_gp, d_gp = nearest_points(g_pts, p_pts)
+        match_pg, match_gp = g_face[idx_pg], p_face[idx_gp]
+
+    cos_pg = (p_normals[p_face] * g_normals[match_pg]).sum(-1).abs()
+    cos_gp = (g_normals[g_face] * p_normals[match_gp]).sum(-1).abs()
+
+    if region_faces is not None:
+        keep_p = region_faces[match_pg]
+        keep_g = region_faces[g_face]
+        d_pg, cos_pg = d_pg[keep_p], cos_pg[keep_p]
+        d_gp, cos_gp = d_gp[keep_g], cos_gp[keep_g]
+
+    d_pg = d_pg.double() * 1000.0
+    d_gp = d_gp.double() * 1000.0
+    out: dict[str, float] = {}
+    acc = _mean(d_pg)
+    comp = _mean(d_gp)
+    out["chamfer_mm"] = 0.5 * (acc + comp)
+    out["chamfer_pred_to_gt_mm"] = acc
+    out["chamfer_gt_to_pred_mm"] = comp
+    for t in thresholds_mm:
+        precision = 100.0 * _mean((d_pg < t).double())
+        recall = 100.0 * _mean((d_gp < t).double())
+        key = f"{t:g}"
+        out[f"precision@{key}"] = precision
+        out[f"recall@{key}"] = recall
+        out[f"fscore@{key}"] = 0.0 if precision + recall == 0 else 2.0 * precision * recall / (precision + recall)
+    nc_pg = 100.0 * _mean(cos_pg.double())
+    nc_gp = 100.0 * _mean(cos_gp.double())
+    out["normal_consistency"] = 0.5 * (nc_pg + nc_gp)
+    out["normal_consistency_pred_to_gt"] = nc_pg
+    out["normal_consistency_gt_to_pred"] = nc_gp
+    out["samples_pred"] = int(d_pg.numel())
+    out["samples_gt"] = int(d_gp.numel())
+    return out
+
+
+def _mean(x: torch.Tensor) -> float:
+    # an empty set (a region no pred sample maps to) gives NaN, not a misleading 0
+    return float(x.mean()) if x.numel() else float("nan")
+
+
+def _check_points(x: torch.Tensor, name: str) -> None:
+    if x.ndim != 2 or x.shape[1] != 3:
+        raise ValueError(f"{name}: expected shape [N, 3], got {list(x.shape)}")
+
+
+def _face_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Unit face normals [F, 3]; degenerate faces get a zero normal (|cos| = 0 against it)."""
+    a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
+    n = torch.cross(b - a, c - a, dim=-1)
+    return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-20)
+
+
+# TODO(lead): share with ops.sampling
+def _sample_surface(vertices: torch.Tensor, faces: torch.Tensor, count: int, generator: torch.Generator | None):
+    """Area-uniform surface samples: (points [count, 3], face ids [count] long).
+
+    A face is drawn with probability ∝ its area, then a uniform point in it by the square-root
+    barycentric map (u = 1 − √r₁, v = √r₁ (1 − r₂), w = √r₁ r₂).
+    """
+    a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
+    area = 0.5 * torch.cross(b - a, c - a, dim=-1).norm(dim=-1)
+    if not float(area.sum()) > 0:
+        raise ValueError("faces: the mesh has zero surface area, nothing to sample")
+    face = torch.multinomial(area.double(), count, replacement=True, generator=generator)
+    r = torch.rand((count, 2), device=vertices.device, dtype=vertices.dtype, generator=generator)
+    s = r[:, :1].sqrt()
+    u, v, w = 1.0 - s, s * (1.0 - r[:, 1:]), s * r[:, 1:]
+    points = u * a[face] + v * b[face] + w * c[face]
+    return points, face

@@ -1,0 +1,77 @@
+"""Pictures for people: shaded renders of meshes, side-by-side panels.
+
+Shading is a headlight Lambert term plus ambient on the ray-cast normals; it is only meant to
+make shapes readable, not to be photometric.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import torch
+
+__all__ = ["shade", "render_meshes", "hstack_images"]
+
+SKIN = (0.87, 0.68, 0.58)
+HAND_SKIN = (0.80, 0.60, 0.50)
+BACKGROUND = (1.0, 1.0, 1.0)
+
+
+def shade(result, camera_dirs: torch.Tensor, colors: Sequence[Sequence[float]], *, background=BACKGROUND) -> np.ndarray:
+    """RGB [B, H, W, 3] in [0, 1] from a :class:`~warpavatar.ops.raycast.RenderResult`.
+
+    ``camera_dirs`` [B, H, W, 3] are the unit ray directions (world); ``colors`` one RGB per mesh label.
+    """
+    normal = result.normal.detach().float()
+    lambert = (-(normal * camera_dirs.float()).sum(-1)).clamp(0.0, 1.0)
+    intensity = 0.25 + 0.75 * lambert
+    palette = torch.tensor(list(colors), dtype=torch.float32, device=normal.device)
+    label = result.label.clamp(min=0)
+    rgb = palette[label] * intensity[..., None]
+    if result.attributes is not None and result.attributes.shape[-1] == 3:
+        has_colour = result.attributes.detach().abs().sum(-1) > 0
+        rgb = torch.where(has_colour[..., None], result.attributes.detach().float() * intensity[..., None], rgb)
+    bg = torch.tensor(background, dtype=torch.float32, device=normal.device)
+    rgb = torch.where(result.mask[..., None], rgb, bg)
+    return rgb.cpu().numpy()
+
+
+def render_meshes(meshes, cameras, *, colors=(SKIN, HAND_SKIN), attributes=None) -> np.ndarray:
+    """Ray-cast and shade; ``meshes`` as for :func:`warpavatar.ops.raycast.render`. Returns [B, H, W, 3]."""
+    from .ops.raycast import render
+
+    cameras = list(cameras)
+    with torch.no_grad():
+        result = render(meshes, cameras, attributes=attributes)
+        dirs = torch.stack(
+            [c.rays(device=result.depth.device)[1].reshape(c.height, c.width, 3) for c in cameras]
+        ).to(result.normal.dtype)
+    return shade(result, dirs, colors)
+
+
+def hstack_images(images: Sequence[np.ndarray]) -> np.ndarray:
+    """Concatenate [H, W, 3] images left to right."""
+    return np.concatenate(list(images), axis=1)
+
+
+def orbit_cameras(vertices: torch.Tensor, *, yaws_deg=(0.0, 35.0), width: int = 384, height: int = 384, fov_deg: float = 30.0, margin: float = 1.25):
+    """Cameras on a horizontal circle around a mesh's bounding box, framing all of it.
+
+    ``vertices`` [V, 3] world [m] with y up and the face looking along +z; yaw 0 is straight
+    in front, positive yaw moves the camera toward +x (the subject's left).
+    """
+    from .camera import PinholeCamera
+
+    v = vertices.detach().double().cpu()
+    lo, hi = v.min(0).values, v.max(0).values
+    centre = 0.5 * (lo + hi)
+    radius = 0.5 * float((hi - lo).norm()) * margin
+    focal = 0.5 * width / np.tan(np.radians(fov_deg) / 2.0)
+    distance = radius / np.sin(np.radians(fov_deg) / 2.0)
+    cameras = []
+    for yaw in yaws_deg:
+        a = np.radians(yaw)
+        eye = centre + distance * torch.tensor([np.sin(a), 0.0, np.cos(a)], dtype=torch.float64)
+        cameras.append(PinholeCamera.look_at(eye, centre, (0.0, 1.0, 0.0), width=width, height=height, fx=focal))
+    return cameras
