@@ -60,6 +60,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch/Warp device")
     p.set_defaults(func=_cmd_demo)
+
+    import importlib
+
+    from .commands import COMMAND_MODULES
+
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(f"warpavatar.commands.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"warpavatar.commands.{name}":
+                raise
+            continue  # capability not built yet
+        module.register(sub)
     return parser
 
 

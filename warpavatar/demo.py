@@ -2,7 +2,7 @@
 
 1. Build the procedural head (FLAME layout) and hand (MANO layout).
 2. Give the head a slight smile and turn, and curl the fingers a little.
-3. Place the hand flat against the left cheek: the palm normal points into the cheek, the
+3. Place the right hand flat against the right cheek: the palm normal points into the cheek, the
    fingers point up along the face, and the hand is pushed in along the cheek normal until the
    deepest hand vertex sits ``touch_depth`` inside the head, found with the Warp mesh SDF op.
 4. Write the posed meshes (.ply) and a ray-cast picture (front and three-quarter views).
@@ -27,7 +27,9 @@ def _rotation_from_axes(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return torch.stack([x, y, torch.linalg.cross(x, y)], dim=1)
 
 
-def place_hand_on_cheek(head, hand, head_vertices: torch.Tensor, *, region: str = "cheek_left", touch_depth: float = 0.001, hand_pose=None):
+def place_hand_on_cheek(
+    head, hand, head_vertices: torch.Tensor, *, region: str = "cheek_right", touch_depth: float = 0.001, hand_pose=None, finger_tilt_deg: float = 30.0
+):
     """Rotation [3, 3] and translation [3] that put the palm on a head region.
 
     ``head_vertices`` [V, 3] is the posed head. The hand's palm normal (−y in its frame) is
@@ -42,7 +44,8 @@ def place_hand_on_cheek(head, hand, head_vertices: torch.Tensor, *, region: str 
     # region normal: from the head centre out through the region centroid, flattened sideways
     normal = centre - head_vertices.mean(0)
     normal = normal / normal.norm()
-    up = torch.tensor([0.0, 1.0, 0.0], dtype=head_vertices.dtype)
+    tilt = torch.deg2rad(torch.tensor(finger_tilt_deg, dtype=head_vertices.dtype))
+    up = torch.stack([torch.zeros(()), torch.cos(tilt), -torch.sin(tilt)]).to(head_vertices.dtype)
     # hand frame axes in the world: fingers (+x) up along the cheek, palm normal (−y) into the cheek
     R = _rotation_from_axes(up - (up @ normal) * normal, normal)
     with torch.no_grad():
@@ -85,7 +88,7 @@ def run_demo(*, out: str = "runs/demo", device: str = "cpu", resolution: int = 3
     head_vertices = head_out.vertices[0]
     hand_pose = torch.zeros(1, hand.pose_size)
     # a relaxed hand: every finger joint flexed a little about its bending axis, clamped to the limits
-    hand_pose[0, 3:] = 0.15 * (hand.pose_upper[3:] if hand.pose_upper is not None else 0.0)
+    hand_pose[0, 3:] = 0.3 * (hand.pose_upper[3:] if hand.pose_upper is not None else 0.0)
     hand_pose = hand.clamp_pose(hand_pose)
     R, t, hand_vertices = place_hand_on_cheek(head, hand, head_vertices, hand_pose=hand_pose)
 
@@ -102,7 +105,7 @@ def run_demo(*, out: str = "runs/demo", device: str = "cpu", resolution: int = 3
         (head_vertices.to(torch_device), head.faces.to(torch_device)),
         (hand_vertices.to(torch_device), hand.faces.to(torch_device)),
     ]
-    cams = orbit_cameras(torch.cat([head_vertices, hand_vertices]), yaws_deg=(0.0, 40.0), width=resolution, height=resolution)
+    cams = orbit_cameras(torch.cat([head_vertices, hand_vertices]), yaws_deg=(0.0, -40.0), width=resolution, height=resolution)
     views = [render_meshes(meshes, [cam])[0] for cam in cams]
     write_png(paths["picture"], hstack_images(views))
 

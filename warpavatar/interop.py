@@ -31,7 +31,11 @@ def init_warp():
     if not _initialised:
         with _init_lock:
             if not _initialised:
-                wp.config.quiet = True
+                # module-load chatter off; warnings and errors stay (Warp >= 1.10 has log_level)
+                if hasattr(wp.config, "log_level"):
+                    wp.config.log_level = wp.LOG_WARNING
+                else:
+                    wp.config.quiet = True
                 wp.init()
                 _initialised = True
     return wp

@@ -1,0 +1,10 @@
+"""Subcommands of the ``warpavatar`` CLI, one module per capability.
+
+Each module exposes ``register(subparsers)``, which adds its subcommands with
+``subparsers.add_parser(...)`` and sets ``func`` to a handler taking the parsed args. Modules
+import only argparse at the top, so ``warpavatar --help`` stays fast; handlers import the
+library lazily. User mistakes raise :class:`warpavatar.errors.UserError`.
+"""
+
+# registration order is the order in `warpavatar --help`
+COMMAND_MODULES = ["prior", "synth"]
