@@ -7,4 +7,4 @@ library lazily. User mistakes raise :class:`warpavatar.errors.UserError`.
 """
 
 # registration order is the order in `warpavatar --help`
-COMMAND_MODULES = ["prior", "synth"]
+COMMAND_MODULES = ["prior", "synth", "track", "avatar"]

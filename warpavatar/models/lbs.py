@@ -12,6 +12,7 @@ __all__ = [
     "pose_features",
     "rigid_joint_transforms",
     "skin_points_reference",
+    "inverse_skin_points_reference",
 ]
 
 
@@ -96,3 +97,19 @@ def skin_points_reference(points: torch.Tensor, weights: torch.Tensor, transform
         weights = weights.expand(B, -1, -1)
     blended = torch.einsum("bnj,bjik->bnik", weights, transforms)  # [B, N, 4, 4]
     return torch.einsum("bnik,bnk->bni", blended[:, :, :3, :3], points) + blended[:, :, :3, 3]
+
+
+def inverse_skin_points_reference(points: torch.Tensor, weights: torch.Tensor, transforms: torch.Tensor, offsets=None) -> torch.Tensor:
+    """x_c = A⁻¹ (x_d − t) − offsets with [A | t] = Σ_j w_j T_j, by ``torch.linalg.inv``.
+
+    Shapes as :func:`skin_points_reference`; ``offsets`` [B, N, 3], [N, 3] or None. Returns [B, N, 3].
+    """
+    B = transforms.shape[0]
+    if points.ndim == 2:
+        points = points.expand(B, -1, -1)
+    if weights.ndim == 2:
+        weights = weights.expand(B, -1, -1)
+    blended = torch.einsum("bnj,bjik->bnik", weights, transforms)
+    A_inv = torch.linalg.inv(blended[:, :, :3, :3])
+    x = torch.einsum("bnik,bnk->bni", A_inv, points - blended[:, :, :3, 3])
+    return x if offsets is None else x - offsets
