@@ -31,6 +31,11 @@ def random_weights(shape, *, dtype=torch.float32, device="cpu", normalise=True):
     return w.to(dtype=dtype, device=device)
 
 
+# (points batched?, weights batched?): the four layouts the ops accept
+LAYOUTS = [(False, False), (False, True), (True, False), (True, True)]
+
+
+@pytest.mark.parametrize("points_batched,weights_batched", LAYOUTS)
 def test_forward_matches_reference(device, points_batched, weights_batched):
     B, N, J = 3, 257, 5
     points = 0.2 * torch.randn(*((B, N, 3) if points_batched else (N, 3)), device=device)
