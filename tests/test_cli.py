@@ -1,0 +1,82 @@
+"""The CLI: --help everywhere, one-line errors with exit 2 for user mistakes, demo outputs."""
+
+import subprocess
+import sys
+
+import pytest
+
+from warpavatar.cli import build_parser, main
+
+
+def _subcommands():
+    parser = build_parser()
+    action = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
+    return sorted(action.choices)
+
+
+def test_help_on_every_subcommand(capsys):
+    names = _subcommands()
+    assert {"demo", "model"} <= set(names)
+    for name in names:
+        with pytest.raises(SystemExit) as exc:
+            main([name, "--help"])
+        assert exc.value.code == 0
+        assert "usage:" in capsys.readouterr().out
+
+
+def _run(*args):
+    return subprocess.run([sys.executable, "-m", "warpavatar.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["model", "head", "--no-such-option"], "unrecognized arguments"),
+        (["model", "hand", "--file", "/no/such/MANO_RIGHT.pkl"], "/no/such/MANO_RIGHT.pkl"),
+        (["model", "body"], "invalid choice"),
+        (["model", "hand", "--landmarks", "x.npy"], "--landmarks"),
+    ],
+)
+def test_user_mistakes_are_one_line(args, needle):
+    proc = _run(*args)
+    assert proc.returncode == 2
+    lines = [l for l in proc.stderr.splitlines() if l.strip() and "CUDA" not in l]
+    assert len(lines) == 1, proc.stderr
+    assert needle in lines[0] and "Traceback" not in proc.stderr
+
+
+def test_malformed_model_file_is_one_line(tmp_path):
+    bad = tmp_path / "generic_model.pkl"
+    bad.write_bytes(b"not a pickle at all")
+    proc = _run("model", "head", "--file", str(bad))
+    assert proc.returncode == 2
+    assert "generic_model.pkl" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_model_export(tmp_path):
+    import trimesh
+
+    out = tmp_path / "hand.ply"
+    assert main(["model", "hand", "--out", str(out)]) == 0
+    mesh = trimesh.load(out, process=False)
+    assert mesh.is_watertight and len(mesh.vertices) > 700
+
+
+def test_demo_writes_meshes_and_picture(tmp_path):
+    import json
+
+    import cv2
+    import trimesh
+
+    assert main(["demo", "--out", str(tmp_path)]) == 0
+    head = trimesh.load(tmp_path / "head.ply", process=False)
+    hand = trimesh.load(tmp_path / "hand.ply", process=False)
+    assert head.is_watertight and hand.is_watertight
+    image = cv2.imread(str(tmp_path / "scene.png"))
+    assert image is not None and image.shape[1] == 2 * image.shape[0]
+    # both meshes are in the picture: skin-coloured (non-white) pixels cover a good part of it
+    assert (image.min(axis=2) < 240).mean() > 0.05
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    # the hand touches the cheek without sinking in: at most the 1 mm placement depth
+    assert summary["hand_vertices_inside_head"] >= 1
+    assert summary["max_penetration_mm"] <= 1.05
