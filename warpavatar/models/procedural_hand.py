@@ -537,14 +537,9 @@ class HandModel(ParametricModel):
     def landmarks(self, vertices: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
         """OpenPose hand keypoints [B, 21, 3] (m): wrist, then thumb, index, middle, ring, pinky
         from base to tip; the 4th point of each finger is its fingertip vertex, the rest are joints."""
-        tips = vertices[:, self.fingertip_vertices]  # [B, 5, 3]
-        cols = []
-        for item in OPENPOSE_HAND_JOINTS:
-            if isinstance(item, tuple):
-                cols.append(tips[:, _TIP_ORDER.index(item[1])])
-            else:
-                cols.append(joints[:, item])
-        return torch.stack(cols, dim=1)
+        from .mano import hand_keypoints  # one assembly for MANO and the procedural hand
+
+        return hand_keypoints(joints, vertices, self.fingertip_vertices)
 
 
 def _flexion_direction() -> np.ndarray:
