@@ -1,0 +1,295 @@
+"""Head avatar core: networks, ray marching + implicit differentiation, deformation, losses."""
+
+import math
+
+import pytest
+import torch
+import trimesh
+
+from warpavatar.avatar import (
+    LABEL_FACE,
+    LABEL_HAND,
+    AvatarConfig,
+    FrameBatch,
+    GeometryNetwork,
+    HandAvatar,
+    HeadAvatar,
+    PositionalEncoding,
+    implicit_surface_points,
+    inverse_deform,
+    march_rays,
+    ray_sphere_interval,
+    sample_rays,
+)
+from warpavatar.camera import PinholeCamera
+from warpavatar.models.procedural_head import build_procedural_head
+from warpavatar.ops.lbs import skin_points
+from warpavatar.ops.raycast import render
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # tiny networks: thread start-up and contention on a shared machine cost more than they save
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def head():
+    return build_procedural_head()
+
+
+def _camera(size=32, fx=60.0):
+    return PinholeCamera.look_at((0.0, 0.0, 0.6), (0.0, -0.02, 0.0), (0.0, 1.0, 0.0), width=size, height=size, fx=fx * size / 32)
+
+
+def _sphere_hand(center, radius):
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=radius)
+    verts = torch.tensor(mesh.vertices, dtype=torch.float32) + torch.tensor(center, dtype=torch.float32)
+    return verts, torch.tensor(mesh.faces, dtype=torch.long)
+
+
+def _frame(head, cam, *, expression=10, hand_vertices=None, image=True):
+    kw = {}
+    if image:
+        with torch.no_grad():
+            out = head(pose=torch.zeros(1, 15))
+            r = render([(out.vertices, head.faces)], cam)
+        kw = dict(image=(0.5 + 0.5 * r.normal).clamp(0, 1) * r.mask[..., None], face_mask=r.mask, hand_mask=torch.zeros_like(r.mask))
+    return FrameBatch(
+        frame_index=torch.zeros(1, dtype=torch.long), cameras=[cam], pose=torch.zeros(1, 15),
+        expression=torch.zeros(1, expression), hand_vertices=None if hand_vertices is None else hand_vertices[None], **kw,
+    )  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------- networks
+
+
+def test_positional_encoding_shapes_and_values():
+    pe = PositionalEncoding(3, 4)
+    x = torch.randn(2, 5, 3)
+    y = pe(x)
+    assert pe.out_dim == 27 and y.shape == (2, 5, 27)
+    assert torch.equal(y[..., :3], x)
+    # band k, coordinate c: sin at 3 + 6k + c, cos at 3 + 6k + 3 + c
+    for k in range(4):
+        assert torch.allclose(y[..., 3 + 6 * k : 6 + 6 * k], torch.sin(2.0**k * x), atol=1e-6)
+        assert torch.allclose(y[..., 6 + 6 * k : 9 + 6 * k], torch.cos(2.0**k * x), atol=1e-6)
+    assert torch.equal(PositionalEncoding(3, 0)(x), x)
+    with pytest.raises(ValueError, match="x: expected shape"):
+        pe(torch.zeros(4, 2))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_geometry_init_is_a_sphere(seed):
+    torch.manual_seed(seed)
+    r = 0.5
+    net = GeometryNetwork(width=512, depth=8, skip=(4,), frequencies=6, feature_dim=8, radius=r)
+    dirs = torch.nn.functional.normalize(torch.randn(200, 3), dim=-1)
+    radii = torch.linspace(0.05, 2.0, 60) * r
+    with torch.no_grad():
+        sdf, feat = net(dirs[:, None] * radii[None, :, None])
+    assert sdf.shape == (200, 60) and feat.shape == (200, 60, 8)
+    band = (radii > 0.5 * r) & (radii < 1.5 * r)
+    err = (sdf - (radii - r))[:, band]
+    assert err.mean().abs() < 0.03 * r  # no radial bias
+    assert err.abs().mean() < 0.15 * r  # sphere up to finite-width fluctuations
+    assert (sdf[:, 0] < 0).all() and (sdf[:, -1] > 0).all()  # inside at the centre, outside at 2r
+    crossing = radii[(sdf > 0).float().argmax(1)]
+    assert (crossing - r).abs().max() < 0.4 * r
+
+
+# ---------------------------------------------------------------------------------------- marching
+
+
+def test_march_secant_and_implicit_gradient_on_analytic_sphere():
+    dt = torch.float64
+    c = torch.tensor([0.01, -0.02, 0.0], dtype=dt)
+    radius = torch.tensor(0.1, dtype=dt, requires_grad=True)
+    o = torch.tensor([0.0, 0.0, 0.6], dtype=dt).expand(1, 64, 3).contiguous()
+    target = c + 0.08 * (torch.rand(64, 3, dtype=dt) - 0.5)
+    d = torch.nn.functional.normalize(target - o[0], dim=-1)[None]
+    near, far = ray_sphere_interval(o, d, c[None], torch.tensor([0.2], dtype=dt))
+
+    def sdf_fn(p):
+        return (p - c).norm(dim=-1) - radius.detach()
+
+    res = march_rays(sdf_fn, o, d, near, far, steps=24, secant_steps=8)
+    assert res.hit.all()
+    # analytic first intersection
+    oc = c - o
+    b = (oc * d).sum(-1)
+    root = torch.sqrt(b * b - (oc * oc).sum(-1) + radius.detach() ** 2)
+    t_true = b - root
+    assert (res.t - t_true).abs().max() < 1e-4
+    # implicit differentiation of the hit point w.r.t. the radius
+    x0 = res.points(o, d)
+    f = (x0 - c).norm(dim=-1) - radius
+    grad = (x0 - c) / (x0 - c).norm(dim=-1, keepdim=True)
+    x = implicit_surface_points(x0, d, f, grad)
+    assert torch.allclose(x, x0, atol=1e-6)
+    t_of_x = ((x - o) * d).sum(-1)
+    (dt_dr,) = torch.autograd.grad(t_of_x.sum(), radius, retain_graph=True)
+    # per ray dt/dr = -r / root; check the sum and one ray on its own
+    assert torch.allclose(dt_dr, (-radius.detach() / root).sum(), rtol=1e-5)
+    (one,) = torch.autograd.grad(((x[0, 3] - o[0, 3]) * d[0, 3]).sum(), radius)
+    assert torch.allclose(one, -radius.detach() / root[0, 3], rtol=1e-5)
+
+
+def test_march_misses_and_min_sdf():
+    o = torch.zeros(1, 2, 3)
+    d = torch.tensor([[[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]]])
+    c = torch.tensor([0.0, 0.0, 1.0])
+    near, far = ray_sphere_interval(o, d, c[None], torch.tensor([0.5]))
+    res = march_rays(lambda p: (p - c).norm(dim=-1) - 0.2, o, d, near, far, steps=16, secant_steps=4)
+    assert res.hit.tolist() == [[True, False]]
+    assert abs(float(res.t[0, 0]) - 0.8) < 1e-4
+
+
+# ---------------------------------------------------------------------------------------- deformation
+
+
+def test_inverse_deform_recovers_skinned_points(head):
+    torch.manual_seed(0)
+    ids = torch.randperm(head.vertex_count)[:300]
+    x = head.v_template[ids][None]
+    w = head.lbs_weights[ids][None]
+    pose = 0.2 * torch.randn(1, 15)
+    transforms = head(pose=pose).transforms
+    x_d = skin_points(x, w, transforms)
+    assert (x_d - x).abs().max() > 1e-3  # the pose does move the points
+    offsets = 0.003 * torch.randn(1, 300, 3)
+    x_back = inverse_deform(skin_points(x + offsets, w, transforms), w, transforms, offsets)
+    assert torch.allclose(inverse_deform(x_d, w, transforms, None), x, atol=2e-6)
+    assert torch.allclose(x_back, x, atol=2e-6)
+
+
+class _ModelFieldsDeformer(torch.nn.Module):
+    """Stands in for the deformation network: returns the head model's own fields at given vertices."""
+
+    def __init__(self, avatar, ids):
+        super().__init__()
+        m = avatar.head_model
+        rho = avatar.norm_radius
+        self.E = m.exprdirs[ids][:, :, : avatar.expression_count].permute(0, 2, 1)[None] / rho
+        self.P = m.posedirs.reshape(-1, m.vertex_count, 3).permute(1, 0, 2)[ids][None] / rho
+        self.W = m.lbs_weights[ids][None]
+
+    def forward(self, u, cond):
+        return self.E, self.P, self.W
+
+
+def test_canonicalize_inverts_the_head_model(head):
+    """With the model's own E, P, W and B_N = 0, x_c of the posed (scaled, translated) vertices
+    is the template: the whole chain (scale/translation, blendshapes, inverse LBS) is consistent."""
+    torch.manual_seed(0)
+    av = HeadAvatar(head, AvatarConfig.tiny())
+    torch.nn.init.zeros_(av.contact.coefficient_net[-1].weight)  # B_N = 0
+    ids = torch.randperm(head.vertex_count)[:200]
+    av.deformer = _ModelFieldsDeformer(av, ids)
+    pose = 0.15 * torch.randn(1, 15)
+    expr = torch.randn(1, 10)
+    trans, scale = torch.tensor([[0.01, -0.02, 0.03]]), torch.tensor([1.1])
+    posed = head(pose=pose, expression=expr, translation=trans, scale=scale).vertices[:, ids]
+    frame = FrameBatch(frame_index=torch.zeros(1, dtype=torch.long), cameras=[_camera()], pose=pose, expression=expr,
+                       translation=trans, scale=scale)  # fmt: skip
+    with torch.no_grad():
+        c = av.canonicalize(posed, av.prepare(frame))
+    assert (posed - head.v_template[ids]).abs().max() > 5e-3
+    assert torch.allclose(c["x_c"][0], head.v_template[ids], atol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------- losses
+
+
+def test_contact_terms_reach_only_the_contact_deformer(head):
+    torch.manual_seed(0)
+    # a ball straddling the initial sphere's surface in front of the face: part of it is "inside"
+    av0 = HeadAvatar(head, AvatarConfig.tiny())
+    verts, faces = _sphere_hand([0.0, -0.02, float(av0.center[2]) + av0.init_radius], 0.03)
+    hand = HandAvatar(faces, verts, AvatarConfig.tiny())
+    av = HeadAvatar(head, AvatarConfig.tiny(), hand=hand)
+    frame = _frame(head, _camera(), hand_vertices=verts, image=False)
+    contact, reg = av.contact_terms(frame, generator=torch.Generator().manual_seed(0))
+    assert float(contact.detach()) > 0 and float(reg.detach()) > 0
+    (1000 * contact + 10 * reg).backward()
+    groups = av.parameter_groups()
+    for p in groups["main"]:
+        assert p.grad is None or float(p.grad.abs().max()) == 0.0
+    assert any(p.grad is not None and float(p.grad.abs().max()) > 0 for p in av.contact.coefficient_net.parameters())
+    assert any(p.grad is not None and float(p.grad.abs().max()) > 0 for p in av.contact.blendshape_net.parameters())
+    assert float(av.contact.latents.weight.grad.abs().max()) > 0
+    # one step of the contact optimiser lowers the contact loss and changes B_N
+    pts = torch.randn(1, 50, 3) * 0.05
+    before = av.contact_offsets(pts, frame).detach()
+    opt = torch.optim.Adam(groups["contact"], lr=1e-3)
+    for _ in range(3):
+        opt.zero_grad()
+        contact, reg = av.contact_terms(frame, generator=torch.Generator().manual_seed(0))
+        (1000 * contact + 10 * reg).backward()
+        opt.step()
+    assert (av.contact_offsets(pts, frame) - before).abs().max() > 0
+    contact_after, _ = av.contact_terms(frame, generator=torch.Generator().manual_seed(0))
+    assert float(contact_after.detach()) < float(contact.detach())
+
+
+def test_training_steps_lower_the_loss(head):
+    torch.manual_seed(0)
+    av = HeadAvatar(head, AvatarConfig.tiny())
+    frame = _frame(head, _camera())
+    rays = sample_rays(frame)  # every pixel: a fixed evaluation batch
+
+    def total():
+        return float(av.losses(frame, rays, generator=torch.Generator().manual_seed(0))["total"].detach())
+
+    start = total()
+    opts = av.make_optimizers()
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(30):
+        step = av.training_step(frame, opts, generator=gen)
+        assert math.isfinite(step["total"])
+    end = total()
+    assert end < 0.8 * start, (start, end)
+    print(f"total loss {start:.4f} -> {end:.4f} after 30 steps")
+
+
+def test_hand_in_front_takes_the_pixel(head):
+    torch.manual_seed(0)
+    cfg = AvatarConfig.tiny()
+    cam = _camera(size=16)
+    verts, faces = _sphere_hand([0.0, -0.02, 0.35], 0.02)  # between camera (z = 0.6) and head
+    av = HeadAvatar(head, cfg, hand=HandAvatar(faces, verts, cfg))
+    frame = _frame(head, cam, hand_vertices=verts, image=False)
+    rays = sample_rays(frame)
+    with torch.no_grad():
+        hand_only = render([(verts, faces)], cam).mask.reshape(-1)
+    out = av.render_rays(frame, rays)
+    label = out["label"][0]
+    assert hand_only.any() and out["face_hit"][0][hand_only].all()  # the face is behind the hand there
+    assert (label[hand_only] == LABEL_HAND).all()
+    face_only = out["face_hit"][0] & ~hand_only
+    assert face_only.any() and (label[face_only] == LABEL_FACE).all()
+    assert torch.allclose(out["rgb"][0][hand_only], out["hand_rgb"][0][hand_only])
+    # the face points are on the deformed zero level set
+    with torch.no_grad():
+        sdf = av.deformed_sdf(out["face_points"][:, out["face_hit"][0]], frame)
+    assert sdf.abs().max() < 1e-4
+    # the same ball behind the head is hidden
+    behind, _ = _sphere_hand([0.0, -0.02, -0.35], 0.02)
+    out2 = av.render_rays(_frame(head, cam, hand_vertices=behind, image=False), rays)
+    assert (out2["label"][0][out2["face_hit"][0]] == LABEL_FACE).all()
+
+
+def test_losses_and_backward_on_device(head, device):
+    """The whole step (Warp ops, ray-cast hand, networks) runs on the device with finite gradients."""
+    torch.manual_seed(0)
+    cfg = AvatarConfig.tiny(rays_per_frame=64, march_steps=12, lbs_samples=32, contact_samples=32, eikonal_samples=32)
+    verts, faces = _sphere_hand([0.0, -0.02, 0.12], 0.03)
+    av = HeadAvatar(head, cfg, hand=HandAvatar(faces, verts, cfg)).to(device)
+    frame = _frame(head, _camera(size=16), hand_vertices=verts).to(device)
+    frame.hand_mask = render([(verts.to(device), faces.to(device))], frame.cameras).mask
+    terms = av.training_step(frame, av.make_optimizers(), generator=torch.Generator().manual_seed(0))
+    assert all(math.isfinite(v) for v in terms.values()), terms
+    assert terms["contact"] >= 0 and terms["total"] > 0

@@ -1,0 +1,121 @@
+"""Configuration of the head avatar (networks, ray marching, losses), as one dataclass.
+
+Two presets: :meth:`AvatarConfig.tiny` (CPU, tests and smoke runs in minutes) and
+:meth:`AvatarConfig.full` (GPU, the released sizes of the paper's code). Lengths are in metres
+unless a field says "normalised": the networks see coordinates divided by the head's
+normalisation radius (see :class:`warpavatar.avatar.model.HeadAvatar`), so that the positional
+encoding's frequencies and the geometric initialisation do not depend on the head's size.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+__all__ = ["AvatarConfig"]
+
+
+@dataclass
+class AvatarConfig:
+    # ---- canonical geometry network (SDF, negative inside; its zero level set is the surface)
+    geometry_width: int = 512  # hidden units per layer
+    geometry_depth: int = 8  # hidden layers
+    geometry_skip: tuple[int, ...] = (4,)  # layers whose input is re-concatenated with the encoded point
+    geometry_frequencies: int = 6  # positional-encoding octaves of the canonical point
+    geometry_feature: int = 256  # length of the feature vector handed to the rendering network
+    softplus_beta: float = 100.0  # sharpness of the softplus activations (IDR)
+    init_radius: float | None = None  # radius [m] of the initial sphere; None: mean template radius
+    bound_margin: float = 1.25  # normalisation radius = margin x the template's bounding radius
+
+    # ---- deformation network at the deformed point x_d, conditioned on (pose, expression)
+    deformer_width: int = 128
+    deformer_depth: int = 4
+    deformer_frequencies: int = 0  # positional-encoding octaves of x_d (0: raw coordinates)
+    expression_count: int | None = None  # n_e expression blendshapes E; None: the head model's count
+
+    # ---- rendering network (x_c, deformed normal, pose, expression, geometry feature) -> RGB
+    render_width: int = 512
+    render_depth: int = 4
+    render_frequencies: int = 0  # positional-encoding octaves of x_c for the colour network
+
+    # ---- hand texture network (hand-canonical point, normal) -> RGB
+    hand_width: int = 128
+    hand_depth: int = 3
+    hand_frequencies: int = 4
+
+    # ---- contact deformation: per-frame latent l -> coefficients phi, (x_c, l) -> blendshapes N
+    contact_latent: int = 30  # length of the per-frame latent l
+    contact_components: int = 20  # n_k contact blendshapes (truncates the PCA prior to this many)
+    contact_width: int = 128  # hidden units of the blendshape network N(x_c, l)
+    contact_depth: int = 3  # hidden layers of N(x_c, l)
+    contact_frequencies: int = 4  # positional-encoding octaves of x_c for N
+    coefficient_width: int = 64  # hidden units of the latent -> phi MLP (one hidden layer)
+
+    # ---- ray marching
+    rays_per_frame: int = 2048  # rays drawn per frame and training step
+    march_steps: int = 100  # uniform samples per ray between near and far
+    secant_steps: int = 8  # secant (regula falsi) refinements of the first sign change
+    bound_scale: float = 1.15  # bounding sphere = scale x the posed head mesh's bounding sphere
+    chunk_size: int = 65536  # points per network evaluation while marching (memory bound)
+
+    # ---- losses (weights as in the paper / released code)
+    rgb_weight: float = 1.0  # L1 colour loss on pixels whose predicted and true labels agree
+    mask_weight: float = 2.0  # face-mask BCE (hand pixels skipped)
+    mask_alpha: float = 50.0  # sharpness of the soft mask sigmoid(-alpha * sdf_normalised) (IDR)
+    lbs_weight: float = 1.0  # weight of the whole head-model supervision term L_lbs
+    lambda_expression: float = 1000.0  # L_lbs: expression blendshapes E vs exprdirs
+    lambda_pose: float = 1000.0  # L_lbs: pose correctives P vs posedirs
+    lambda_skinning: float = 0.1  # L_lbs: skinning weights W vs lbs_weights
+    lambda_contact_basis: float = 10000.0  # L_lbs: contact blendshapes N vs the PCA prior basis
+    lbs_samples: int = 1024  # head-mesh surface samples per frame for L_lbs (and L_reg)
+    lbs_jitter: float = 0.002  # std [m] of the normal jitter of those samples (points near the mesh)
+    contact_weight: float = 1000.0  # L_contact = mean relu(-sdf) at hand-surface samples
+    contact_samples: int = 1024  # hand-surface samples per frame for L_contact
+    reg_weight: float = 10.0  # L_reg = mean |B_N| on face samples outside the hand
+    reg_margin: float = 0.0  # [m] face samples with hand SDF > margin count as "outside"
+    eikonal_weight: float = 0.1  # |grad sdf| = 1 on canonical samples (released code's SDF variant)
+    eikonal_samples: int = 1024  # uniform canonical samples per step for the eikonal term
+
+    # ---- optimisation
+    learning_rate: float = 1e-4  # Adam, all groups
+    latent_count: int = 1  # frames of the sequence (rows of the contact latent table)
+
+    extra: dict = field(default_factory=dict)  # free-form notes kept with checkpoints
+
+    @classmethod
+    def full(cls, **overrides) -> "AvatarConfig":
+        """The released sizes (GPU): geometry 8x512, rendering 4x512, deformer 4x128, 2048 rays."""
+        return replace(cls(), **overrides)
+
+    @classmethod
+    def tiny(cls, **overrides) -> "AvatarConfig":
+        """CPU sizes for tests and smoke runs: 4x64 geometry, 256 rays, 24 march steps."""
+        base = cls(
+            geometry_width=64,
+            geometry_depth=4,
+            geometry_skip=(2,),
+            geometry_frequencies=4,
+            geometry_feature=16,
+            deformer_width=32,
+            deformer_depth=2,
+            expression_count=10,
+            render_width=32,
+            render_depth=2,
+            hand_width=32,
+            hand_depth=2,
+            hand_frequencies=2,
+            contact_latent=8,
+            contact_components=4,
+            contact_width=32,
+            contact_depth=2,
+            contact_frequencies=2,
+            coefficient_width=16,
+            rays_per_frame=256,
+            march_steps=24,
+            secant_steps=6,
+            chunk_size=16384,
+            lbs_samples=128,
+            contact_samples=128,
+            eikonal_samples=128,
+            learning_rate=5e-3,
+        )
+        return replace(base, **overrides)

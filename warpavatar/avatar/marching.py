@@ -1,0 +1,150 @@
+"""Ray marching of an implicit surface and the implicit-differentiation trick.
+
+1. :func:`ray_sphere_interval` gives each ray its [near, far] range inside a bounding sphere.
+2. :func:`march_rays` (no gradient) samples the SDF uniformly along every ray, finds the first
+   outside-to-inside sign change and refines it with secant (regula falsi) steps.
+3. :func:`implicit_surface_points` turns the found points into points that are differentiable
+   w.r.t. whatever the SDF depends on (network weights, a radius, ...): for f(x0) = 0 along the
+   ray x0 + t d, the implicit function theorem gives dt = −df / (∇f · d), so
+   x = x0 − d · f(x0) / (∇f(x0) · d) with the denominator detached has the right value (x0, as
+   f(x0) = 0) and the right first derivative (IDR, Yariv et al. 2020; IMavatar).
+
+The SDF is any callable ``sdf_fn(points [B, M, 3]) -> [B, M]`` (negative inside), in the
+points' units; rays are batched as [B, R].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+__all__ = ["MarchResult", "ray_sphere_interval", "march_rays", "implicit_surface_points"]
+
+
+@dataclass
+class MarchResult:
+    """Per ray, shapes [B, R]: ``t`` ray parameter of the surface point (hit rays) or of the
+    sample with the smallest SDF (missed rays); ``hit`` bool; ``sdf_min`` the smallest sampled SDF.
+    All detached."""
+
+    t: torch.Tensor
+    hit: torch.Tensor
+    sdf_min: torch.Tensor
+
+    def points(self, origins: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
+        """Points o + t d [B, R, 3]."""
+        return origins + self.t[..., None] * directions
+
+
+def ray_sphere_interval(origins: torch.Tensor, directions: torch.Tensor, center: torch.Tensor, radius: torch.Tensor):
+    """[near, far] of rays o + t d (d unit) inside spheres, shapes [B, R].
+
+    origins, directions [B, R, 3]; center [B, 3]; radius [B]. Rays that miss get
+    near = far = the parameter of their closest approach to the centre; near is clamped at 0.
+    """
+    oc = center[:, None, :] - origins
+    b = (oc * directions).sum(-1)
+    disc = b * b - (oc * oc).sum(-1) + radius[:, None] ** 2
+    half = torch.sqrt(torch.clamp(disc, min=0.0))
+    near = torch.clamp(b - half, min=0.0)
+    far = torch.clamp(b + half, min=0.0)
+    return near, far
+
+
+@torch.no_grad()
+def march_rays(
+    sdf_fn: Callable[[torch.Tensor], torch.Tensor],
+    origins: torch.Tensor,
+    directions: torch.Tensor,
+    near: torch.Tensor,
+    far: torch.Tensor,
+    *,
+    steps: int,
+    secant_steps: int,
+) -> MarchResult:
+    """First outside-to-inside crossing of ``sdf_fn`` along each ray.
+
+    Args:
+        sdf_fn: points [B, M, 3] -> signed distance [B, M] (negative inside).
+        origins, directions: rays [B, R, 3] (directions need not be unit; t is in their units).
+        near, far: sampling range per ray [B, R].
+        steps: uniform samples per ray (>= 2), endpoints included.
+        secant_steps: regula-falsi refinements inside the first bracket.
+
+    Returns:
+        :class:`MarchResult`. A ray counts as a hit when some sample pair goes from f > 0 to
+        f <= 0; a ray starting inside (f(near) <= 0) is a miss (the camera is never inside).
+    """
+    if steps < 2:
+        raise ValueError(f"steps: expected >= 2, got {steps}")
+    B, R = origins.shape[:2]
+    frac = torch.linspace(0.0, 1.0, steps, dtype=origins.dtype, device=origins.device)
+    t = near[..., None] + (far - near)[..., None] * frac  # [B, R, S]
+    pts = origins[:, :, None, :] + t[..., None] * directions[:, :, None, :]
+    f = sdf_fn(pts.reshape(B, R * steps, 3)).reshape(B, R, steps).to(origins.dtype)
+    crossing = (f[..., :-1] > 0) & (f[..., 1:] <= 0)  # [B, R, S-1]
+    hit = crossing.any(-1) & (far > near)
+    # index of the first crossing: argmax of a bool picks the first True
+    first = torch.argmax(crossing.to(torch.uint8), dim=-1)  # [B, R]
+    t_lo = torch.gather(t, -1, first[..., None])[..., 0]
+    t_hi = torch.gather(t, -1, first[..., None] + 1)[..., 0]
+    f_lo = torch.gather(f, -1, first[..., None])[..., 0]
+    f_hi = torch.gather(f, -1, first[..., None] + 1)[..., 0]
+    sdf_min, arg_min = f.min(-1)
+    t_min = torch.gather(t, -1, arg_min[..., None])[..., 0]
+    t_hit = _secant(sdf_fn, origins, directions, t_lo, t_hi, f_lo, f_hi, secant_steps, hit)
+    return MarchResult(t=torch.where(hit, t_hit, t_min), hit=hit, sdf_min=sdf_min)
+
+
+def _secant(sdf_fn, origins, directions, t_lo, t_hi, f_lo, f_hi, iterations, active):
+    """Regula falsi with the Illinois modification (halve the stale end's value), so that a
+    convex or concave f along the ray still shrinks the bracket from both sides."""
+    B, R = t_lo.shape
+    side = torch.zeros_like(t_lo)  # +1 last moved lo, -1 last moved hi
+    t_mid = t_lo
+    for _ in range(iterations):
+        denom = f_hi - f_lo
+        safe = torch.where(denom.abs() > 0, denom, torch.ones_like(denom))
+        t_mid = torch.where(denom.abs() > 0, t_lo - f_lo * (t_hi - t_lo) / safe, 0.5 * (t_lo + t_hi))
+        pts = origins + t_mid[..., None] * directions
+        f_mid = sdf_fn(pts.reshape(B, R, 3)).reshape(B, R).to(t_lo.dtype)
+        outside = f_mid > 0
+        # move the end with the same sign; halve the other end's value when it is kept twice
+        f_hi = torch.where(outside & (side > 0), 0.5 * f_hi, f_hi)
+        f_lo = torch.where(~outside & (side < 0), 0.5 * f_lo, f_lo)
+        t_lo = torch.where(outside, t_mid, t_lo)
+        f_lo = torch.where(outside, f_mid, f_lo)
+        t_hi = torch.where(outside, t_hi, t_mid)
+        f_hi = torch.where(outside, f_hi, f_mid)
+        side = torch.where(outside, torch.ones_like(side), -torch.ones_like(side))
+        # an exact zero ends the search for that ray
+        done = f_mid == 0
+        t_lo = torch.where(done, t_mid, t_lo)
+        t_hi = torch.where(done, t_mid, t_hi)
+    if iterations == 0:
+        denom = f_hi - f_lo
+        safe = torch.where(denom.abs() > 0, denom, torch.ones_like(denom))
+        t_mid = t_lo - f_lo * (t_hi - t_lo) / safe
+    return torch.where(active, t_mid, t_lo)
+
+
+def implicit_surface_points(points: torch.Tensor, directions: torch.Tensor, sdf: torch.Tensor, sdf_gradient: torch.Tensor) -> torch.Tensor:
+    """Differentiable surface points x = x0 − d · f(x0) / (∇f(x0) · d), denominator detached.
+
+    Args:
+        points: x0 on the surface found by marching [..., 3] (treated as a constant).
+        directions: ray directions d [..., 3].
+        sdf: f(x0) [...] carrying the graph to the parameters (≈ 0 in value).
+        sdf_gradient: ∇_x f(x0) [..., 3] (used detached).
+
+    Returns:
+        [..., 3] points equal to x0 up to f(x0) whose derivative w.r.t. the SDF's parameters is
+        the surface's implicit derivative along the ray.
+    """
+    denom = (sdf_gradient.detach() * directions).sum(-1)
+    # grazing rays: keep the sign, bound the magnitude, so the step stays finite
+    eps = 1e-6
+    denom = torch.where(denom.abs() < eps, torch.where(denom < 0, -eps, eps) * torch.ones_like(denom), denom)
+    return points.detach() - directions * (sdf / denom)[..., None]

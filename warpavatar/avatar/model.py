@@ -1,0 +1,482 @@
+"""The head avatar (canonical SDF + deformation + colour) and the hand avatar (tracked mesh).
+
+Coordinates: world metres outside; the networks see normalised points u = (x − c) / ρ with c
+the centre and ρ = ``bound_margin`` x the bounding radius of the head model's template, so
+their SDF is in units of ρ (converted back to metres by every public method).
+
+Rendering a batch of rays (:meth:`HeadAvatar.render_rays`):
+
+1. [near, far] per ray from a bounding sphere of the posed head-model mesh.
+2. Without gradients, march the deformed SDF f_d(x_d) = s·ρ·f(u_c(x_d)) (``march_steps``
+   uniform samples, first + to − crossing, ``secant_steps`` Illinois secant refinements).
+3. At the found point x0 (or the min-SDF sample of a missed ray), evaluate f_d with the graph,
+   get ∇f_d by autograd (detached) and form the implicit-differentiation surface point
+   x = x0 − d f_d(x0) / (∇f_d · d). Its canonical point, feature and the deformed normal
+   n_d ∝ A⁻ᵀ ∇_u f (A the blended skinning rotation) feed the rendering network.
+4. The hand: the tracked mesh is ray-cast with :func:`warpavatar.ops.raycast.render`; where its
+   hit is closer than the face's, the pixel is the hand's (label 2) and takes the hand texture
+   network's colour at the hand-canonical point.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.func import functional_call
+
+from ..ops.mesh_sdf import mesh_sdf
+from ..ops.raycast import render
+from ..ops.sampling import interpolate_surface, sample_surface
+from . import losses as L
+from .config import AvatarConfig
+from .deformer import (
+    ContactDeformer,
+    FrameBatch,
+    FrameState,
+    blend_offsets,
+    blended_rotation,
+    inverse_deform,
+    prepare_frame_state,
+)
+from .marching import implicit_surface_points, march_rays, ray_sphere_interval
+from .networks import DeformationNetwork, GeometryNetwork, HandTextureNetwork, RenderingNetwork
+
+__all__ = ["HeadAvatar", "HandAvatar", "RayBatch", "sample_rays", "LABEL_BACKGROUND", "LABEL_FACE", "LABEL_HAND"]
+
+LABEL_BACKGROUND, LABEL_FACE, LABEL_HAND = 0, 1, 2
+
+
+@dataclass
+class RayBatch:
+    """Camera rays of B frames through pixel centres: ``pixels`` [B, R] long row-major pixel
+    index (row·W + col); ``origins`` [B, R, 3] m and unit ``directions`` [B, R, 3] (world)."""
+
+    pixels: torch.Tensor
+    origins: torch.Tensor
+    directions: torch.Tensor
+
+
+def sample_rays(frame: FrameBatch, count: int | None = None, *, generator: torch.Generator | None = None) -> RayBatch:
+    """``count`` random pixels per frame (without replacement), or every pixel when None."""
+    B = frame.batch_size
+    dev = frame.device
+    H, W = frame.cameras[0].height, frame.cameras[0].width
+    pix, ori, dirs = [], [], []
+    for b, cam in enumerate(frame.cameras):
+        o, d = cam.rays(normalize=True, dtype=torch.float32, device=dev)
+        if count is None:
+            idx = torch.arange(H * W, device=dev)
+        else:
+            idx = torch.randperm(H * W, generator=generator, device="cpu")[: int(count)].to(dev)
+        pix.append(idx)
+        ori.append(o[idx])
+        dirs.append(d[idx])
+    return RayBatch(pixels=torch.stack(pix), origins=torch.stack(ori), directions=torch.stack(dirs))
+
+
+def gather_pixels(values: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
+    """values [B, H, W, ...] at pixels [B, R] -> [B, R, ...]."""
+    B, H, W = values.shape[:3]
+    flat = values.reshape(B, H * W, *values.shape[3:])
+    index = pixels.reshape(B, -1, *([1] * (flat.ndim - 2))).expand(-1, -1, *flat.shape[2:])
+    return torch.gather(flat, 1, index)
+
+
+def _device_generator(generator, device):
+    """``generator`` when it lives on ``device`` (the ops draw on the vertices' device), else None."""
+    if generator is None or torch.device(generator.device).type != torch.device(device).type:
+        return None
+    return generator
+
+
+def _normaliser(vertices: torch.Tensor, margin: float):
+    lo, hi = vertices.min(0).values, vertices.max(0).values
+    center = 0.5 * (lo + hi)
+    radius = float((vertices - center).norm(dim=-1).max()) * margin
+    return center, radius
+
+
+class HandAvatar(nn.Module):
+    """The hand: occupancy of the tracked mesh (Warp mesh SDF op) and a texture network.
+
+    ``faces`` [F, 3]; ``canonical_vertices`` [V_h, 3] the hand model's rest mesh [m] (the texture
+    is a function of the hand-canonical point, so it follows the hand), or None to texture by
+    world position.
+    """
+
+    def __init__(self, faces: torch.Tensor, canonical_vertices: torch.Tensor | None, config: AvatarConfig):
+        super().__init__()
+        self.register_buffer("faces", faces.long().clone())
+        if canonical_vertices is None:
+            self.canonical_vertices = None
+        else:
+            self.register_buffer("canonical_vertices", canonical_vertices.float().clone())
+        src = canonical_vertices.float() if canonical_vertices is not None else torch.zeros(1, 3)
+        center, radius = _normaliser(src, 1.25) if canonical_vertices is not None else (torch.zeros(3), 0.25)
+        self.register_buffer("center", center)
+        self.norm_radius = radius
+        self.texture = HandTextureNetwork(width=config.hand_width, depth=config.hand_depth, frequencies=config.hand_frequencies)
+
+    def sdf(self, points: torch.Tensor, hand_vertices: torch.Tensor) -> torch.Tensor:
+        """Signed distance [m] (negative inside) of points [B, N, 3] to the hand mesh [B, V_h, 3]."""
+        return mesh_sdf(points, hand_vertices, self.faces).sdf
+
+    def occupancy(self, points: torch.Tensor, hand_vertices: torch.Tensor, *, tau: float = 1e-3) -> torch.Tensor:
+        """Soft occupancy sigmoid(−sdf / tau) [B, N] of the hand mesh (1 inside, 0.5 on the surface)."""
+        return torch.sigmoid(-self.sdf(points, hand_vertices) / tau)
+
+    def sample_surface(self, hand_vertices: torch.Tensor, count: int, generator=None) -> torch.Tensor:
+        """``count`` area-uniform points on each frame's hand mesh, [B, count, 3] m."""
+        out = []
+        for b in range(hand_vertices.shape[0]):
+            fid, bary = sample_surface(hand_vertices[b], self.faces, count, generator=_device_generator(generator, hand_vertices.device))
+            out.append(interpolate_surface(hand_vertices[b], self.faces, fid, bary))
+        return torch.stack(out)
+
+    def color(self, canonical_points: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
+        """RGB [..., 3] at hand-canonical points [..., 3] m with normals [..., 3]."""
+        return self.texture((canonical_points - self.center) / self.norm_radius, normals)
+
+    def first_hits(self, frame: FrameBatch, rays: RayBatch) -> dict:
+        """Ray-cast the tracked hand meshes and read the rays' pixels.
+
+        Returns "hit" [B, R] bool, "t" [B, R] ray length [m] (inf where missed), "points" and
+        "normals" (camera-facing) [B, R, 3] world, "canonical" [B, R, 3] hand-canonical point.
+        """
+        verts = frame.hand_vertices.float()
+        attrs = None if self.canonical_vertices is None else [self.canonical_vertices]
+        with torch.no_grad():
+            res = render([(verts.detach(), self.faces)], frame.cameras, attributes=attrs)
+        hit = gather_pixels(res.mask, rays.pixels)
+        depth = gather_pixels(res.depth, rays.pixels)
+        # z-depth -> distance along the unit ray: z = t (d · camera z-axis)
+        zaxis = torch.stack([c.R[2].to(rays.directions) for c in frame.cameras])  # [B, 3]
+        cos = (rays.directions * zaxis[:, None]).sum(-1).clamp(min=1e-6)
+        t = torch.where(hit, depth / cos, torch.full_like(depth, float("inf")))
+        points = gather_pixels(res.points, rays.pixels)
+        normals = gather_pixels(res.normal, rays.pixels)
+        canonical = points if attrs is None else gather_pixels(res.attributes, rays.pixels)
+        return {"hit": hit, "t": t, "points": points, "normals": normals, "canonical": canonical}
+
+
+class HeadAvatar(nn.Module):
+    """Canonical SDF + deformation + colour of a head, with hand-contact deformation.
+
+    Args:
+        head_model: a :class:`~warpavatar.models.base.ParametricModel` of kind "head" (its
+            template defines the canonical space; it supervises E, P, W).
+        config: :class:`AvatarConfig`.
+        prior: contact-deformation PCA prior (anything with ``basis`` [K, V, 3], e.g.
+            :class:`warpavatar.prior.PcaPrior`) with V the head model's vertex count, or None
+            (then the N-vs-basis term is off). Its first ``config.contact_components`` vectors
+            are used.
+        hand: a :class:`HandAvatar`, or None for sequences without a hand.
+    """
+
+    def __init__(self, head_model, config: AvatarConfig, *, prior=None, hand: HandAvatar | None = None):
+        super().__init__()
+        self.config = config
+        self.head_model = head_model
+        template = head_model.v_template.float()
+        center, radius = _normaliser(template, config.bound_margin)
+        self.register_buffer("center", center)
+        self.norm_radius = radius
+        init_radius = config.init_radius
+        if init_radius is None:
+            init_radius = float((template - center).norm(dim=-1).mean())
+        self.init_radius = float(init_radius)
+        n_e = config.expression_count or head_model.expression_count
+        self.expression_count = int(n_e)
+        J = head_model.joint_count
+        cond = 3 * J + n_e
+        self.geometry = GeometryNetwork(
+            width=config.geometry_width, depth=config.geometry_depth, skip=config.geometry_skip,
+            frequencies=config.geometry_frequencies, feature_dim=config.geometry_feature,
+            radius=self.init_radius / radius, beta=config.softplus_beta,
+        )  # fmt: skip
+        self.deformer = DeformationNetwork(
+            condition_dim=cond, expression_count=n_e, pose_feature_count=(J - 1) * 9, joint_count=J,
+            width=config.deformer_width, depth=config.deformer_depth, frequencies=config.deformer_frequencies,
+        )  # fmt: skip
+        self.rendering = RenderingNetwork(
+            condition_dim=cond, feature_dim=config.geometry_feature, width=config.render_width,
+            depth=config.render_depth, frequencies=config.render_frequencies,
+        )  # fmt: skip
+        self.contact = ContactDeformer(
+            frame_count=config.latent_count, latent_dim=config.contact_latent, components=config.contact_components,
+            width=config.contact_width, depth=config.contact_depth, frequencies=config.contact_frequencies,
+            coefficient_width=config.coefficient_width,
+        )  # fmt: skip
+        self.hand = hand
+        if prior is not None:
+            basis = torch.as_tensor(prior.basis, dtype=torch.float32)
+            if basis.ndim != 3 or basis.shape[1] != head_model.vertex_count or basis.shape[2] != 3:
+                raise ValueError(
+                    f"prior.basis: expected shape [K, {head_model.vertex_count}, 3] (the head model's vertices), "
+                    f"got {list(basis.shape)}"
+                )
+            if basis.shape[0] < config.contact_components:
+                raise ValueError(f"prior.basis: expected at least {config.contact_components} components, got {basis.shape[0]}")
+            self.register_buffer("prior_basis", basis[: config.contact_components].clone())
+        else:
+            self.prior_basis = None
+
+    # ---- parameters and optimisers ---------------------------------------------------------
+    def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
+        """{"main": geometry, deformer, rendering, hand texture; "contact": latents, φ and N nets}."""
+        contact = list(self.contact.parameters())
+        ids = {id(p) for p in contact}
+        main = [p for p in self.parameters() if id(p) not in ids]
+        return {"main": main, "contact": contact}
+
+    def make_optimizers(self, lr: float | None = None) -> list[torch.optim.Optimizer]:
+        """One Adam per parameter group (``config.learning_rate`` unless ``lr``)."""
+        lr = self.config.learning_rate if lr is None else lr
+        return [torch.optim.Adam(group, lr=lr) for group in self.parameter_groups().values()]
+
+    # ---- coordinates -------------------------------------------------------------------------
+    def normalise(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.center) / self.norm_radius
+
+    def prepare(self, frame: FrameBatch | FrameState) -> FrameState:
+        """The per-frame head-model state (transforms, bounding sphere, ...) of a batch."""
+        if isinstance(frame, FrameState):
+            return frame
+        return prepare_frame_state(self.head_model, frame, self.expression_count, self.config.bound_scale)
+
+    # ---- the deformation -----------------------------------------------------------------------
+    def _geometry(self, u: torch.Tensor, *, frozen: bool = False):
+        if not frozen:
+            return self.geometry(u)
+        # parameters as constants: gradients reach the input only (contact-only loss terms)
+        params = {k: v.detach() for k, v in self.geometry.named_parameters()}
+        return functional_call(self.geometry, params, (u,))
+
+    def canonicalize(self, points_d: torch.Tensor, state: FrameState, *, contact_only: bool = False) -> dict:
+        """x_d [B, N, 3] world m -> x_c and the fields used on the way.
+
+        With ``contact_only`` the deformation network runs without gradients, so the result
+        depends on the trainable parameters only through B_N (the contact-only loss terms).
+        Returns "x_c" [B, N, 3] m, "u_c" normalised, "E", "P", "W" (network outputs at x_d),
+        "B_N" [B, N, 3] normalised and "A" [B, N, 3, 3] the blended skinning rotation.
+        """
+        x_p = (points_d - state.translation[:, None]) / state.scale[:, None, None]
+        u_p = self.normalise(x_p)
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not contact_only):
+            E, P, W = self.deformer(u_p, state.condition)
+            offsets = blend_offsets(state.expression, E, state.pose_features, P) * self.norm_radius
+        x_c0 = inverse_deform(x_p, W, state.transforms, offsets)
+        B_N = self.contact.offsets(self.normalise(x_c0), state.frame_index)
+        x_c = x_c0 - B_N * self.norm_radius
+        return {"x_c": x_c, "u_c": self.normalise(x_c), "E": E, "P": P, "W": W, "B_N": B_N,
+                "A": blended_rotation(W, state.transforms)}
+
+    def _deformed_sdf_normalised(self, points_d, state, *, contact_only=False):
+        c = self.canonicalize(points_d, state, contact_only=contact_only)
+        f, feat = self._geometry(c["u_c"], frozen=contact_only)
+        return f, feat, c
+
+    def _chunked(self, fn, points_d: torch.Tensor) -> torch.Tensor:
+        size = max(1, self.config.chunk_size // max(1, points_d.shape[0]))
+        return torch.cat([fn(points_d[:, i : i + size]) for i in range(0, points_d.shape[1], size)], dim=1)
+
+    def deformed_sdf(self, points_d: torch.Tensor, frame: FrameBatch | FrameState) -> torch.Tensor:
+        """Signed distance [m] (negative inside) of the deformed face at world points [B, N, 3]
+        (chunked; differentiable when grad mode is on). For marching-cubes export per frame."""
+        state = self.prepare(frame)
+        world = (state.scale * self.norm_radius)[:, None]
+        return self._chunked(lambda p: self._deformed_sdf_normalised(p, state)[0] * world, points_d)
+
+    def canonical_sdf(self, points_c: torch.Tensor) -> torch.Tensor:
+        """Signed distance [m] of the canonical surface at canonical points [..., 3]."""
+        return self.geometry.sdf(self.normalise(points_c)) * self.norm_radius
+
+    def contact_offsets(self, points_c: torch.Tensor, frame: FrameBatch | FrameState) -> torch.Tensor:
+        """B_N [B, N, 3] m at canonical points [B, N, 3] or [N, 3] for the frames' latents."""
+        index = frame.frame_index.long()
+        B = index.shape[0]
+        if points_c.ndim == 2:
+            points_c = points_c.expand(B, -1, -1)
+        return self.contact.offsets(self.normalise(points_c), index) * self.norm_radius
+
+    # ---- rendering -------------------------------------------------------------------------------
+    def render_rays(self, frame: FrameBatch | FrameState, rays: RayBatch) -> dict:
+        """Render rays of the frames (differentiable w.r.t. all networks).
+
+        Returns (shapes [B, R, ...]): "rgb" [.., 3] composited colour (0 on background),
+        "label" long (0 background, 1 face, 2 hand), "face_hit" bool, "face_t" ray length [m] of
+        the face point (or min-SDF sample), "face_points" [.., 3] world, "face_rgb", "normals"
+        deformed face normals, "sdf" the deformed SDF (normalised units) at the face point /
+        min-SDF sample (for the soft mask), "soft_mask" sigmoid(−α sdf), "canonical" u_c of the
+        face points, "hand_hit", "hand_t" and "state" (the :class:`FrameState`).
+        """
+        state = self.prepare(frame)
+        cfg = self.config
+        o, d = rays.origins.float(), rays.directions.float()
+        near, far = ray_sphere_interval(o, d, state.center, state.radius)
+        world = (state.scale * self.norm_radius)[:, None]
+        march = march_rays(
+            lambda p: self._chunked(lambda q: self._deformed_sdf_normalised(q, state)[0] * world, p),
+            o, d, near, far, steps=cfg.march_steps, secant_steps=cfg.secant_steps,
+        )  # fmt: skip
+        x0 = march.points(o, d).detach().requires_grad_(True)
+        with torch.enable_grad():
+            f0, _, _ = self._deformed_sdf_normalised(x0, state)
+            (g0,) = torch.autograd.grad(f0.sum(), x0, retain_graph=True)
+        hit = march.hit
+        x = implicit_surface_points(x0, d, f0 * world, g0 * world)
+        x = torch.where(hit[..., None], x, x0.detach())
+        with torch.enable_grad():
+            c = self.canonicalize(x, state)
+            f, feat = self.geometry(c["u_c"])
+            (grad_u,) = torch.autograd.grad(f.sum(), c["u_c"], create_graph=True)
+        # ∇_{x_d} f ≈ A⁻ᵀ ∇_{x_c} f (spatial change of W and of the blendshapes neglected)
+        normal = torch.linalg.solve(c["A"].transpose(-1, -2), grad_u[..., None])[..., 0]
+        normal = torch.nn.functional.normalize(normal, dim=-1)
+        cond = state.condition[:, None, :].expand(*normal.shape[:2], -1)
+        face_rgb = self.rendering(c["u_c"], normal, cond, feat)
+        face_t = march.t
+        label = torch.where(hit, LABEL_FACE, LABEL_BACKGROUND)
+        rgb = torch.where(hit[..., None], face_rgb, torch.zeros_like(face_rgb))
+        out = {}
+        if self.hand is not None and state.frame.hand_vertices is not None:
+            hh = self.hand.first_hits(state.frame, rays)
+            hand_wins = hh["hit"] & (~hit | (hh["t"] < face_t))
+            hand_rgb = self.hand.color(hh["canonical"], hh["normals"])
+            rgb = torch.where(hand_wins[..., None], hand_rgb, rgb)
+            label = torch.where(hand_wins, LABEL_HAND, label)
+            out.update(hand_hit=hh["hit"], hand_t=hh["t"], hand_rgb=hand_rgb)
+        else:
+            out.update(hand_hit=torch.zeros_like(hit), hand_t=torch.full_like(face_t, float("inf")))
+        out.update(
+            rgb=rgb, label=label, face_hit=hit, face_t=face_t, face_points=x, face_rgb=face_rgb, normals=normal,
+            sdf=f0, soft_mask=torch.sigmoid(-cfg.mask_alpha * f0), canonical=c["u_c"], state=state,
+        )  # fmt: skip
+        return out
+
+    # ---- losses ----------------------------------------------------------------------------------
+    def _head_samples(self, state: FrameState, count: int, generator=None):
+        """Points near the posed head mesh [B, count, 3] m and their nearest vertex of the sampled
+        triangle [B, count] (the head-model supervision targets are read there)."""
+        faces = self.head_model.faces
+        pts, vids = [], []
+        for b in range(state.head_vertices.shape[0]):
+            verts = state.head_vertices[b]
+            fid, bary = sample_surface(verts, faces, count, generator=_device_generator(generator, verts.device))
+            p = interpolate_surface(verts, faces, fid, bary)
+            if self.config.lbs_jitter > 0:
+                noise = torch.randn(p.shape, generator=generator, device="cpu").to(p)
+                p = p + noise * self.config.lbs_jitter * state.scale[b]
+            corners = faces[fid]  # [count, 3]
+            dist = (verts[corners] - p[:, None]).norm(dim=-1)
+            vids.append(torch.gather(corners, 1, dist.argmin(1, keepdim=True))[:, 0])
+            pts.append(p)
+        return torch.stack(pts), torch.stack(vids)
+
+    def _lbs_targets(self, vids: torch.Tensor) -> dict:
+        m = self.head_model
+        n_e = self.expression_count
+        rho = self.norm_radius
+        E = m.exprdirs[:, :, :n_e].permute(0, 2, 1)  # [V, n_e, 3]
+        if E.shape[1] < n_e:
+            E = torch.cat([E, E.new_zeros(E.shape[0], n_e - E.shape[1], 3)], dim=1)
+        P = m.posedirs.reshape(m.posedirs.shape[0], m.vertex_count, 3).permute(1, 0, 2)  # [V, F, 3]
+        out = {"E": E[vids] / rho, "P": P[vids] / rho, "W": m.lbs_weights[vids]}
+        if self.prior_basis is not None:
+            out["N"] = self.prior_basis.permute(1, 0, 2)[vids]  # [B, S, n_k, 3]
+        return out
+
+    def losses(self, frame: FrameBatch | FrameState, rays: RayBatch | None = None, *, generator=None) -> dict:
+        """All loss terms (tensors) and their weighted sum "total"; the frame needs image and masks.
+
+        L = w_rgb·L_RGB + w_mask·L_mask + w_lbs·L_lbs + w_c·L_contact + w_r·L_reg + w_eik·L_eikonal.
+        L_contact and L_reg reach only the contact deformer (latents, φ and N networks): they are
+        computed through :meth:`canonicalize` with ``contact_only`` (deformation network without
+        gradients, geometry parameters as constants).
+        """
+        cfg = self.config
+        state = self.prepare(frame)
+        fr = state.frame
+        if fr.image is None or fr.face_mask is None:
+            raise ValueError("frame: expected image and face_mask for the losses")
+        if rays is None:
+            rays = sample_rays(fr, cfg.rays_per_frame, generator=generator)
+        out = self.render_rays(state, rays)
+        gt_rgb = gather_pixels(fr.image.float(), rays.pixels)
+        gt_face = gather_pixels(fr.face_mask.bool(), rays.pixels)
+        gt_hand = gather_pixels(fr.hand_mask.bool(), rays.pixels) if fr.hand_mask is not None else torch.zeros_like(gt_face)
+        terms = {}
+        valid = ((out["label"] == LABEL_FACE) & gt_face) | ((out["label"] == LABEL_HAND) & gt_hand)
+        terms["rgb"] = L.rgb_loss(out["rgb"], gt_rgb, valid)
+        terms["mask"] = L.mask_loss(out["sdf"], gt_face, out["face_hit"], gt_hand, cfg.mask_alpha)
+
+        # head-model supervision at points near the posed head mesh
+        pts, vids = self._head_samples(state, cfg.lbs_samples, generator)
+        x_p = (pts - state.translation[:, None]) / state.scale[:, None, None]
+        E, P, W = self.deformer(self.normalise(x_p), state.condition)
+        pred = {"E": E, "P": P, "W": W}
+        target = self._lbs_targets(vids)
+        if self.prior_basis is not None:
+            canon = torch.gather(state.canonical_vertices, 1, vids[..., None].expand(-1, -1, 3))
+            pred["N"] = self.contact.blendshapes(self.normalise(canon), state.frame_index)
+        terms.update(L.lbs_loss(pred, target, lambda_expression=cfg.lambda_expression, lambda_pose=cfg.lambda_pose,
+                                lambda_skinning=cfg.lambda_skinning, lambda_contact_basis=cfg.lambda_contact_basis))
+
+        # contact terms: gradients reach the contact deformer only
+        terms["contact"], terms["reg"] = self.contact_terms(state, face_points=pts, generator=generator)
+
+        # eikonal on uniform canonical samples and the canonical face points
+        u = torch.rand(1, cfg.eikonal_samples, 3, generator=generator).to(pts) * 2.0 - 1.0
+        u = torch.cat([u.expand(out["canonical"].shape[0], -1, -1), out["canonical"].detach()], dim=1).requires_grad_(True)
+        f_u = self.geometry.sdf(u)
+        (g_u,) = torch.autograd.grad(f_u.sum(), u, create_graph=True)
+        terms["eikonal"] = L.eikonal_loss(g_u)
+
+        terms["total"] = (
+            cfg.rgb_weight * terms["rgb"] + cfg.mask_weight * terms["mask"] + cfg.lbs_weight * terms["lbs"]
+            + cfg.contact_weight * terms["contact"] + cfg.reg_weight * terms["reg"] + cfg.eikonal_weight * terms["eikonal"]
+        )  # fmt: skip
+        return terms
+
+    def contact_terms(self, frame: FrameBatch | FrameState, *, face_points: torch.Tensor | None = None, generator=None):
+        """(L_contact, L_reg), both depending on the trainable parameters only through the
+        contact deformer. L_contact = mean relu(−f_d) (normalised units) at hand-surface samples;
+        L_reg = mean |B_N| (normalised) at ``face_points`` [B, N, 3] (default: head-mesh samples)
+        outside the hand (hand SDF > ``reg_margin``). Both 0 without a hand in the frame
+        (L_reg then covers all face samples)."""
+        cfg = self.config
+        state = self.prepare(frame)
+        if face_points is None:
+            face_points, _ = self._head_samples(state, cfg.lbs_samples, generator)
+        face_points = face_points.detach()
+        hand_verts = state.frame.hand_vertices
+        c = self.canonicalize(face_points, state, contact_only=True)
+        if self.hand is None or hand_verts is None:
+            outside = torch.ones(face_points.shape[:2], dtype=torch.bool, device=face_points.device)
+            contact = face_points.new_zeros(())
+        else:
+            with torch.no_grad():
+                outside = self.hand.sdf(face_points, hand_verts.float()) > cfg.reg_margin
+            hand_pts = self.hand.sample_surface(hand_verts.float().detach(), cfg.contact_samples, generator)
+            f_hand, _, _ = self._deformed_sdf_normalised(hand_pts, state, contact_only=True)
+            contact = L.contact_loss(f_hand)
+        reg = L.contact_regulariser(c["B_N"], outside)
+        return contact, reg
+
+    # ---- training ------------------------------------------------------------------------------
+    def training_step(self, frame: FrameBatch, optimizers, *, generator=None) -> dict[str, float]:
+        """One optimisation step on a batch of frames: zero grads, losses, backward, step.
+
+        ``optimizers``: an iterable of torch optimisers covering the parameters (e.g.
+        :meth:`make_optimizers`). Returns the loss terms as floats.
+        """
+        optimizers = list(optimizers)
+        for opt in optimizers:
+            opt.zero_grad(set_to_none=True)
+        terms = self.losses(frame, generator=generator)
+        terms["total"].backward()
+        for opt in optimizers:
+            opt.step()
+        return {k: float(v.detach()) for k, v in terms.items()}
