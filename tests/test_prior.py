@@ -1,0 +1,222 @@
+"""Head tissue fields, contact scenarios and the contact-deformation PCA prior.
+
+Simulator-heavy checks run on a coarse sphere 'head' with fake regions; the real procedural head
+is used only for cheap field checks. References: analytic sphere penetration (R − |x|), synthetic
+low-rank data with known variances, subprocess runs of the CLI.
+"""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import trimesh
+import warp as wp
+
+from warpavatar.errors import UserError
+from warpavatar.models.procedural_hand import build_procedural_hand
+from warpavatar.prior import (
+    PcaPrior, SimSettings, build_pca, deformation_error, generate_prior_dataset, import_decaf_deforms,
+    reconstruction_curve, simulate_deformation,
+)
+from warpavatar.scenarios import SCENARIO_KINDS, HeadSurface, sample_scenario, scenario_hand_frames
+from warpavatar.sims.head_tissue import _edges, head_tissue_thickness
+
+wp.config.quiet = True
+R = 0.09
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    m = trimesh.creation.icosphere(subdivisions=4, radius=R)
+    v = np.asarray(m.vertices)
+    x, y, z = v.T
+    front = z > 0.03
+    regions = {
+        "cheek_left": np.nonzero(front & (x > 0.03) & (np.abs(y + 0.02) < 0.03))[0],
+        "cheek_right": np.nonzero(front & (x < -0.03) & (np.abs(y + 0.02) < 0.03))[0],
+        "chin": np.nonzero((z > 0.02) & (y < -0.06) & (np.abs(x) < 0.03))[0],
+        "forehead": np.nonzero(front & (y > 0.04) & (np.abs(x) < 0.04))[0],
+        "nose": np.nonzero((z > 0.08) & (np.abs(x) < 0.012) & (np.abs(y) < 0.02))[0],
+        "jaw": np.nonzero((y < -0.03) & (y > -0.08) & (np.abs(x) > 0.04) & (z > -0.02))[0],
+    }
+    return HeadSurface(v, np.asarray(m.faces, dtype=np.int64), regions)
+
+
+@pytest.fixture(scope="module")
+def coarse_sphere():
+    m = trimesh.creation.icosphere(subdivisions=2, radius=R)
+    v = np.asarray(m.vertices)
+    x, y, z = v.T
+    reg = {"cheek_left": np.nonzero((z > 0.03) & (x > 0.02))[0], "cheek_right": np.nonzero((z > 0.03) & (x < -0.02))[0]}
+    return HeadSurface(v, np.asarray(m.faces, dtype=np.int64), reg)
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return build_procedural_hand(side="right")
+
+
+# -- tissue fields ------------------------------------------------------------------------------
+
+
+def test_thickness_by_region_and_smooth():
+    from warpavatar.models.procedural_head import build_procedural_head
+
+    head = build_procedural_head()
+    v, f = head.v_template.numpy(), head.faces.numpy()
+    reg = {k: x.numpy() for k, x in head.regions.items()}
+    t = head_tissue_thickness(v, reg, faces=f)
+    med = {k: np.median(t[reg[k]]) * 1000 for k in ("forehead", "nose", "cheek_left", "cheek_right", "chin", "jaw", "scalp")}
+    assert abs(med["forehead"] - 4) < 1 and abs(med["nose"] - 3) < 1.5 and abs(med["scalp"] - 5) < 1
+    assert abs(med["cheek_left"] - 15) < 2 and abs(med["cheek_right"] - 15) < 2
+    assert abs(med["chin"] - 8) < 1.5 and abs(med["jaw"] - 10) < 2
+    e = _edges(f)
+    raw = head_tissue_thickness(v, reg)  # no faces: no blending
+    assert np.abs(raw[e[:, 0]] - raw[e[:, 1]]).max() > 0.008  # region steps exist before blending
+    face = np.zeros(len(v), bool)
+    face[reg["face"]] = True
+    fe = e[face[e[:, 0]] & face[e[:, 1]]]
+    assert np.abs(raw[fe[:, 0]] - raw[fe[:, 1]]).max() > 0.008
+    assert np.abs(t[fe[:, 0]] - t[fe[:, 1]]).max() < 0.004  # and blended after (on the face)
+    # the clamp: the skull offset never exceeds half the convex radius of curvature
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.01)
+    ts = head_tissue_thickness(sphere.vertices, {"cheeks": np.arange(len(sphere.vertices))}, faces=sphere.faces)
+    assert ts.max() <= 0.5 * 0.01 * 1.05
+
+
+# -- scenarios ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", SCENARIO_KINDS)
+def test_scenario_depth_and_approach(kind, sphere, hand):
+    p = sample_scenario(kind, sphere, hand, np.random.default_rng(3))
+    frames = scenario_hand_frames(p, sphere, hand)
+    assert frames.shape == (p.frames, hand.vertex_count, 3)
+    # analytic penetration into the sphere (faceting sag of this icosphere is < 0.05 mm)
+    pen = (R - np.linalg.norm(frames, axis=2)).max(1)
+    assert pen[0] < 0.0 and pen[0] > -0.01  # starts outside, a few mm away
+    assert abs(pen[p.press_frame] - p.depth) < 5e-4
+    assert 0.002 <= p.depth <= 0.015
+    assert np.all(np.diff(pen[: p.press_frame + 1]) > 0)  # approaches monotonically
+    if kind == "jaw_slide":
+        assert np.all(np.abs(pen[p.press_frame :] - p.depth) < 5e-4)
+        moved = np.linalg.norm(frames[-1].mean(0) - frames[p.press_frame].mean(0))
+        assert moved > 0.5 * p.slide_length
+    pose = np.array(p.pose)
+    assert np.all(pose >= hand.pose_lower.numpy() - 1e-6) and np.all(pose <= hand.pose_upper.numpy() + 1e-6)
+
+
+# -- PCA ------------------------------------------------------------------------------------------
+
+
+def test_pca_recovers_low_rank_variance(tmp_path):
+    rng = np.random.default_rng(0)
+    V, N, k = 50, 400, 4
+    q, _ = np.linalg.qr(rng.normal(size=(3 * V, k)))
+    sd = np.array([5.0, 3.0, 2.0, 1.0]) * 1e-3
+    coeff = rng.normal(size=(N, k)) * sd
+    coeff -= coeff.mean(0)
+    data = (coeff @ q.T).reshape(N, V, 3) + 0.01
+    prior = build_pca(data, 6)
+    assert prior.n_components == 4  # rank 4: the rest is rounding
+    expected = np.sort(np.linalg.eigvalsh(np.cov(coeff.T)))[::-1]
+    np.testing.assert_allclose(prior.explained_variance, expected, rtol=1e-4)
+    np.testing.assert_allclose(prior.explained_variance_ratio.sum(), 1.0, rtol=1e-5)
+    b = prior.basis.reshape(prior.n_components, -1).astype(np.float64)
+    np.testing.assert_allclose(b @ b.T, np.eye(4), atol=1e-5)
+    np.testing.assert_allclose(prior.reconstruct(prior.project(data)), data, atol=1e-6)
+    path = tmp_path / "p.npz"
+    prior.save(path)
+    back = PcaPrior.load(path)
+    np.testing.assert_array_equal(back.basis, prior.basis)
+    np.testing.assert_array_equal(back.mean, prior.mean)
+    np.testing.assert_allclose(back.explained_variance, prior.explained_variance)
+    assert back.n_samples == N
+
+
+def test_decaf_importer(tmp_path):
+    good = tmp_path / "deforms.npy"
+    np.save(good, np.random.default_rng(0).normal(size=(3, 5023, 3)).astype(np.float32) * 1e-3)
+    assert import_decaf_deforms(good).shape == (3, 5023, 3)
+    bad = tmp_path / "wrong.npy"
+    np.save(bad, np.zeros((3, 5000, 3), dtype=np.float32))
+    with pytest.raises(UserError, match=r"wrong\.npy.*\[3, 5000, 3\]"):
+        import_decaf_deforms(bad)
+
+
+def test_deformation_error_values():
+    sim = np.zeros((2, 4, 3))
+    sim[:, :, 0] = 0.002
+    pred = sim.copy()
+    pred[0, 0, 0] += 0.001
+    e = deformation_error(pred, sim)
+    np.testing.assert_allclose(e["max_mm"], 1.0)
+    np.testing.assert_allclose(e["rms_mm"], np.sqrt(1.0 / 8))
+    np.testing.assert_allclose(e["relative"], np.sqrt(1.0 / 8) / 2.0)
+
+
+# -- simulation -----------------------------------------------------------------------------------
+
+
+def test_simulate_deformation_without_contact_is_zero(coarse_sphere, hand):
+    far = hand.v_template.numpy()[None] + np.array([0.0, 0.0, 0.5])  # 0.5 m in front of the head
+    d = simulate_deformation(coarse_sphere.vertices, coarse_sphere.faces, coarse_sphere.regions, np.repeat(far, 2, 0),
+                             hand.faces.numpy(), active_radius=None, substeps=2, settle_steps=2, iterations=3)
+    assert d.shape == (2, len(coarse_sphere.vertices), 3)
+    assert np.abs(d).max() < 1e-6
+
+
+_FAST = SimSettings(substeps=4, iterations=4, settle_steps=4, active_radius=0.02)
+
+
+def test_resume_and_heldout(tmp_path, coarse_sphere, hand):
+    kinds = ["index_poke", "palm_cheek"]
+    kw = dict(events=8, seed=5, kinds=kinds, batch=4, settings=_FAST)
+    ckpt = tmp_path / "run.partial.npz"
+    part = generate_prior_dataset(coarse_sphere, hand, checkpoint=ckpt, max_batches=1, **kw)
+    assert not part.config["complete"] and part.event_count == 4 and ckpt.exists()
+    resumed = generate_prior_dataset(coarse_sphere, hand, checkpoint=ckpt, **kw)
+    assert resumed.config["complete"] and resumed.event_count == 8
+    full = generate_prior_dataset(coarse_sphere, hand, **kw)
+    np.testing.assert_array_equal(resumed.displacements, full.displacements)
+    np.testing.assert_array_equal(resumed.meta["target_vertex"], full.meta["target_vertex"])
+    mag = np.linalg.norm(full.displacements, axis=2).max(1)
+    # most events dent the skin (on this 22 mm-edge sphere a finger tip can slip between vertices)
+    assert (mag > 5e-4).sum() >= 4 and mag.max() > 3e-3
+    # held-out: a PCA of 6 events reconstructs 2 unseen ones no worse than its mean alone
+    rows = reconstruction_curve(full.displacements[:6], full.displacements[6:], components=(1, 5))
+    assert rows[-1]["relative"] < 1.0
+    assert rows[-1]["relative"] <= rows[0]["relative"] + 1e-9
+
+
+# -- CLI --------------------------------------------------------------------------------------------
+
+
+def test_cli_errors_are_one_line(tmp_path):
+    for argv in (["sim-prior", "--out", str(tmp_path / "x.npz"), "--events", "-1"],
+                 ["prior-from-decaf", str(tmp_path / "missing.npy"), "--out", str(tmp_path / "p.npz")]):
+        r = subprocess.run([sys.executable, "-m", "warpavatar.cli", *argv], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2
+        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_cli_prior_from_decaf(tmp_path):
+    deforms = tmp_path / "deforms.npy"
+    np.save(deforms, np.random.default_rng(1).normal(size=(6, 5023, 3)).astype(np.float32) * 1e-3)
+    out = tmp_path / "flame_prior.npz"
+    r = subprocess.run([sys.executable, "-m", "warpavatar.cli", "prior-from-decaf", str(deforms), "--out", str(out), "--components", "3"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    p = PcaPrior.load(out)
+    assert p.basis.shape == (3, 5023, 3) and p.basis.dtype == np.float32
+
+
+def test_shipped_prior_loads():
+    from warpavatar.prior import DEFAULT_PRIOR_PATH, load_default_prior
+
+    p = load_default_prior()
+    assert p.vertex_count == 8666 and p.basis.dtype == np.float32
+    b = p.basis.reshape(p.n_components, -1).astype(np.float64)
+    np.testing.assert_allclose(b @ b.T, np.eye(p.n_components), atol=1e-4)
+    assert np.all(np.diff(p.explained_variance) <= 1e-12) and DEFAULT_PRIOR_PATH.stat().st_size <= 5 * 2**20

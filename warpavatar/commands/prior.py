@@ -1,0 +1,135 @@
+"""``warpavatar sim-prior`` and ``warpavatar prior-from-decaf``: build contact-deformation PCA priors."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("sim-prior", help="simulate hand-press events on the procedural head and build the contact PCA prior")
+    p.add_argument("--out", required=True, help="dataset .npz to write (displacements + per-event metadata)")
+    p.add_argument("--events", type=int, required=True, help="number of contact events (>= 2)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (event i uses default_rng([seed, i]))")
+    p.add_argument("--kinds", nargs="+", default=None, help="scenario kinds (default: all five)")
+    p.add_argument("--components", type=int, default=50, help="PCA components kept (default 50)")
+    p.add_argument("--batch", type=int, default=8, help="events simulated together in one batched model (default 8)")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="Warp device for the simulation")
+    p.add_argument("--pca-out", default=None, help="PCA .npz (default: OUT_pca.npz beside --out)")
+    p.add_argument("--holdout", type=float, default=0.2, help="fraction of events held out for the reconstruction report (default 0.2)")
+    p.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True, help="continue from OUT.partial.npz if present (default on)")
+    p.set_defaults(func=_cmd_sim_prior)
+
+    p = subparsers.add_parser("prior-from-decaf", help="build a FLAME-topology PCA prior from DECAF's deforms.npy")
+    p.add_argument("deforms", help="DECAF deforms.npy [frames, 5023, 3]")
+    p.add_argument("--out", required=True, help="PCA .npz to write")
+    p.add_argument("--components", type=int, default=50, help="PCA components kept (default 50)")
+    p.set_defaults(func=_cmd_from_decaf)
+
+
+def _progress_printer():
+    import sys
+
+    def show(done, total, seconds):
+        rate = done / max(seconds, 1e-9) * 60.0
+        print(f"\rsim-prior: {done}/{total} events, {rate:.1f} events/min", end="", file=sys.stderr, flush=True)
+        if done == total:
+            print(file=sys.stderr)
+
+    return show
+
+
+def _cmd_sim_prior(args) -> None:
+    import pathlib
+
+    import numpy as np
+
+    from ..errors import UserError
+    from ..fileio import atomic_path
+
+    if args.events < 2:
+        raise UserError(f"--events: expected >= 2, got {args.events}")
+    if args.components < 1:
+        raise UserError(f"--components: expected >= 1, got {args.components}")
+    if args.batch < 1:
+        raise UserError(f"--batch: expected >= 1, got {args.batch}")
+    if not 0.0 <= args.holdout < 1.0:
+        raise UserError(f"--holdout: expected a fraction in [0, 1), got {args.holdout}")
+    from ..scenarios import SCENARIO_KINDS
+
+    if args.kinds:
+        bad = [k for k in args.kinds if k not in SCENARIO_KINDS]
+        if bad:
+            raise UserError(f"--kinds: unknown {', '.join(bad)}; known: {', '.join(SCENARIO_KINDS)}")
+    out = pathlib.Path(args.out)
+    stem = out.with_suffix("")
+    pca_out = pathlib.Path(args.pca_out) if args.pca_out else pathlib.Path(f"{stem}_pca.npz")
+    ckpt = pathlib.Path(f"{stem}.partial.npz")
+    if ckpt.exists() and not args.resume:
+        ckpt.unlink()
+
+    import time
+
+    from ..models.procedural_hand import build_procedural_hand
+    from ..models.procedural_head import build_procedural_head
+    from ..prior import build_pca, generate_prior_dataset, plot_components, plot_explained_variance, reconstruction_curve
+
+    head = build_procedural_head()
+    hand = build_procedural_hand(side="right")
+    t0 = time.perf_counter()
+    ds = generate_prior_dataset(head, hand, events=args.events, seed=args.seed, kinds=args.kinds, batch=args.batch,
+                                device=args.device, checkpoint=ckpt, progress=_progress_printer())
+    seconds = time.perf_counter() - t0
+    ds.save_dataset(out)
+    prior = build_pca(ds.displacements, args.components, source=f"warpavatar sim-prior --events {args.events} --seed {args.seed}")
+    prior.save(pca_out)
+
+    # held-out reconstruction: a PCA of the other events reconstructs every k-th event
+    n_test = int(round(args.holdout * ds.event_count))
+    curve = []
+    if n_test >= 1 and ds.event_count - n_test >= 2:
+        rng = np.random.default_rng(args.seed)
+        test = np.zeros(ds.event_count, dtype=bool)
+        test[rng.choice(ds.event_count, n_test, replace=False)] = True
+        ks = [k for k in (5, 10, 20, 30, 50, 100) if k <= ds.event_count - n_test - 1] or [ds.event_count - n_test - 1]
+        curve = reconstruction_curve(ds.displacements[~test], ds.displacements[test], ks)
+    ev_png = pathlib.Path(f"{stem}_variance.png")
+    comp_png = pathlib.Path(f"{stem}_components.png")
+    plot_explained_variance(prior, ev_png, curve=curve)
+    plot_components(prior, head.v_template.numpy(), head.faces.numpy(), comp_png)
+
+    cum = np.cumsum(prior.explained_variance_ratio)
+    kinds, counts = np.unique(ds.meta["kind"], return_counts=True)
+    lines = [
+        "# Contact-deformation prior", "",
+        f"- events: {ds.event_count} (seed {args.seed}, batch {args.batch}, device {args.device})",
+        f"- kinds: {', '.join(f'{k} {c}' for k, c in zip(kinds, counts))}",
+        f"- head vertices: {prior.vertex_count}, components kept: {prior.n_components}",
+        f"- simulation time this run: {seconds:.0f} s",
+        "", "| components | explained variance |", "| --- | --- |",
+    ]
+    for k in (5, 10, 30):
+        if k <= prior.n_components:
+            lines.append(f"| {k} | {100 * cum[k - 1]:.1f} % |")
+    if curve:
+        lines += ["", f"Held-out reconstruction ({n_test} events not used to build the PCA):", "",
+                  "| components | RMS error [mm] | relative to RMS displacement |", "| --- | --- | --- |"]
+        lines += [f"| {r['used']} | {r['rms_mm']:.4f} | {100 * r['relative']:.1f} % |" for r in curve]
+    report = pathlib.Path(f"{stem}_report.md")
+    with atomic_path(report) as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
+    if ckpt.exists():
+        ckpt.unlink()
+    for path in (out, pca_out, ev_png, comp_png, report):
+        print(f"wrote {path}")
+
+
+def _cmd_from_decaf(args) -> None:
+    from ..errors import UserError
+    from ..prior import build_pca, import_decaf_deforms
+
+    if args.components < 1:
+        raise UserError(f"--components: expected >= 1, got {args.components}")
+    deforms = import_decaf_deforms(args.deforms)
+    prior = build_pca(deforms, args.components, source=f"DECAF deforms {args.deforms}")
+    prior.save(args.out)
+    print(f"wrote {args.out} ({prior.n_components} components from {deforms.shape[0]} frames)")
