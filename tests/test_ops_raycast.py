@@ -260,7 +260,7 @@ def test_attributes_interpolate_hit_points_and_project_to_pixel_centres(device):
     partial = render([(sv, f), (bv, bf)], cams, attributes=[None, bv[:, :1].expand(-1, 2) * 0 + 1.0])
     assert partial.attributes.shape[-1] == 2
     assert torch.equal(partial.attributes[..., 0] != 0, partial.label == 1)
-    assert torch.allclose(partial.attributes[partial.label == 1], torch.ones(1, dtype=torch.float64))
+    assert torch.allclose(partial.attributes[partial.label == 1], torch.ones(1, dtype=torch.float64, device=partial.attributes.device))
     with pytest.raises(ValueError, match="attributes"):
         render([(sv, f)], cams, attributes=[torch.zeros(7, 3)])
 

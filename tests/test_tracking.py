@@ -1,0 +1,212 @@
+"""Hand-face tracking: each loss term against brute force, the evidence gate, the tracker on a tiny
+synthetic sequence, and the CLI."""
+
+import json
+import pathlib
+
+import numpy as np
+import pytest
+import torch
+
+from warpavatar.camera import PinholeCamera
+from warpavatar.tracking import (
+    HandFaceTracker,
+    config_preset,
+    contact_evidence,
+    evaluate_tracking,
+    landmark_loss,
+    penetration_loss,
+    smoothness_loss,
+    TrackingConfig,
+)
+
+
+# ------------------------------------------------------------------------------------------
+# loss terms
+
+
+def test_landmark_loss_matches_brute_force_and_descends():
+    torch.manual_seed(0)
+    proj = torch.rand(3, 5, 2, dtype=torch.float64) * 64
+    det = torch.rand(3, 5, 2, dtype=torch.float64) * 64
+    det[0, 1] = float("nan")
+    det[2, 4, 0] = float("nan")
+    proj.requires_grad_(True)
+    loss = landmark_loss(proj, det, 64.0)
+    total, n = 0.0, 0
+    for t in range(3):
+        for i in range(5):
+            if np.isfinite(det[t, i].numpy()).all():
+                total += (((proj[t, i] - det[t, i]) / 64.0) ** 2).sum().item()
+                n += 1
+    assert loss.item() == pytest.approx(total / n, rel=1e-12)
+    loss.backward()
+    assert proj.grad[0, 1].abs().sum() == 0 and proj.grad[2, 4].abs().sum() == 0  # undetected: no pull
+    with torch.no_grad():  # a small step against the gradient lowers the loss
+        assert landmark_loss(proj - 100.0 * proj.grad, det, 64.0) < loss
+
+
+def test_smoothness_loss_matches_brute_force_and_gradient_straightens():
+    x = torch.tensor([[0.0, 1.0], [1.0, 0.5], [3.0, 0.0], [2.0, 2.0]], dtype=torch.float64, requires_grad=True)
+    y = torch.tensor([[0.0], [2.0], [1.0]], dtype=torch.float64)
+    xs = x.detach().numpy()
+    ref = np.mean([((xs[t + 1] - 2 * xs[t] + xs[t - 1]) ** 2).sum() for t in (1, 2)])
+    ys = y.numpy()
+    ref += ((ys[2] - 2 * ys[1] + ys[0]) ** 2).sum()
+    loss = smoothness_loss(x, y)
+    assert loss.item() == pytest.approx(ref, rel=1e-12)
+    loss.backward()
+    # frame 2 sticks out above the line through frames 1 and 3 in dim 0: the descent moves it down
+    assert x.grad[2, 0] > 0
+    assert smoothness_loss(torch.zeros(2, 3)).item() == 0.0  # T < 3: nothing to smooth
+
+
+def _box(half=0.05):
+    import trimesh
+
+    m = trimesh.creation.box(extents=(2 * half,) * 3)
+    return torch.as_tensor(m.vertices, dtype=torch.float32), torch.as_tensor(m.faces, dtype=torch.long)
+
+
+def test_penetration_loss_against_analytic_box(device):
+    v, f = _box(0.05)
+    v, f = v.to(device), f.to(device)
+    # points inside at depths 1 cm and 2 cm below the +x face, and one outside
+    pts = torch.tensor([[[0.04, 0.0, 0.0], [0.03, 0.01, -0.005], [0.08, 0.0, 0.0]]], device=device, requires_grad=True)
+    loss = penetration_loss(pts, v[None], f)
+    assert loss.item() == pytest.approx(0.01**2 + 0.02**2, rel=1e-3)
+    loss.backward()
+    g = pts.grad[0].cpu()
+    assert g[0, 0] < 0 and g[1, 0] < 0  # descent pushes the buried points out through +x
+    assert g[2].abs().sum() == 0
+    assert g[1, 0].item() == pytest.approx(-2 * 0.02, rel=1e-3)
+
+
+class _Seq:  # the few fields contact_evidence reads
+    def __init__(self, face, hand, est):
+        self.face_masks, self.hand_masks, self.depth_estimate = face, hand, est
+
+
+def test_contact_evidence_gates_on_adjacency_and_depth():
+    T, H, W = 2, 32, 32
+    face = np.zeros((T, H, W), bool)
+    face[:, 4:28, 4:28] = True
+    hand = np.zeros((T, H, W), bool)
+    hand[:, 10:16, 10:16] = True
+    face &= ~hand
+    render_depth = np.where(face, 0.60, 0.0).astype(np.float32)
+    # estimate = 2·depth + 1 (unknown affine); frame 0 hand 5 mm in front, frame 1 8 cm in front
+    metric = np.where(face, 0.60, 0.0)
+    metric[0][hand[0]] = 0.595
+    metric[1][hand[1]] = 0.52
+    est = (2.0 * metric + 1.0).astype(np.float32)
+    tips = np.full((T, 5, 2), np.nan)
+    tips[:, 0] = (12.5, 12.5)  # on the hand, next to the face
+    tips[:, 1] = (1.0, 1.0)  # far from both masks
+    gate = contact_evidence(_Seq(face, hand, est), tips, render_depth, face, TrackingConfig(contact_window=0.15))
+    assert gate[0].tolist() == [True, False, False, False, False]
+    assert gate[1].tolist() == [False] * 5
+
+
+# ------------------------------------------------------------------------------------------
+# the tracker on a tiny synthetic sequence
+
+
+@pytest.fixture(scope="module")
+def tiny_sequence():
+    from warpavatar.subject import make_subject
+    from warpavatar.synth import generate_sequence
+
+    return generate_sequence(make_subject(3), "index_cheek", frames=4, resolution=64, seed=1)
+
+
+@pytest.fixture(scope="module")
+def models(tiny_sequence):
+    from warpavatar.models.procedural_hand import build_procedural_hand
+    from warpavatar.models.procedural_head import build_procedural_head
+
+    return build_procedural_head(), build_procedural_hand(side=tiny_sequence.ground_truth.hand_side)
+
+
+@pytest.fixture(scope="module")
+def tiny_runs(tiny_sequence, models):
+    head, hand = models
+    runs = {}
+    for preset in ("landmarks", "full"):
+        cfg = config_preset(preset, iterations_stage1=40, iterations_stage2=80)
+        res = HandFaceTracker(head, hand, cfg).track(tiny_sequence)
+        runs[preset] = (res, evaluate_tracking(res, tiny_sequence, head, hand))
+    return runs
+
+
+def test_tracker_improves_on_initial(tiny_runs, models):
+    _, hand = models
+    lo, hi = hand.pose_lower[3:].numpy(), hand.pose_upper[3:].numpy()
+    for res, _ in tiny_runs.values():
+        assert res.face_vertices.shape[0] == 4 and np.isfinite(res.hand_vertices).all()
+        assert (res.params["hand"]["pose"] >= lo - 1e-6).all() and (res.params["hand"]["pose"] <= hi + 1e-6).all()
+    res, ev = tiny_runs["landmarks"]
+    assert ev["summary"]["mean_landmark_px"] < ev["initial"]["mean_landmark_px"]
+    assert ev["summary"]["median_relative_translation_mm"] < ev["initial"]["median_relative_translation_mm"]
+    assert res.history["total"][-1] < res.history["total"][0]
+
+
+def test_full_method_removes_penetration(tiny_runs):
+    full, lmk = tiny_runs["full"][1]["summary"], tiny_runs["landmarks"][1]["summary"]
+    assert full["median_max_penetration_mm"] <= min(2.0, lmk["median_max_penetration_mm"] + 1e-9)
+
+
+@pytest.mark.xfail(strict=True, reason="open: the full method does not yet beat landmarks-only on relative translation "
+                   "and costs landmark accuracy (contact term outweighs landmarks); see docs/tracking.md")
+def test_full_method_beats_landmarks_only(tiny_runs):
+    full, lmk = tiny_runs["full"][1]["summary"], tiny_runs["landmarks"][1]["summary"]
+    init = tiny_runs["full"][1]["initial"]
+    assert full["mean_landmark_px"] < init["mean_landmark_px"]
+    assert full["median_relative_translation_mm"] < lmk["median_relative_translation_mm"]
+
+
+# ------------------------------------------------------------------------------------------
+# CLI
+
+
+def _save(seq, path):
+    from warpavatar.sequence import save_sequence
+
+    save_sequence(seq, path, contact_sheet=False)
+    # adapter: sequence.py (being finished elsewhere) writes undetected landmarks as [null, null]
+    # while its loader expects null; rewrite them so the round trip loads
+    j = path / "sequence.json"
+    data = json.loads(j.read_text())
+    for fr in data["frames"]:
+        for part, pts in fr.get("landmarks", {}).items():
+            fr["landmarks"][part] = [None if (p is None or any(c is None for c in p)) else p for p in pts]
+    j.write_text(json.dumps(data))
+
+
+def test_cli_track_writes_documented_files(tiny_sequence, tmp_path, capsys):
+    from warpavatar.cli import main
+
+    seq_dir = tmp_path / "seq"
+    _save(tiny_sequence, seq_dir)
+    out = tmp_path / "out"
+    assert main(["track", str(seq_dir), "--out", str(out), "--iterations", "6"]) == 0
+    for name in ("tracked_params.json", "loss_curve.png", "overlay.mp4", "metrics.json"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    assert sorted(p.name for p in (out / "overlays").iterdir()) == [f"{n}.png" for n in tiny_sequence.frame_names]
+    from warpavatar.tracking_eval import load_tracked_params
+
+    tp = load_tracked_params(out / "tracked_params.json")
+    assert tp["face"]["pose"].shape == (4, 15) and tp["hand"]["pose"].shape == (4, 45)
+    assert "track [" in capsys.readouterr().err  # the progress bar
+
+
+def test_cli_track_malformed_sequence_one_line_exit_2(tmp_path, capsys):
+    from warpavatar.cli import main
+
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "sequence.json").write_text("{not json")
+    assert main(["track", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("warpavatar track: error:") and "\n" not in err
+    assert main(["track", str(tmp_path / "missing"), "--out", str(tmp_path / "o")]) == 2
