@@ -289,8 +289,9 @@ def hand_penetration_depth(hand_points, head_vertices, head_faces, *, meshes=Non
     pts = torch.as_tensor(np.asarray(hand_points), dtype=torch.float32)
     if pts.ndim == 2:
         pts = pts[None]
-    verts = torch.as_tensor(np.asarray(head_vertices), dtype=torch.float32)
-    faces = torch.as_tensor(np.asarray(head_faces), dtype=torch.int64)
+    # pass tensors through unchanged so a given MeshSequence recognises them and skips the refit
+    verts = head_vertices if torch.is_tensor(head_vertices) else torch.as_tensor(np.asarray(head_vertices), dtype=torch.float32)
+    faces = head_faces if torch.is_tensor(head_faces) else torch.as_tensor(np.asarray(head_faces), dtype=torch.int64)
     with torch.no_grad():
         sdf = mesh_sdf(pts, verts, faces, meshes=meshes, max_distance=1.0).sdf
     return (-sdf.min(dim=1).values).double().numpy()
@@ -305,7 +306,7 @@ def _offset_for_depth(points, direction, depth, head_vertices, head_faces, meshe
     if len(above) == 0 or above[0] == 0:
         raise ValueError(f"could not place the hand at depth {depth * 1000:.2f} mm (scan depths {d.min() * 1000:.1f}..{d.max() * 1000:.1f} mm)")
     a, b = ss[above[0] - 1], ss[above[0]]
-    for _ in range(22):  # (b − a) = 2.5 mm / 2²² ≈ 0.6 nm
+    for _ in range(14):  # (b − a) = 2.5 mm / 2¹⁴ ≈ 0.15 µm, far below the simulator's resolution
         m = 0.5 * (a + b)
         if hand_penetration_depth(points + m * direction, head_vertices, head_faces, meshes=meshes)[0] >= depth:
             b = m
@@ -352,9 +353,10 @@ def scenario_hand_frames(params: ScenarioParams, head, hand, head_vertices=None,
     R = _rodrigues(d, params.roll) @ _frame(d, s_w) @ _frame(a_h, s_h).T
     placed = (verts - c_h) @ R.T + p_t  # contact point on the target vertex
     faces = torch.as_tensor(surf.faces, dtype=torch.int64)
-    meshes = MeshSequence(torch.as_tensor(V, dtype=torch.float32), faces)
-    s_hover = _offset_for_depth(placed, d, -params.gap, V, surf.faces, meshes)
-    s_press = _offset_for_depth(placed, d, params.depth, V, surf.faces, meshes)
+    V_t = torch.as_tensor(V, dtype=torch.float32)  # one tensor for the BVH and every query: no refits
+    meshes = MeshSequence(V_t, faces)
+    s_hover = _offset_for_depth(placed, d, -params.gap, V_t, faces, meshes)
+    s_press = _offset_for_depth(placed, d, params.depth, V_t, faces, meshes)
     frames, offsets = [], []
     for k in range(params.approach_frames + 1):
         s = s_hover + (s_press - s_hover) * k / max(params.approach_frames, 1)
@@ -367,7 +369,7 @@ def scenario_hand_frames(params: ScenarioParams, head, hand, head_vertices=None,
         t = _unit(t - (t @ n_t) * n_t) * params.slide_sign
         for k in range(1, params.slide_frames + 1):
             shifted = placed + (params.slide_length * k / params.slide_frames) * t
-            s = _offset_for_depth(shifted, d, params.depth, V, surf.faces, meshes)
+            s = _offset_for_depth(shifted, d, params.depth, V_t, faces, meshes)
             frames.append(shifted + s * d)
             offsets.append(s)
     for _ in range(params.hold_frames):
