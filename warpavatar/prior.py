@@ -336,7 +336,7 @@ def generate_prior_dataset(
         trajectories = []
         for i in members:
             p = params[i]
-            frames = scenario_hand_frames(p, surf, hand)
+            frames = scenario_hand_frames(p, surf, hand, device=device)
             trajectories.append(frames[[0] + list(range(p.press_frame, p.press_frame + p.slide_frames + 1))])
         T = max(len(t) for t in trajectories)
         trajectories = [np.concatenate([t, np.repeat(t[-1:], T - len(t), 0)]) for t in trajectories]  # pad: hold

@@ -289,12 +289,14 @@ def hand_penetration_depth(hand_points, head_vertices, head_faces, *, meshes=Non
     pts = torch.as_tensor(np.asarray(hand_points), dtype=torch.float32)
     if pts.ndim == 2:
         pts = pts[None]
+    if meshes is not None:
+        pts = pts.to(meshes.device)
     # pass tensors through unchanged so a given MeshSequence recognises them and skips the refit
     verts = head_vertices if torch.is_tensor(head_vertices) else torch.as_tensor(np.asarray(head_vertices), dtype=torch.float32)
     faces = head_faces if torch.is_tensor(head_faces) else torch.as_tensor(np.asarray(head_faces), dtype=torch.int64)
     with torch.no_grad():
         sdf = mesh_sdf(pts, verts, faces, meshes=meshes, max_distance=1.0).sdf
-    return (-sdf.min(dim=1).values).double().numpy()
+    return (-sdf.min(dim=1).values).double().cpu().numpy()
 
 
 def _offset_for_depth(points, direction, depth, head_vertices, head_faces, meshes, *, lo=-0.15, hi=0.04):
@@ -315,14 +317,14 @@ def _offset_for_depth(points, direction, depth, head_vertices, head_faces, meshe
     return 0.5 * (a + b)
 
 
-def scenario_hand_frames(params: ScenarioParams, head, hand, head_vertices=None, *, return_info: bool = False):
+def scenario_hand_frames(params: ScenarioParams, head, hand, head_vertices=None, *, return_info: bool = False, device="cpu"):
     """Hand vertices [frames, Vh, 3] (head frame, metres) of the event ``params``.
 
     ``head_vertices`` [V, 3]: the rest head the depth is measured against (default: the head's
     template). Frame 0 hovers ``gap`` outside, frame ``press_frame`` penetrates the rest head by
     ``depth``; jaw_slide then slides ``slide_length`` along the jaw line at the same depth; the last
     ``hold_frames`` repeat the final pose. With ``return_info`` also a dict (approach direction,
-    rotation, per-frame offsets)."""
+    rotation, per-frame offsets). ``device``: where the depth queries run (cuda for big batches)."""
     from .ops.mesh_sdf import MeshSequence
 
     surf = _surface(head, head_vertices)
@@ -352,8 +354,8 @@ def scenario_hand_frames(params: ScenarioParams, head, hand, head_vertices=None,
         s_w = np.array([0.0, -0.11, 0.08]) - p_t
     R = _rodrigues(d, params.roll) @ _frame(d, s_w) @ _frame(a_h, s_h).T
     placed = (verts - c_h) @ R.T + p_t  # contact point on the target vertex
-    faces = torch.as_tensor(surf.faces, dtype=torch.int64)
-    V_t = torch.as_tensor(V, dtype=torch.float32)  # one tensor for the BVH and every query: no refits
+    faces = torch.as_tensor(surf.faces, dtype=torch.int64, device=device)
+    V_t = torch.as_tensor(V, dtype=torch.float32, device=device)  # one tensor for the BVH and every query: no refits
     meshes = MeshSequence(V_t, faces)
     s_hover = _offset_for_depth(placed, d, -params.gap, V_t, faces, meshes)
     s_press = _offset_for_depth(placed, d, params.depth, V_t, faces, meshes)
