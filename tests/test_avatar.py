@@ -1,5 +1,6 @@
 """Head avatar core: networks, ray marching + implicit differentiation, deformation, losses."""
 
+import copy
 import math
 
 import pytest
@@ -287,7 +288,8 @@ def test_losses_and_backward_on_device(head, device):
     torch.manual_seed(0)
     cfg = AvatarConfig.tiny(rays_per_frame=64, march_steps=12, lbs_samples=32, contact_samples=32, eikonal_samples=32)
     verts, faces = _sphere_hand([0.0, -0.02, 0.12], 0.03)
-    av = HeadAvatar(head, cfg, hand=HandAvatar(faces, verts, cfg)).to(device)
+    # .to(device) moves the head model in place: give the avatar a copy of the shared fixture
+    av = HeadAvatar(copy.deepcopy(head), cfg, hand=HandAvatar(faces, verts, cfg)).to(device)
     frame = _frame(head, _camera(size=16), hand_vertices=verts).to(device)
     frame.hand_mask = render([(verts.to(device), faces.to(device))], frame.cameras).mask
     terms = av.training_step(frame, av.make_optimizers(), generator=torch.Generator().manual_seed(0))

@@ -39,7 +39,10 @@ def test_nearest_points_far_queries_use_the_fallback(device):
     q = torch.randn(200, 3, device=device) + torch.tensor([5.0, 0.0, 0.0], device=device)
     idx, dist = nearest_points(q, p)
     d = torch.cdist(q.double(), p.double())
-    assert torch.equal(idx, d.argmin(1))
+    # from 5 m away the cluster's candidates differ by ~1e-6 m, float32's resolution there, so
+    # compare the chosen point's true distance with the true minimum rather than the indices
+    chosen = d.gather(1, idx[:, None]).squeeze(1)
+    torch.testing.assert_close(chosen, d.min(1).values, atol=2e-6, rtol=0)
     torch.testing.assert_close(dist.double(), d.min(1).values, atol=1e-5, rtol=0)
 
 
