@@ -12,6 +12,7 @@ from warpavatar.camera import PinholeCamera
 from warpavatar.tracking import (
     HandFaceTracker,
     config_preset,
+    calibrate_depth_estimate,
     contact_evidence,
     evaluate_tracking,
     landmark_loss,
@@ -42,6 +43,8 @@ def test_landmark_loss_matches_brute_force_and_descends():
     assert loss.item() == pytest.approx(total / n, rel=1e-12)
     loss.backward()
     assert proj.grad[0, 1].abs().sum() == 0 and proj.grad[2, 4].abs().sum() == 0  # undetected: no pull
+    # the tracker's unit: pixels of a 256-px image, i.e. the same loss times (256)²
+    assert landmark_loss(proj, det, 64.0, reference=256.0).item() == pytest.approx(total / n * 256.0**2, rel=1e-12)
     with torch.no_grad():  # a small step against the gradient lowers the loss
         assert landmark_loss(proj - 100.0 * proj.grad, det, 64.0) < loss
 
@@ -108,6 +111,23 @@ def test_contact_evidence_gates_on_adjacency_and_depth():
     assert gate[1].tolist() == [False] * 5
 
 
+def test_calibrate_depth_estimate_recovers_the_affine_map():
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(0)
+    T, H, W = 2, 16, 16
+    z = torch.as_tensor(0.5 + 0.1 * rng.random((T, H, W)), dtype=torch.float32)
+    mask = torch.zeros(T, H, W, dtype=torch.bool)
+    mask[:, 2:14, 3:12] = True
+    a, b = np.array([0.7, 1.6]), np.array([-0.2, 0.05])
+    est = (torch.as_tensor((z.numpy() - b[:, None, None]) / a[:, None, None], dtype=torch.float32))
+    est_bad = est.clone()
+    est_bad[:, 0, 0] = 100.0  # outside the selected pixels: ignored
+    coef = calibrate_depth_estimate(SimpleNamespace(depth=z, mask=mask), est_bad, torch.ones_like(mask))
+    np.testing.assert_allclose(coef.numpy(), np.stack([a, b], 1), rtol=1e-3, atol=1e-4)
+    assert calibrate_depth_estimate(SimpleNamespace(depth=z, mask=mask), est, torch.zeros_like(mask)) is None
+
+
 # ------------------------------------------------------------------------------------------
 # the tracker on a tiny synthetic sequence
 
@@ -133,10 +153,20 @@ def tiny_runs(tiny_sequence, models):
     head, hand = models
     runs = {}
     for preset in ("landmarks", "full"):
-        cfg = config_preset(preset, iterations_stage1=40, iterations_stage2=80)
+        cfg = config_preset(preset, iterations_stage1=15, iterations_stage2=30)
         res = HandFaceTracker(head, hand, cfg).track(tiny_sequence)
         runs[preset] = (res, evaluate_tracking(res, tiny_sequence, head, hand))
     return runs
+
+
+@pytest.mark.parametrize("parametrisation", ["ray", "world"])
+def test_tracker_without_iterations_returns_the_initial_estimate(tiny_sequence, models, parametrisation):
+    head, hand = models
+    cfg = config_preset("full", iterations_stage1=0, iterations_stage2=0, hand_translation=parametrisation)
+    res = HandFaceTracker(head, hand, cfg).track(tiny_sequence)
+    est = tiny_sequence.estimate["hand"]
+    np.testing.assert_allclose(res.params["hand"]["translation"], est["translation"], atol=1e-5)
+    np.testing.assert_allclose(res.params["face"]["translation"], tiny_sequence.estimate["face"]["translation"], atol=1e-6)
 
 
 def test_tracker_improves_on_initial(tiny_runs, models):
@@ -156,12 +186,11 @@ def test_full_method_removes_penetration(tiny_runs):
     assert full["median_max_penetration_mm"] <= min(2.0, lmk["median_max_penetration_mm"] + 1e-9)
 
 
-@pytest.mark.xfail(strict=True, reason="open: the full method does not yet beat landmarks-only on relative translation "
-                   "and costs landmark accuracy (contact term outweighs landmarks); see docs/tracking.md")
 def test_full_method_beats_landmarks_only(tiny_runs):
     full, lmk = tiny_runs["full"][1]["summary"], tiny_runs["landmarks"][1]["summary"]
     init = tiny_runs["full"][1]["initial"]
     assert full["mean_landmark_px"] < init["mean_landmark_px"]
+    # the depth-fit extension places the hand along its viewing ray, which landmarks alone cannot
     assert full["median_relative_translation_mm"] < lmk["median_relative_translation_mm"]
 
 
@@ -173,14 +202,41 @@ def _save(seq, path):
     from warpavatar.sequence import save_sequence
 
     save_sequence(seq, path, contact_sheet=False)
-    # adapter: sequence.py (being finished elsewhere) writes undetected landmarks as [null, null]
-    # while its loader expects null; rewrite them so the round trip loads
-    j = path / "sequence.json"
-    data = json.loads(j.read_text())
-    for fr in data["frames"]:
-        for part, pts in fr.get("landmarks", {}).items():
-            fr["landmarks"][part] = [None if (p is None or any(c is None for c in p)) else p for p in pts]
-    j.write_text(json.dumps(data))
+
+
+def test_sequence_round_trip_keeps_hidden_landmarks(tiny_sequence, tmp_path):
+    from warpavatar.sequence import load_sequence
+
+    seq = tiny_sequence
+    hidden_face = ~np.isfinite(seq.landmarks_face).all(-1)
+    hidden_hand = ~np.isfinite(seq.landmarks_hand).all(-1)
+    seq_dir = tmp_path / "seq"
+    _save(seq, seq_dir)
+    data = json.loads((seq_dir / "sequence.json").read_text())
+    if not hidden_hand.any():  # make sure the file has an undetected point in both spellings
+        data["frames"][0]["landmarks"]["hand"][3] = None
+        hidden_hand[0, 3] = True
+    data["frames"][0]["landmarks"]["face"][5] = [None, None]  # the older writer's spelling
+    hidden_face[0, 5] = True
+    (seq_dir / "sequence.json").write_text(json.dumps(data))
+    back = load_sequence(seq_dir)
+    assert (~np.isfinite(back.landmarks_face).all(-1) == hidden_face).all()
+    assert (~np.isfinite(back.landmarks_hand).all(-1) == hidden_hand).all()
+    keep = ~hidden_face
+    np.testing.assert_allclose(back.landmarks_face[keep], seq.landmarks_face[keep], atol=1e-4)
+
+
+def test_saved_sequence_writes_null_for_an_undetected_point(tiny_sequence, tmp_path):
+    seq = tiny_sequence
+    seq.landmarks_hand = seq.landmarks_hand.copy()
+    saved = seq.landmarks_hand[1, 7].copy()
+    seq.landmarks_hand[1, 7] = np.nan
+    try:
+        _save(seq, tmp_path / "seq")
+    finally:
+        seq.landmarks_hand[1, 7] = saved
+    data = json.loads((tmp_path / "seq" / "sequence.json").read_text())
+    assert data["frames"][1]["landmarks"]["hand"][7] is None
 
 
 def test_cli_track_writes_documented_files(tiny_sequence, tmp_path, capsys):

@@ -157,7 +157,8 @@ def _points(value, count: int, where: str) -> np.ndarray:
         raise UserError(f"{where}: expected a list of {count} [u, v] points (or null), got {_describe(value)}")
     out = np.full((count, 2), np.nan)
     for i, p in enumerate(value):
-        if p is None:
+        # an undetected point is null; [null, null] (written by older saves) means the same
+        if p is None or (isinstance(p, list) and len(p) == 2 and all(c is None for c in p)):
             continue
         if not isinstance(p, list) or len(p) != 2 or not all(isinstance(c, (int, float)) for c in p):
             raise UserError(f"{where}[{i}]: expected [u, v] or null, got {p!r}")

@@ -11,7 +11,7 @@ optimises, batched over all frames with torch Adam:
 Shapes are kept at their estimates. Losses (see ``docs/tracking.md`` for the formulas and units):
 
 1. landmarks: squared 2D distance between projected model landmarks (68 face, 21 hand) and the
-   detected ones, in pixels divided by the image size, over detected points only;
+   detected ones, in pixels of a 256-px reference image, over detected points only;
 2. depth order: ``max(0, −sign(p_h − p_f)(p̂_h − p̂_f))`` on hand/face pixel pairs sampled within a
    band around the mask boundary; p the monocular estimate, p̂ the ray-cast depth of the hand mesh
    alone / face mesh alone (so an occluded mesh still has a depth); pairs where a render misses
@@ -23,7 +23,14 @@ Shapes are kept at their estimates. Losses (see ``docs/tracking.md`` for the for
    Warp mesh-SDF op;
 5. smoothness: mean squared second differences over frames of the rotations, translations and
    articulation;
-6. a weak prior keeping the log-scales near 0.
+6. a weak prior keeping the log-scales near 0;
+7. depth fit (an extension, not in the paper): the hand-alone render depth at the hand-mask pixels
+   against the monocular depth, calibrated per frame to the tracked face by an affine
+   least-squares fit on the face pixels (:func:`calibrate_depth_estimate`), Huber.
+
+The hand translation is optimised as the root's image-plane direction and camera depth
+(``hand_translation="ray"``), so the landmarks pin the image position and the other terms move
+the hand along its viewing ray.
 
 Stage 1 runs landmarks + smoothness; stage 2 everything that the config switches on.
 """
@@ -49,6 +56,7 @@ __all__ = [
     "config_preset",
     "pose_models",
     "contact_evidence",
+    "calibrate_depth_estimate",
     "landmark_loss",
     "smoothness_loss",
     "penetration_loss",
@@ -70,11 +78,15 @@ class TrackingConfig:
     had it off; preset ``released`` reproduces that).
     """
 
-    landmark_weight: float = 1.0  # 2D landmarks, squared normalised pixels
+    landmark_weight: float = 1.0  # 2D landmarks, mean squared pixels of a landmark_reference_px image
+    landmark_reference_px: float = 256.0  # landmark residuals are rescaled to an image of this side [px]
     smoothness_weight: float = 100.0  # second differences over frames (m², rad²)
     contact_weight: float = 500.0  # fingertip-to-face squared distance (m²), gated by evidence
     depth_order_weight: float = 0.1  # depth ranking hinge (m)
     interpenetration_weight: float = 1.0e4  # Σ relu(−sdf)² over hand vertices (m²)
+    depth_fit_weight: float = 1.0e5  # extension: hand render depth vs the face-calibrated monocular depth, Huber (m²)
+    depth_fit_huber: float = 0.01  # Huber transition of the depth-fit term (m)
+    hand_translation: str = "ray"  # "ray": (image-plane direction, camera depth) of the hand root; "world": a world translation
     scale_prior_weight: float = 10.0  # (log scale)², keeps the unobservable global scales near 1
     depth_pairs: int = 1000  # hand/face pixel pairs per frame for the depth-order term
     depth_band: float = 0.04  # pair band: the face pixel lies within this fraction of the image size of the hand pixel
@@ -121,10 +133,15 @@ PRESETS = {
     "smooth": dict(contact_weight=0.0, depth_order_weight=0.0, interpenetration_weight=0.0),
     "contact": dict(depth_order_weight=0.0, interpenetration_weight=0.0),
     "depth": dict(interpenetration_weight=0.0),
+    "paper": dict(depth_fit_weight=0.0),
     "full": dict(),
-    "released": dict(depth_order_weight=0.0, interpenetration_weight=0.0),
+    "released": dict(depth_order_weight=0.0, interpenetration_weight=0.0, depth_fit_weight=0.0),
 }
-ABLATION = [("landmarks only", "landmarks"), ("+ smoothness", "smooth"), ("+ contact", "contact"), ("+ depth order", "depth"), ("full (+ interpenetration)", "full")]
+# every preset below "full" also leaves the depth-fit extension off
+for _name in ("landmarks", "smooth", "contact", "depth"):
+    PRESETS[_name]["depth_fit_weight"] = 0.0
+ABLATION = [("landmarks only", "landmarks"), ("+ smoothness", "smooth"), ("+ contact", "contact"), ("+ depth order", "depth"),
+            ("+ interpenetration (paper)", "paper"), ("full (+ depth fit)", "full")]
 
 
 def config_preset(name: str, **overrides) -> TrackingConfig:
@@ -228,15 +245,17 @@ def _project(cameras, points: torch.Tensor) -> torch.Tensor:
 # loss terms (public so the tests can check them one by one)
 
 
-def landmark_loss(projected: torch.Tensor, detected: torch.Tensor, image_size: float) -> torch.Tensor:
-    """Mean over detected points of |(projected − detected) / image_size|².
+def landmark_loss(projected: torch.Tensor, detected: torch.Tensor, image_size: float, *, reference: float = 1.0) -> torch.Tensor:
+    """Mean over detected points of |(projected − detected) · reference / image_size|².
 
     projected [T, L, 2] pixels (differentiable); detected [T, L, 2] pixels with NaN where not
-    detected; image_size: max(H, W) [pixels]. 0 (attached) when nothing is detected.
+    detected; image_size: max(H, W) [pixels]; reference: the image side [px] the residuals are
+    expressed in (1: fractions of the image; 256: pixels of a 256-px image, the tracker's unit).
+    0 (attached) when nothing is detected.
     """
     valid = torch.isfinite(detected).all(-1)
     det = torch.where(valid[..., None], detected, torch.zeros_like(detected))
-    r2 = ((projected - det) / image_size).square().sum(-1)
+    r2 = ((projected - det) * (reference / image_size)).square().sum(-1)
     n = valid.sum()
     return (r2 * valid.to(r2.dtype)).sum() / n.clamp_min(1).to(r2.dtype)
 
@@ -300,6 +319,25 @@ def contact_evidence(sequence, tip_pixels: np.ndarray, face_depth_render: np.nda
             win = metric[r0:r1, c0:c1]
             gate[t, i] = abs(float(np.median(win[fm])) - float(np.median(win[hm]))) < config.contact_depth_threshold
     return gate
+
+
+def calibrate_depth_estimate(face_render, estimate: torch.Tensor, face_pixels: torch.Tensor) -> torch.Tensor | None:
+    """Per-frame affine map (a_t, b_t) with a_t·p + b_t ≈ rendered face z-depth [m], least squares
+    over the face pixels where the face render hits: [T, 2], or None when a frame has < 10 such pixels.
+
+    face_render: a RenderResult of the face mesh alone (depth [T, H, W] m, mask [T, H, W]);
+    estimate [T, H, W] the monocular depth (any affine scale); face_pixels [T, H, W] bool.
+    """
+    out = []
+    for t in range(estimate.shape[0]):
+        sel = face_pixels[t] & face_render.mask[t]
+        if int(sel.sum()) < 10:
+            return None
+        p = estimate[t][sel].double()
+        z = face_render.depth[t][sel].double()
+        A = torch.stack([p, torch.ones_like(p)], 1)
+        out.append(torch.linalg.lstsq(A, z[:, None]).solution[:, 0])
+    return torch.stack(out).to(estimate.dtype)
 
 
 # ------------------------------------------------------------------------------------------
@@ -389,6 +427,29 @@ class HandFaceTracker:
                "hand_logscale": cfg.lr_scale, "face_expr": cfg.lr_expression, "face_jaw": cfg.lr_rotation}
         if not cfg.optimise_scale:
             del var["face_logscale"], var["hand_logscale"]
+        if cfg.hand_translation not in ("ray", "world"):
+            raise UserError(f"hand_translation: expected 'ray' or 'world', got {cfg.hand_translation!r}")
+        cam_R = torch.stack([c.R for c in cameras])  # [T, 3, 3] world → camera
+        cam_t = torch.stack([c.t for c in cameras])  # [T, 3]
+        if cfg.hand_translation == "ray":
+            # the hand root as (x/z, y/z) in the camera and its camera depth z: the landmarks pin the
+            # image position, while contact / depth terms move the hand along its viewing ray
+            with torch.no_grad():
+                h0 = _pose_one(self.hand, shape=hand_shape, expression=None, pose=torch.cat([var["hand_rot"], var["hand_art"]], 1),
+                               translation=var["hand_trans"], scale=torch.ones((), device=dev), skinning=cfg.skinning)
+                hand_rest_root = h0["root"] - var["hand_trans"]  # J_0 (shape only: rotations act about it)
+                xc = torch.einsum("tij,tj->ti", cam_R, h0["root"]) + cam_t
+            lrs["hand_dir"] = cfg.lr_translation / float(xc[:, 2].mean())
+            lrs["hand_depth"] = cfg.lr_translation
+            del var["hand_trans"]
+            var["hand_dir"] = (xc[:, :2] / xc[:, 2:3]).clone()
+            var["hand_depth"] = xc[:, 2].clone()
+
+        def hand_translation():
+            if cfg.hand_translation == "world":
+                return var["hand_trans"]
+            xc = torch.cat([var["hand_dir"], torch.ones_like(var["hand_depth"])[:, None]], 1) * var["hand_depth"][:, None]
+            return torch.einsum("tji,tj->ti", cam_R, xc - cam_t) - hand_rest_root
         for v in var.values():
             v.requires_grad_(True)
         lo = self.hand.pose_lower.to(dev, f32)[3:] if self.hand.pose_lower is not None else None
@@ -442,7 +503,7 @@ class HandFaceTracker:
                                  translation=var["face_trans"], scale=fs, skinning=cfg.skinning)
             hpose = torch.cat([var["hand_rot"], var["hand_art"]], dim=1)
             hand = _pose_one(self.hand, shape=hand_shape, expression=None, pose=hpose,
-                             translation=var["hand_trans"], scale=hs, skinning=cfg.skinning)
+                             translation=hand_translation(), scale=hs, skinning=cfg.skinning)
             return face, hand
 
         def losses(stage: int, gate_w):
@@ -451,12 +512,12 @@ class HandFaceTracker:
             terms = {}
             lm = face["vertices"].new_zeros(())
             if det_face is not None:
-                lm = lm + landmark_loss(_project(cameras, face["landmarks"]), det_face, size)
+                lm = lm + landmark_loss(_project(cameras, face["landmarks"]), det_face, size, reference=cfg.landmark_reference_px)
             if det_hand is not None:
-                lm = lm + landmark_loss(_project(cameras, hand["landmarks"]), det_hand, size)
+                lm = lm + landmark_loss(_project(cameras, hand["landmarks"]), det_hand, size, reference=cfg.landmark_reference_px)
             terms["landmark"] = cfg.landmark_weight * lm
             if cfg.smoothness_weight > 0:
-                series = [var["face_rot"], var["face_trans"], var["hand_rot"], var["hand_trans"], var["hand_art"]]
+                series = [var["face_rot"], var["face_trans"], var["hand_rot"], hand_translation(), var["hand_art"]]
                 terms["smoothness"] = cfg.smoothness_weight * smoothness_loss(*series)
             if "face_logscale" in var and cfg.scale_prior_weight > 0:
                 terms["scale_prior"] = cfg.scale_prior_weight * (var["face_logscale"].square() + var["hand_logscale"].square())
@@ -481,6 +542,13 @@ class HandFaceTracker:
                         terms["depth_order"] = cfg.depth_order_weight * depth_order_loss(
                             ph, pf, est_depth[hp[:, 0], hp[:, 1], hp[:, 2]], est_depth[fp[:, 0], fp[:, 1], fp[:, 2]],
                             margin=cfg.depth_margin, valid=ok)
+                if cfg.depth_fit_weight > 0 and have_depth and calib is not None:
+                    rh = render([(hv, hand_faces)], cameras, cache=cache)
+                    sel = hand_masks_t & rh.mask
+                    if bool(sel.any()):
+                        target = calib[:, 0, None, None] * est_depth + calib[:, 1, None, None]
+                        terms["depth_fit"] = cfg.depth_fit_weight * torch.nn.functional.huber_loss(
+                            rh.depth[sel], target[sel], delta=cfg.depth_fit_huber)
                 if cfg.interpenetration_weight > 0:
                     if sdf_meshes is None:
                         sdf_meshes = MeshSequence(fv.detach(), face_faces)
@@ -494,6 +562,7 @@ class HandFaceTracker:
         bar = ProgressBar(n1 + n2, label="track") if self.progress else None
         gate = np.zeros((T, 5), dtype=bool)
         gate_w = None
+        calib = None
         it = 0
         for stage, n in ((1, n1), (2, n2)):
             if n <= 0:
@@ -501,6 +570,10 @@ class HandFaceTracker:
             if stage == 2:
                 gate = self._gate(sequence, forward, cameras, cache, tips)
                 gate_w = torch.as_tensor(gate, dtype=f32, device=dev)
+                if cfg.depth_fit_weight > 0 and have_depth:
+                    with torch.no_grad():
+                        calib = calibrate_depth_estimate(render([(forward()[0]["vertices"], face_faces)], cameras, cache=cache),
+                                                         est_depth, face_masks_t & ~hand_masks_t)
             opt = torch.optim.Adam([{"params": [v], "lr": lrs[k]} for k, v in var.items()])
             for _ in range(n):
                 opt.zero_grad(set_to_none=True)
@@ -531,7 +604,7 @@ class HandFaceTracker:
                 "face": {"shape": fe["shape"].copy(), "expression": var.get("face_expr", expr0).detach().double().cpu().numpy(),
                          "pose": pose.double().cpu().numpy(), "translation": var["face_trans"].detach().double().cpu().numpy(), "scale": fs},
                 "hand": {"shape": he["shape"].copy(), "rotation": var["hand_rot"].detach().double().cpu().numpy(),
-                         "pose": var["hand_art"].detach().double().cpu().numpy(), "translation": var["hand_trans"].detach().double().cpu().numpy(),
+                         "pose": var["hand_art"].detach().double().cpu().numpy(), "translation": hand_translation().detach().double().cpu().numpy(),
                          "scale": hs, "side": getattr(self.hand, "side", "right")},
             }
         return TrackingResult(

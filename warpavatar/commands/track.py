@@ -9,7 +9,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("track", help="refine a sequence's per-frame face and hand parameters (landmarks, depth order, contact, penetration, smoothness)")
     p.add_argument("sequence", help="sequence folder (with sequence.json)")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--config-preset", default="full", help="full (default), landmarks, smooth, contact, depth, released")
+    p.add_argument("--config-preset", default="full", help="full (default), landmarks, smooth, contact, depth, paper, released")
     p.add_argument("--iterations", type=int, default=None, help="total iterations (split 1:2 between stage 1 and stage 2)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch/Warp device")
     p.add_argument("--no-video", action="store_true", help="skip overlay PNGs and the mp4")
