@@ -1,0 +1,230 @@
+"""Fit / export / eval of the head avatar on a tiny synthetic sequence (CPU, small sizes).
+
+References: an uninterrupted fit for resume determinism; the ground-truth head bounding box for
+the exported meshes; mesh_metrics called directly for the evaluation's numbers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from warpavatar.sequence import load_sequence, save_sequence
+
+SMALL = {"rays_per_frame": 64, "lbs_samples": 64, "contact_samples": 64, "eikonal_samples": 64, "march_steps": 16}
+
+
+@pytest.fixture(scope="module")
+def seq_dir(tmp_path_factory):
+    from warpavatar.subject import make_subject
+    from warpavatar.synth import generate_sequence
+
+    root = tmp_path_factory.mktemp("fit")
+    seq = generate_sequence(make_subject(0), "index_cheek", frames=3, resolution=32, seed=0)
+    save_sequence(seq, root / "seq")
+    return root / "seq"
+
+
+def _config(**kw):
+    from warpavatar.train import FitConfig
+
+    base = dict(iterations=6, checkpoint_every=3, image_every=3, validation_size=24, progress=False, avatar_overrides=SMALL)
+    base.update(kw)
+    return FitConfig.tiny(**base)
+
+
+@pytest.fixture(scope="module")
+def fitted(seq_dir, tmp_path_factory):
+    """An uninterrupted 6-iteration fit (on the sequence's initial estimates)."""
+    from warpavatar.pipeline import fit_sequence
+
+    out = tmp_path_factory.mktemp("run") / "full"
+    trainer = fit_sequence(seq_dir, out, _config())
+    return out, trainer
+
+
+def test_resume_continues_with_identical_losses(seq_dir, fitted, tmp_path):
+    from warpavatar.pipeline import fit_sequence
+    from warpavatar.train import Trainer, frame_data_from_params, latest_checkpoint, resolve_params, build_models
+
+    full_dir, full = fitted
+    seq = load_sequence(seq_dir)
+    head, hand = build_models("right")
+    data = frame_data_from_params(seq, resolve_params(seq, "estimate"), head, hand)
+    part = tmp_path / "part"
+    first = Trainer(data, _config(), part, head=head)
+    first.fit(stop_after=3)  # "interrupted" after the checkpoint at iteration 3
+    assert first.iteration == 3
+    assert latest_checkpoint(part).name == "ckpt_000003.pt"
+    assert not (part / "model.pt").exists()
+    # a fresh process-like start: new trainer, state only from disk
+    second = fit_sequence(seq_dir, part, _config(), resume=True)
+    assert second.iteration == 6
+    its = [h["iteration"] for h in second.history]
+    assert its == list(range(1, 7))
+    a = [h["total"] for h in full.history[3:]]
+    b = [h["total"] for h in second.history[3:]]
+    assert np.allclose(a, b, rtol=1e-6, atol=0.0), (a, b)
+    # and the parameters end equal
+    sa = torch.load(full_dir / "model.pt", weights_only=False)["model"]
+    sb = torch.load(part / "model.pt", weights_only=False)["model"]
+    for k in sa:
+        assert torch.allclose(sa[k], sb[k], rtol=1e-5, atol=1e-7), k
+    # refusing to overwrite a run that holds checkpoints without --resume
+    from warpavatar.errors import UserError
+
+    with pytest.raises(UserError, match="--resume"):
+        fit_sequence(seq_dir, part, _config())
+
+
+def test_fit_writes_checkpoints_plot_and_images(fitted):
+    out, trainer = fitted
+    ckpts = sorted((out / "checkpoints").glob("ckpt_*.pt"))
+    assert [c.name for c in ckpts] == ["ckpt_000003.pt", "ckpt_000006.pt"]
+    assert not list((out / "checkpoints").glob(".*tmp*"))  # no temporary left behind
+    state = torch.load(ckpts[-1], weights_only=False)
+    assert state["iteration"] == 6 and len(state["optimizers"]) == 2 and len(state["history"]) == 6
+    import cv2
+
+    curve = cv2.imread(str(out / "loss_curve.png"))
+    assert curve is not None and curve.shape[0] > 100
+    vals = sorted((out / "val").glob("iter_*.png"))
+    assert [v.name for v in vals] == ["iter_000003.png", "iter_000006.png"]
+    img = cv2.imread(str(vals[-1]))
+    assert img.shape[0] == 24 and img.shape[1] == 4 * 24  # render | gt | normals | difference
+    assert json.loads((out / "fit_config.json").read_text())["fit"]["params_source"] == "estimate"
+
+
+def test_ablation_switches_change_the_model(seq_dir):
+    from warpavatar.train import build_avatar, build_models
+
+    head, hand = build_models("right")
+    cfg = _config(contact_net=False, use_prior=False, contact_loss=False)
+    av = build_avatar(cfg, 3, head, hand.faces, hand.v_template)
+    assert av.prior_basis is None and av.config.contact_weight == 0.0
+    pts = torch.randn(1, 50, 3) * 0.05
+    from warpavatar.avatar.deformer import FrameBatch  # noqa: F401
+
+    offs = av.contact.offsets(pts, torch.zeros(1, dtype=torch.long))
+    assert torch.count_nonzero(offs) == 0
+    assert not any(p.requires_grad for p in av.contact.parameters())
+    full = build_avatar(_config(), 3, head, hand.faces, hand.v_template)
+    assert full.prior_basis is not None and torch.count_nonzero(full.contact.offsets(pts, torch.zeros(1, dtype=torch.long))) > 0
+
+
+@pytest.fixture(scope="module")
+def exported(fitted):
+    from warpavatar.export import export_run
+
+    out, _ = fitted
+    summary = export_run(out, resolution=28, progress=False)
+    return out, summary
+
+
+def test_export_meshes_near_the_head_and_pictures(seq_dir, exported):
+    import trimesh
+
+    out, summary = exported
+    seq = load_sequence(seq_dir)
+    ex = out / "export"
+    for t, name in enumerate(seq.frame_names):
+        m = trimesh.load(ex / "meshes" / f"face_{name}.ply", process=False)
+        assert len(m.faces) > 100
+        # closed surface from marching cubes of a field bounded by a sphere: (nearly) no boundary edges
+        edges = np.sort(m.edges, axis=1)
+        _, counts = np.unique(edges, axis=0, return_counts=True)
+        assert (counts == 1).mean() < 0.01
+        assert m.volume > 0  # faces wound outward (SDF negative inside)
+        gt = seq.ground_truth.face_vertices[t]
+        lo, hi = gt.min(0), gt.max(0)
+        size = (hi - lo).max()
+        assert np.all(m.bounds[0] > lo - 0.35 * size) and np.all(m.bounds[1] < hi + 0.35 * size)
+        centre = 0.5 * (m.bounds[0] + m.bounds[1])
+        assert np.linalg.norm(centre - 0.5 * (lo + hi)) < 0.25 * size
+        h = trimesh.load(ex / "meshes" / f"hand_{name}.ply", process=False)
+        assert len(h.vertices) == seq.ground_truth.hand_vertices.shape[1]
+        for sub in ("renders", "normals", "contact"):
+            import cv2
+
+            img = cv2.imread(str(ex / sub / f"{name}.png"))
+            assert img is not None and img.shape[:2] == (32, 32)
+    assert (ex / "video.mp4").stat().st_size > 1000
+    import cv2
+
+    cap = cv2.VideoCapture(str(ex / "video.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 3
+    cap.release()
+
+
+def test_eval_matches_mesh_metrics_and_report_pictures(seq_dir, exported):
+    import trimesh
+
+    from warpavatar.evaluate import EVAL_SEED, contact_region_mask, evaluate_run, face_region_mask
+    from warpavatar.models.procedural_head import build_procedural_head
+    from warpavatar.ops.metrics import mesh_metrics
+
+    out, _ = exported
+    seq = load_sequence(seq_dir)
+    m = evaluate_run(out, seq, samples=3000, sequence_path=seq_dir)
+    head = build_procedural_head()
+    gt = seq.ground_truth
+    fmask = face_region_mask(head, gt.face_vertices.shape[1])
+    assert 0 < int(fmask.sum()) < gt.face_vertices.shape[1]
+    assert not fmask[head.regions["scalp"]].any() and not fmask[head.regions["neck"]].any()
+    t = 1
+    name = seq.frame_names[t]
+    pm = trimesh.load(out / "export" / "meshes" / f"face_{name}.ply", process=False)
+    gen = torch.Generator().manual_seed(EVAL_SEED + t)
+    gv = torch.as_tensor(gt.face_vertices[t], dtype=torch.float32)
+    ref = mesh_metrics(torch.as_tensor(pm.vertices, dtype=torch.float32), torch.as_tensor(pm.faces, dtype=torch.long), gv,
+                       torch.as_tensor(gt.face_faces, dtype=torch.long), samples=3000, region_gt=fmask, generator=gen)
+    got = m["frames"][t]["face"]
+    for k in ("chamfer_mm", "fscore@5", "fscore@10", "normal_consistency"):
+        assert got[k] == pytest.approx(ref[k], rel=1e-9, abs=1e-9), k
+    mean_cd = np.mean([f["face"]["chamfer_mm"] for f in m["frames"]])
+    assert m["mean"]["chamfer_mm"] == pytest.approx(mean_cd)
+    # contact region: gt vertices within 2 cm of the gt hand, brute force
+    gh = torch.as_tensor(gt.hand_vertices[t], dtype=torch.float32)
+    brute = (torch.cdist(gv.double(), gh.double()).min(1).values < 0.02) & fmask
+    assert torch.equal(contact_region_mask(gv, gh) & fmask, brute)
+    assert m["frames"][t]["contact_region_vertices"] == int(brute.sum())
+    assert m["frames"][t]["penetration"]["max_depth_mm"] >= 0.0
+    d = m["deformation"]
+    assert d["vs_gt"]["near"]["sim_rms_mm"] > 0.0  # the synthetic hand does dent the cheek
+    assert np.isfinite(d["vs_sim"]["all"]["rms_mm"])
+    saved = json.loads((out / "metrics.json").read_text())
+    assert saved["mean"]["chamfer_mm"] == pytest.approx(m["mean"]["chamfer_mm"])
+    report = (out / "report.md").read_text()
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report)
+    assert len(links) >= 2 + 3 * seq.frame_count
+    for link in links:
+        assert (out / link).exists(), link
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "warpavatar.cli", *args], capture_output=True, text=True, timeout=120)
+
+
+def test_cli_malformed_inputs_are_one_line_errors(seq_dir, fitted, tmp_path):
+    r = _cli("export", str(tmp_path / "missing_run"))
+    assert r.returncode == 2, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "RUN" in r.stderr
+    # a sequence folder without ground truth
+    seq = load_sequence(seq_dir)
+    nogt = tmp_path / "nogt"
+    save_sequence(dataclasses.replace(seq, ground_truth=None), nogt)
+    out, _ = fitted
+    r = _cli("eval", str(out), "--gt", str(nogt))
+    assert r.returncode == 2, r.stderr
+    lines = [ln for ln in r.stderr.strip().splitlines() if "Warp CUDA warning" not in ln]
+    assert len(lines) == 1 and "ground truth" in lines[0]
+    r = _cli("fit", str(tmp_path / "no_such_seq"), "--out", str(tmp_path / "x"))
+    assert r.returncode == 2 and "SEQ" in r.stderr

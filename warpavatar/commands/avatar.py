@@ -1,0 +1,165 @@
+"""``warpavatar fit | export | eval | run | fit-ablation``: the head-avatar steps (docs/fit.md)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("fit", help="fit the head avatar to a sequence (checkpoints, resume, loss curve, validation renders)")
+    p.add_argument("sequence", help="sequence folder (with sequence.json)")
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--preset", default="tiny", choices=["tiny", "full"], help="tiny (CPU, minutes; default) or full (GPU)")
+    p.add_argument("--iterations", type=int, default=None, help="total optimisation steps (preset default: tiny 1000, full 50000)")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch/Warp device")
+    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
+    p.add_argument("--tracked", default=None, help="tracked parameters: a `warpavatar track` folder or its tracked_params.json "
+                   "(default: the sequence's initial estimates)")
+    p.add_argument("--gt-params", action="store_true", help="UPPER BOUND ONLY: train with the synthetic ground-truth parameters")
+    p.add_argument("--no-prior", action="store_true", help="ablation: no PCA prior (contact blendshapes unsupervised)")
+    p.add_argument("--no-contact-loss", action="store_true", help="ablation: no contact loss")
+    p.add_argument("--no-contact-net", action="store_true", help="ablation: no contact deformation network (B_N = 0)")
+    p.add_argument("--checkpoint-every", type=int, default=None, help="checkpoint every K iterations")
+    p.add_argument("--image-every", type=int, default=None, help="validation picture every K iterations")
+    p.add_argument("--seed", type=int, default=0, help="seed of the initialisation and random draws (default 0)")
+    p.add_argument("--anchor-weight", type=float, default=None, help="template anchor weight (default 1; 0: off, the paper's losses only)")
+    p.set_defaults(func=_cmd_fit)
+
+    p = subparsers.add_parser("export", help="export a fit run: per-frame meshes (marching cubes), renders, normals, contact heat maps, video")
+    p.add_argument("run", help="fit run folder")
+    p.add_argument("--resolution", type=int, default=96, help="marching-cubes cells along the longest side of the head box (default 96)")
+    p.add_argument("--frames", nargs="*", default=None, help="frame indices or names (default: all)")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch/Warp device")
+    p.add_argument("--no-video", action="store_true", help="skip video.mp4")
+    p.set_defaults(func=_cmd_export)
+
+    p = subparsers.add_parser("eval", help="evaluate an exported fit run against a synthetic sequence's ground truth (report.md, metrics.json)")
+    p.add_argument("run", help="fit run folder (exported)")
+    p.add_argument("--gt", required=True, help="sequence folder with ground truth")
+    p.add_argument("--out", default=None, help="where report.md and metrics.json go (default: RUN)")
+    p.add_argument("--samples", type=int, default=20000, help="surface samples per mesh for the metrics (default 20000)")
+    p.add_argument("--no-sim", action="store_true", help="skip the PBD re-simulation of the learned deformation")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch/Warp device")
+    p.set_defaults(func=_cmd_eval)
+
+    p = subparsers.add_parser("run", help="track -> fit -> export -> eval a sequence (or --synthetic-demo: synth first)")
+    p.add_argument("sequence", nargs="?", default=None, help="sequence folder (omit with --synthetic-demo)")
+    p.add_argument("--out", required=True, help="output folder (track/, fit/, run.json)")
+    p.add_argument("--synthetic-demo", action="store_true", help="first synthesise a small sequence into OUT/sequence (4 frames, 64 px)")
+    p.add_argument("--preset", default="tiny", choices=["tiny", "full"], help="fit preset (default tiny)")
+    p.add_argument("--iterations", type=int, default=None, help="fit iterations (preset default)")
+    p.add_argument("--track-iterations", type=int, default=None, help="tracking iterations (tracker default)")
+    p.add_argument("--export-resolution", type=int, default=None, help="marching-cubes resolution (tiny 96, full 256)")
+    p.add_argument("--no-track", action="store_true", help="skip tracking: fit on the sequence's initial estimates")
+    p.add_argument("--frames", type=int, default=None, help="--synthetic-demo: frames (default 4)")
+    p.add_argument("--resolution", type=int, default=None, help="--synthetic-demo: image side [px] (default 64)")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch/Warp device")
+    p.set_defaults(func=_cmd_run)
+
+    p = subparsers.add_parser("fit-ablation", help="fit full / no PCA prior / no contact loss / no contact network on one sequence, evaluate, print a table")
+    p.add_argument("sequence", help="sequence folder with ground truth")
+    p.add_argument("--out", required=True, help="output folder (one run per variant, ablation.md, ablation.json)")
+    p.add_argument("--preset", default="tiny", choices=["tiny", "full"], help="fit preset (default tiny)")
+    p.add_argument("--iterations", type=int, default=None, help="fit iterations per variant (preset default)")
+    p.add_argument("--tracked", default=None, help="tracked parameters (default: track once into OUT/track)")
+    p.add_argument("--gt-params", action="store_true", help="UPPER BOUND ONLY: fit with the ground-truth parameters")
+    p.add_argument("--variants", nargs="*", default=None, help="subset of: full no_prior no_contact_loss no_contact_net")
+    p.add_argument("--export-resolution", type=int, default=None, help="marching-cubes resolution")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch/Warp device")
+    p.set_defaults(func=_cmd_ablation)
+
+
+def _check_positive(value, name):
+    from ..errors import UserError
+
+    if value is not None and value < 1:
+        raise UserError(f"{name}: expected >= 1, got {value}")
+
+
+def _cmd_fit(args: argparse.Namespace) -> None:
+    from ..pipeline import fit_sequence
+    from ..train import FitConfig
+
+    for v, n in ((args.iterations, "--iterations"), (args.checkpoint_every, "--checkpoint-every"), (args.image_every, "--image-every")):
+        _check_positive(v, n)
+    overrides = {"device": args.device, "seed": args.seed, "use_prior": not args.no_prior, "contact_loss": not args.no_contact_loss,
+                 "contact_net": not args.no_contact_net}
+    if args.anchor_weight is not None:
+        if args.anchor_weight < 0:
+            from ..errors import UserError
+
+            raise UserError(f"--anchor-weight: expected >= 0, got {args.anchor_weight}")
+        overrides["anchor_weight"] = args.anchor_weight
+    for key, v in (("iterations", args.iterations), ("checkpoint_every", args.checkpoint_every), ("image_every", args.image_every)):
+        if v is not None:
+            overrides[key] = v
+    config = FitConfig.preset_named(args.preset, **overrides)
+    trainer = fit_sequence(args.sequence, args.out, config, tracked=args.tracked, gt_params=args.gt_params, resume=args.resume)
+    last = trainer.history[-1] if trainer.history else {}
+    print(f"wrote {args.out}: model.pt, checkpoints/, loss_curve.png, val/ ({trainer.iteration} iterations, "
+          f"final loss {last.get('total', float('nan')):.4g}, {trainer.timings.get('fit_s', 0.0):.1f} s)")
+
+
+def _cmd_export(args: argparse.Namespace) -> None:
+    from ..export import export_run
+
+    s = export_run(args.run, resolution=args.resolution, frames=args.frames, device=args.device, video=not args.no_video)
+    print(f"wrote {args.run}/export: {len(s['frames'])} frames, " + ", ".join(s["files"]) + f" ({s['seconds']:.1f} s)")
+
+
+def _cmd_eval(args: argparse.Namespace) -> None:
+    import pathlib
+
+    from ..errors import UserError
+    from ..evaluate import evaluate_run
+    from ..sequence import load_sequence
+
+    run = pathlib.Path(args.run)
+    if not run.is_dir():
+        raise UserError(f"RUN: {run} is not a folder")
+    if not pathlib.Path(args.gt).exists():
+        raise UserError(f"--gt: {args.gt} does not exist")
+    _check_positive(args.samples, "--samples")
+    seq = load_sequence(args.gt)
+    m = evaluate_run(run, seq, out=args.out, samples=args.samples, device=args.device, simulate=not args.no_sim, sequence_path=args.gt)
+    _print_mean(m["mean"])
+    print(f"wrote {args.out or run}/report.md, metrics.json")
+
+
+def _print_mean(mean: dict) -> None:
+    from ..evaluate import HEADLINE_KEYS
+
+    print(", ".join(f"{label} {'-' if mean.get(k) is None else format(mean[k], '.2f')}" for k, label in HEADLINE_KEYS))
+
+
+def _cmd_run(args: argparse.Namespace) -> None:
+    from ..errors import UserError
+    from ..pipeline import run_chain, synthetic_demo
+
+    _check_positive(args.iterations, "--iterations")
+    if args.synthetic_demo:
+        if args.sequence is not None:
+            raise UserError("run: give either SEQ or --synthetic-demo, not both")
+        info = synthetic_demo(args.out, preset=args.preset, iterations=args.iterations, device=args.device, frames=args.frames,
+                              resolution=args.resolution, track_iterations=args.track_iterations, export_resolution=args.export_resolution)
+    else:
+        if args.sequence is None:
+            raise UserError("run: SEQ is required (or pass --synthetic-demo)")
+        info = run_chain(args.sequence, args.out, preset=args.preset, iterations=args.iterations, device=args.device,
+                         track_iterations=args.track_iterations, export_resolution=args.export_resolution, skip_track=args.no_track)
+    t = info["timings"]
+    print("timings: " + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in t.items()) + f" (load average at start {info['load_average_start']})")
+    if info.get("mean"):
+        _print_mean(info["mean"])
+        print(f"report: {info['report']}")
+
+
+def _cmd_ablation(args: argparse.Namespace) -> None:
+    from ..pipeline import run_fit_ablation
+
+    _check_positive(args.iterations, "--iterations")
+    r = run_fit_ablation(args.sequence, args.out, preset=args.preset, iterations=args.iterations, device=args.device, tracked=args.tracked,
+                         gt_params=args.gt_params, export_resolution=args.export_resolution, variants=args.variants)
+    print(f"preset {r['preset']}, {r['iterations']} iterations, parameters {r['params']}, {r['seconds']:.0f} s")
+    print(r["table"])
+    print(f"wrote {args.out}/ablation.md, ablation.json")

@@ -1,0 +1,317 @@
+"""Evaluate a fitted and exported avatar against a synthetic sequence's ground truth.
+
+Per frame (and the mean over frames), written to ``metrics.json`` and ``report.md``:
+
+* **face**: :func:`warpavatar.ops.metrics.mesh_metrics` of the exported face mesh
+  (``export/meshes/face_<name>.ply``) against the ground-truth face mesh, restricted to the
+  *face region* of the ground truth: the head model's regions ``FACE_REGIONS`` (frontal face,
+  forehead, brows, eyes, nose, mouth, lips, chin, cheeks) minus ``EXCLUDED_REGIONS`` (scalp,
+  neck, ears, which overlap them at the edges). The scalp / hair cap, ears, neck stump and the
+  back of the head are left out: a monocular front video does not see them, and the
+  marching-cubes surface closes them arbitrarily. The restriction follows mesh_metrics'
+  ``region_gt``: gt samples on region faces, pred samples whose closest gt face is a region face.
+  Chamfer [mm], F-score at 5 and 10 mm [%], normal consistency [%].
+* **contact region**: the same, restricted to the gt face vertices within ``contact_radius``
+  (2 cm) of that frame's ground-truth hand mesh (``None`` for a frame where no vertex is that
+  close; the mean skips such frames).
+* **penetration**: :func:`warpavatar.ops.contact.interpenetration` of the hand the avatar was
+  trained with (the tracked hand, ``export/meshes/hand_<name>.ply``) against the reconstructed
+  face: hand vertices inside the face (winding number), their max / mean depth [mm], overlap
+  volume [mm³].
+* **deformation**: the learned contact offsets B_N at the canonical head vertices (the head
+  model's template + shape blend of the fit's shape), ``HeadAvatar.contact_offsets``, against
+  (a) the PBD tissue simulator (:func:`warpavatar.prior.simulate_deformation`) re-run on that
+  canonical head with the *same* hand the avatar saw, carried into the head frame (the neck
+  joint's transform, as the synthetic generator defines it), and (b) the ground-truth contact
+  field stored in the sequence (``contact/<name>.npy``). Both via
+  :func:`warpavatar.prior.deformation_error` (RMS / max of the error vector length [mm]) over the
+  vertices where the reference moves more than 0.1 mm in some frame, or within 2 cm of the hand
+  ("near"), and over all vertices ("all").
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pathlib
+import time
+
+import numpy as np
+import torch
+
+from .errors import UserError
+
+__all__ = [
+    "FACE_REGIONS",
+    "EVAL_SEED",
+    "face_region_mask",
+    "contact_region_mask",
+    "evaluate_run",
+    "frame_mesh_metrics",
+    "headline",
+    "HEADLINE_KEYS",
+]
+
+EXCLUDED_REGIONS = ("scalp", "neck", "ear_left", "ear_right")  # removed from the face region even where they overlap it
+FACE_REGIONS = ("face", "forehead", "brows", "eye_left", "eye_right", "nose", "lips", "mouth", "chin", "cheeks")
+EVAL_SEED = 1234  # seeds mesh_metrics' surface samples (frame t uses EVAL_SEED + t)
+CONTACT_RADIUS = 0.02  # [m] gt face vertices this close to the gt hand form the contact region
+MOVING_THRESHOLD = 1.0e-4  # [m] a reference displacement above this marks a vertex as "moving"
+
+HEADLINE_KEYS = [
+    ("contact_chamfer_mm", "contact CD [mm]"),
+    ("penetration_max_mm", "penetration max [mm]"),
+    ("chamfer_mm", "CD [mm]"),
+    ("fscore@5", "F5 [%]"),
+    ("fscore@10", "F10 [%]"),
+    ("normal_consistency", "NC [%]"),
+    ("deformation_vs_sim_rms_mm", "B_N vs PBD RMS [mm]"),
+    ("deformation_vs_gt_rms_mm", "B_N vs GT RMS [mm]"),
+]
+
+
+def face_region_mask(head_model, vertex_count: int) -> torch.Tensor:
+    """bool [V]: the vertices of ``FACE_REGIONS`` of the head model (gt meshes share its topology)."""
+    if head_model.vertex_count != vertex_count:
+        raise UserError(f"--gt: the ground-truth face has {vertex_count} vertices, the head model {head_model.vertex_count}")
+    mask = torch.zeros(vertex_count, dtype=torch.bool)
+    for name in FACE_REGIONS:
+        if name in head_model.regions:
+            mask[head_model.regions[name].long()] = True
+    for name in EXCLUDED_REGIONS:  # regions overlap (the chin ellipse reaches under the jaw into the neck)
+        if name in head_model.regions:
+            mask[head_model.regions[name].long()] = False
+    return mask
+
+
+def contact_region_mask(gt_face_vertices: torch.Tensor, gt_hand_vertices: torch.Tensor, *, radius: float = CONTACT_RADIUS) -> torch.Tensor:
+    """bool [V]: gt face vertices [V, 3] within ``radius`` m of a gt hand vertex [Vh, 3]."""
+    from .ops.metrics import nearest_points
+
+    _, d = nearest_points(gt_face_vertices.float(), gt_hand_vertices.float())
+    return d < radius
+
+
+def frame_mesh_metrics(pred_v, pred_f, gt_v, gt_f, region: torch.Tensor, *, samples: int, seed: int) -> dict:
+    """mesh_metrics restricted to ``region`` with a seeded generator (what evaluate_run calls)."""
+    from .ops.metrics import mesh_metrics
+
+    gen = torch.Generator(device="cpu")
+    gen.manual_seed(int(seed))
+    return mesh_metrics(torch.as_tensor(pred_v, dtype=torch.float32), torch.as_tensor(pred_f, dtype=torch.long),
+                        torch.as_tensor(gt_v, dtype=torch.float32), torch.as_tensor(gt_f, dtype=torch.long),
+                        samples=samples, region_gt=region, generator=gen)
+
+
+def _load_ply(path):
+    import trimesh
+
+    if not pathlib.Path(path).exists():
+        raise UserError(f"{path}: missing (run `warpavatar export RUN` first)")
+    m = trimesh.load(str(path), process=False, force="mesh")
+    return np.asarray(m.vertices, dtype=np.float32), np.asarray(m.faces, dtype=np.int64)
+
+
+def _head_frame_hands(head, data) -> np.ndarray:
+    """The run's world hand vertices [T, Vh, 3] carried into the head frame (neck joint transform)."""
+    with torch.no_grad():
+        out = head(shape=data.shape[:, : head.shape_count], expression=data.expression[:, : head.expression_count],
+                   pose=data.pose, skinning="torch")
+        A = out.transforms[:, 1, :3, :3].double()
+        c = out.transforms[:, 1, :3, 3].double()
+        x = (data.hand_vertices.double() - data.translation.double()[:, None]) / data.scale.double()[:, None, None]
+        return torch.einsum("tji,tvj->tvi", A, x - c[:, None]).numpy()
+
+
+def deformation_comparison(avatar, data, head, gt_contact=None, *, device="cpu", simulate: bool = True) -> dict:
+    """Learned B_N at the canonical head vertices vs the PBD simulator (same hand) and the gt field."""
+    from .prior import deformation_error, simulate_deformation
+
+    canon = (head.v_template + torch.einsum("vkc,c->vk", head.shapedirs[:, :, : data.shape.shape[1]], data.shape[0])).float()
+    T = data.frame_count
+    frame = data.batch(list(range(T)), device, images=False)
+    with torch.no_grad():
+        learned = avatar.contact_offsets(canon.to(device), frame).cpu().double().numpy()  # [T, V, 3] m
+    out = {"learned_rms_mm": float(np.sqrt((np.linalg.norm(learned, axis=-1) ** 2).mean()) * 1000.0),
+           "learned_max_mm": float(np.linalg.norm(learned, axis=-1).max() * 1000.0)}
+    hand_head = _head_frame_hands(head, data)
+    from .ops.metrics import nearest_points
+
+    _, d = nearest_points(canon, torch.as_tensor(hand_head.reshape(-1, 3), dtype=torch.float32))
+    near = (d < CONTACT_RADIUS).numpy()
+    refs = {}
+    t0 = time.perf_counter()
+    if simulate:
+        regions = {k: v.numpy() for k, v in head.regions.items()}
+        refs["sim"] = simulate_deformation(canon.double().numpy(), head.faces.numpy(), regions, hand_head,
+                                           data.hand_faces.numpy(), device=str(device))
+        out["simulation_s"] = time.perf_counter() - t0
+    if gt_contact is not None:
+        refs["gt"] = np.asarray(gt_contact, dtype=np.float64)
+    for key, ref in refs.items():
+        moving = (np.linalg.norm(ref, axis=-1) > MOVING_THRESHOLD).any(0) | near
+        out[f"vs_{key}"] = {"near": deformation_error(learned, ref, mask=moving), "all": deformation_error(learned, ref),
+                            "near_vertices": int(moving.sum()),
+                            "per_frame_near_rms_mm": [deformation_error(learned[t], ref[t], mask=moving)["rms_mm"] for t in range(T)]}
+    return out
+
+
+def _mean(values):
+    vals = [v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
+    return float(np.mean(vals)) if vals else None
+
+
+def headline(metrics: dict) -> dict:
+    """The numbers of the ablation table (means over frames)."""
+    m = metrics["mean"]
+    return {k: m.get(k) for k, _ in HEADLINE_KEYS}
+
+
+def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: str = "cpu", simulate: bool = True,
+                 sequence_path=None) -> dict:
+    """Evaluate ``run`` (exported) against ``gt_sequence`` (a Sequence with ground truth).
+    Writes ``metrics.json`` and ``report.md`` into ``out`` (default: RUN). Returns the metrics."""
+    from .fileio import atomic_path, write_json
+    from .ops.contact import interpenetration
+    from .train import cpu_threads, load_run
+
+    run = pathlib.Path(run)
+    gt = gt_sequence.ground_truth
+    if gt is None:
+        raise UserError("--gt: the sequence has no ground truth (sequence.json 'ground_truth' and meshes/)")
+    avatar, data, info = load_run(run, device=device)
+    export_dir = run / "export"
+    if not (export_dir / "export.json").exists():
+        raise UserError(f"RUN: {run} has no export/export.json (run `warpavatar export {run}` first)")
+    export = json.loads((export_dir / "export.json").read_text())
+    names = [f["frame"] for f in export["frames"]]
+    seq_names = list(gt_sequence.frame_names)
+    for n in names:
+        if n not in seq_names:
+            raise UserError(f"--gt: frame {n!r} of the run is not in the sequence (frames {seq_names[0]}..{seq_names[-1]})")
+    if gt_sequence.frame_count != data.frame_count:
+        raise UserError(f"--gt: the sequence has {gt_sequence.frame_count} frames, the run {data.frame_count}")
+    head = avatar.head_model
+    gt_faces = torch.as_tensor(np.asarray(gt.face_faces), dtype=torch.long)
+    face_mask = face_region_mask(head, int(gt.face_vertices.shape[1]))
+    out = pathlib.Path(out) if out is not None else run
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    frames = []
+    with cpu_threads(info["fit"].get("cpu_threads", 1), device):
+        for name in names:
+            t = seq_names.index(name)
+            pv, pf = _load_ply(export_dir / "meshes" / f"face_{name}.ply")
+            gv = torch.as_tensor(np.asarray(gt.face_vertices[t]), dtype=torch.float32)
+            ghv = torch.as_tensor(np.asarray(gt.hand_vertices[t]), dtype=torch.float32)
+            entry = {"frame": name, "face": frame_mesh_metrics(pv, pf, gv, gt_faces, face_mask, samples=samples, seed=EVAL_SEED + t)}
+            region = contact_region_mask(gv, ghv) & face_mask
+            entry["contact_region_vertices"] = int(region.sum())
+            entry["contact_region"] = (frame_mesh_metrics(pv, pf, gv, gt_faces, region, samples=samples, seed=EVAL_SEED + t)
+                                       if int(region.sum()) >= 3 else None)
+            hand_path = export_dir / "meshes" / f"hand_{name}.ply"
+            if hand_path.exists():
+                hv, hf = _load_ply(hand_path)
+                ip = interpenetration(torch.as_tensor(hv), torch.as_tensor(hf), torch.as_tensor(pv), torch.as_tensor(pf),
+                                      volume_samples=8192)
+                entry["penetration"] = {"hand_vertices_inside": ip.a_in_b_count, "max_depth_mm": ip.max_depth_mm,
+                                        "mean_depth_mm": ip.mean_depth_mm, "volume_mm3": ip.volume_mm3}
+            else:
+                entry["penetration"] = None
+            frames.append(entry)
+        deformation = None
+        if data.hand_vertices is not None:
+            gt_contact = None if gt.contact is None else np.asarray(gt.contact)
+            deformation = deformation_comparison(avatar, data, head, gt_contact, device=device, simulate=simulate)
+    mean = {}
+    for k in ("chamfer_mm", "fscore@5", "fscore@10", "normal_consistency"):
+        mean[k] = _mean([f["face"][k] for f in frames])
+    mean["contact_chamfer_mm"] = _mean([f["contact_region"]["chamfer_mm"] if f["contact_region"] else None for f in frames])
+    mean["contact_fscore@5"] = _mean([f["contact_region"]["fscore@5"] if f["contact_region"] else None for f in frames])
+    mean["contact_normal_consistency"] = _mean([f["contact_region"]["normal_consistency"] if f["contact_region"] else None for f in frames])
+    mean["penetration_max_mm"] = _mean([f["penetration"]["max_depth_mm"] if f["penetration"] else None for f in frames])
+    mean["penetration_mean_mm"] = _mean([f["penetration"]["mean_depth_mm"] if f["penetration"] else None for f in frames])
+    if deformation is not None:
+        mean["deformation_vs_sim_rms_mm"] = deformation["vs_sim"]["near"]["rms_mm"] if "vs_sim" in deformation else None
+        mean["deformation_vs_gt_rms_mm"] = deformation["vs_gt"]["near"]["rms_mm"] if "vs_gt" in deformation else None
+    metrics = {
+        "format": "warpavatar.eval", "run": str(run), "sequence": None if sequence_path is None else str(sequence_path),
+        "checkpoint": info["checkpoint"], "iteration": info["iteration"], "fit": info["fit"],
+        "settings": {"samples": samples, "face_regions": list(FACE_REGIONS), "contact_radius_m": CONTACT_RADIUS,
+                     "seed": EVAL_SEED, "moving_threshold_m": MOVING_THRESHOLD},
+        "frames": frames, "mean": mean, "deformation": deformation, "seconds": time.perf_counter() - t0,
+    }  # fmt: skip
+    write_json(out / "metrics.json", metrics)
+    text = _report(metrics, run, out, export)
+    with atomic_path(out / "report.md") as tmp:
+        tmp.write_text(text)
+    return metrics
+
+
+def _fmt(x, nd=2):
+    return "–" if x is None else f"{x:.{nd}f}"
+
+
+def _report(metrics: dict, run: pathlib.Path, out: pathlib.Path, export: dict) -> str:
+    """report.md with the pictures embedded by paths relative to the report."""
+
+    def rel(p: pathlib.Path) -> str:
+        return pathlib.Path(os.path.relpath(p, out)).as_posix()
+
+    fit = metrics["fit"]
+    m = metrics["mean"]
+    ablation = [k for k, on in (("no PCA prior", fit.get("use_prior", True)), ("no contact loss", fit.get("contact_loss", True)),
+                                ("no contact network", fit.get("contact_net", True))) if not on]  # fmt: skip
+    lines = [
+        f"# Avatar evaluation: `{run}`", "",
+        f"Fit: preset **{fit['preset']}**, {metrics['iteration']} iterations, parameters from **{fit.get('params_source')}**"
+        + (f", ablation: {', '.join(ablation)}" if ablation else "") + ".  ",
+        f"Ground truth: `{metrics['sequence']}`. Export grid: {export['resolution']} cells (longest side).", "",
+        "## Mean over frames", "",
+        "| metric | value |", "|---|---|",
+    ]  # fmt: skip
+    for k, label in HEADLINE_KEYS:
+        lines.append(f"| {label} | {_fmt(m.get(k))} |")
+    lines += [f"| contact F5 [%] | {_fmt(m.get('contact_fscore@5'))} |", f"| contact NC [%] | {_fmt(m.get('contact_normal_consistency'))} |",
+              f"| penetration mean [mm] | {_fmt(m.get('penetration_mean_mm'))} |", ""]
+    lines += ["## Per frame", "", "| frame | CD | F5 | F10 | NC | contact CD | contact verts | pen. max | hand verts inside |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for f in metrics["frames"]:
+        c, p = f["contact_region"], f["penetration"]
+        lines.append(f"| {f['frame']} | {_fmt(f['face']['chamfer_mm'])} | {_fmt(f['face']['fscore@5'])} | {_fmt(f['face']['fscore@10'])} | "
+                     f"{_fmt(f['face']['normal_consistency'])} | {_fmt(c['chamfer_mm'] if c else None)} | {f['contact_region_vertices']} | "
+                     f"{_fmt(p['max_depth_mm'] if p else None)} | {p['hand_vertices_inside'] if p else '–'} |")
+    d = metrics.get("deformation")
+    if d:
+        lines += ["", "## Learned contact deformation B_N", "",
+                  f"Learned |B_N| over the canonical head: RMS {_fmt(d['learned_rms_mm'], 3)} mm, max {_fmt(d['learned_max_mm'], 3)} mm.", "",
+                  "| reference | vertices (near) | RMS err near [mm] | max err near [mm] | reference RMS near [mm] | RMS err all [mm] |",
+                  "|---|---|---|---|---|---|"]
+        for key, label in (("vs_sim", "PBD simulator, same (tracked) hand"), ("vs_gt", "ground-truth contact field")):
+            if key in d:
+                e = d[key]
+                lines.append(f"| {label} | {e['near_vertices']} | {_fmt(e['near']['rms_mm'], 3)} | {_fmt(e['near']['max_mm'], 3)} | "
+                             f"{_fmt(e['near']['sim_rms_mm'], 3)} | {_fmt(e['all']['rms_mm'], 3)} |")
+    lines += ["", "## Pictures", ""]
+    if (run / "loss_curve.png").exists():
+        lines += [f"![loss curve]({rel(run / 'loss_curve.png')})", ""]
+    vals = sorted((run / "val").glob("iter_*.png"))
+    if vals:
+        lines += ["Validation frame (render | ground truth | normals | |difference|), last iteration:", "",
+                  f"![validation]({rel(vals[-1])})", ""]
+    lines += ["Per frame: render, normals, learned contact |B_N| heat map "
+              f"(0 – {export['contact_heat_max_mm']:.3f} mm, inferno).", ""]
+    for f in metrics["frames"]:
+        n = f["frame"]
+        pics = [run / "export" / sub / f"{n}.png" for sub in ("renders", "normals", "contact")]
+        lines.append(f"{n}: " + " ".join(f"![{p.parent.name} {n}]({rel(p)})" for p in pics if p.exists()))
+        lines.append("")
+    lines += ["## Definitions", "",
+              f"Face region: gt vertices of the head model's regions {', '.join(FACE_REGIONS)} minus {', '.join(EXCLUDED_REGIONS)} (scalp / hair cap, ears, "
+              "neck stump and back of the head excluded). Contact region: face-region gt vertices within "
+              f"{CONTACT_RADIUS * 100:.0f} cm of the frame's gt hand. Metrics by `warpavatar.ops.metrics.mesh_metrics` "
+              f"({metrics['settings']['samples']} samples per mesh, point-to-surface). Penetration: tracked hand vertices inside "
+              "the reconstructed face (winding number) and their depth. B_N errors over vertices where the reference moves "
+              f"> {MOVING_THRESHOLD * 1000:.1f} mm in some frame or within {CONTACT_RADIUS * 100:.0f} cm of the hand.", ""]
+    return "\n".join(lines)

@@ -1,0 +1,215 @@
+"""Chains of the avatar steps: fit a sequence folder, ``run`` (track → fit → export → eval),
+the synthetic demo, and the fit ablation (full / no PCA prior / no contact loss / no contact
+network on one sequence, one table).
+
+Folder layout of ``run`` (OUT)::
+
+    OUT/track/      warpavatar track output (tracked_params.json, overlays, ...)
+    OUT/fit/        the fit run (see warpavatar.train), with export/ and, with ground truth,
+                    report.md + metrics.json
+    OUT/run.json    the steps' wall times and the load average when the chain started
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import sys
+import time
+
+from .errors import UserError
+
+__all__ = ["fit_sequence", "run_chain", "synthetic_demo", "run_fit_ablation", "ABLATIONS", "format_ablation_table"]
+
+# name -> FitConfig switches
+ABLATIONS = {
+    "full": {},
+    "no_prior": {"use_prior": False},
+    "no_contact_loss": {"contact_loss": False},
+    "no_contact_net": {"contact_net": False},
+}
+
+DEMO = {"subject": 0, "sequence": "index_cheek", "frames": 4, "resolution": 64, "seed": 0}
+
+
+def _load_sequence(path):
+    from .sequence import load_sequence
+
+    p = pathlib.Path(path)
+    if not p.exists():
+        raise UserError(f"SEQ: {p} does not exist")
+    return load_sequence(p)
+
+
+def fit_sequence(sequence_path, out, config, *, tracked=None, gt_params: bool = False, resume: bool = False, sequence=None):
+    """Fit the avatar to a sequence folder. Parameters: ``tracked`` (folder / json) if given,
+    the ground truth with ``gt_params``, else the sequence's initial estimates. Returns the Trainer."""
+    from .train import Trainer, build_models, frame_data_from_params, resolve_params
+
+    seq = sequence if sequence is not None else _load_sequence(sequence_path)
+    if tracked is not None and gt_params:
+        raise UserError("--tracked and --gt-params: give at most one parameter source")
+    source = "tracked" if tracked is not None else ("ground_truth" if gt_params else "estimate")
+    config = dataclasses.replace(config, params_source=source)
+    out = pathlib.Path(out)
+    if not resume and (out / "checkpoints").exists() and any((out / "checkpoints").glob("ckpt_*.pt")):
+        raise UserError(f"--out: {out} already holds checkpoints (pass --resume to continue, or pick another folder)")
+    params = resolve_params(seq, source, tracked)
+    from .tracking import hand_side_of
+
+    head, hand = build_models(hand_side_of(seq))
+    data = frame_data_from_params(seq, params, head, hand)
+    trainer = Trainer(data, config, out, sequence_path=None if sequence_path is None else pathlib.Path(sequence_path).resolve(), head=head)
+    trainer.fit(resume=resume)
+    return trainer
+
+
+def _loadavg() -> list[float] | None:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def run_chain(sequence_path, out, *, preset: str = "tiny", iterations: int | None = None, device: str = "cpu",
+              track_iterations: int | None = None, export_resolution: int | None = None, skip_track: bool = False,
+              extra_timings: dict | None = None) -> dict:
+    """track → fit → export → eval (eval when the sequence has ground truth). Returns run.json."""
+    from .evaluate import evaluate_run
+    from .export import export_run
+    from .fileio import write_json
+    from .train import FitConfig
+
+    out = pathlib.Path(out)
+    seq = _load_sequence(sequence_path)
+    timings = dict(extra_timings or {})
+    info = {"format": "warpavatar.run", "sequence": str(sequence_path), "preset": preset, "load_average_start": _loadavg(),
+            "cpu_count": os.cpu_count()}
+    tracked = None
+    if not skip_track:
+        from .commands.track import _config
+        from .tracking_eval import track_sequence_to_folder
+
+        t0 = time.perf_counter()
+        cfg = _config("full", track_iterations)
+        track_sequence_to_folder(seq, out / "track", config=cfg, device=device, source=str(sequence_path), video=True)
+        timings["track_s"] = time.perf_counter() - t0
+        tracked = out / "track"
+    t0 = time.perf_counter()
+    overrides = {"device": device}
+    if iterations is not None:
+        overrides["iterations"] = int(iterations)
+    config = FitConfig.preset_named(preset, **overrides)
+    if preset == "full" and device == "cpu":
+        config = dataclasses.replace(config, cpu_threads=None)
+    fit_sequence(sequence_path, out / "fit", config, tracked=tracked, sequence=seq, resume=(out / "fit" / "checkpoints").exists())
+    timings["fit_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res = export_resolution or (96 if preset == "tiny" else 256)
+    export_run(out / "fit", resolution=res, device=device)
+    timings["export_s"] = time.perf_counter() - t0
+    metrics = None
+    if seq.ground_truth is not None:
+        t0 = time.perf_counter()
+        metrics = evaluate_run(out / "fit", seq, device=device, sequence_path=sequence_path)
+        timings["eval_s"] = time.perf_counter() - t0
+    timings["total_s"] = sum(v for k, v in timings.items() if k.endswith("_s") and k != "total_s")
+    info.update(timings=timings, load_average_end=_loadavg(), report=str(out / "fit" / "report.md") if metrics else None,
+                mean=metrics["mean"] if metrics else None)
+    write_json(out / "run.json", info)
+    return info
+
+
+def synthetic_demo(out, *, preset: str = "tiny", iterations: int | None = None, device: str = "cpu", frames: int | None = None,
+                   resolution: int | None = None, track_iterations: int | None = None, export_resolution: int | None = None) -> dict:
+    """synth (small defaults, ``DEMO``) into OUT/sequence, then :func:`run_chain` on it."""
+    from .sequence import save_sequence
+    from .subject import make_subject
+    from .synth import generate_sequence
+
+    out = pathlib.Path(out)
+    seq_dir = out / "sequence"
+    t0 = time.perf_counter()
+    load0 = _loadavg()
+    if not (seq_dir / "sequence.json").exists():
+        seq = generate_sequence(make_subject(DEMO["subject"]), DEMO["sequence"], frames=frames or DEMO["frames"],
+                                resolution=resolution or DEMO["resolution"], seed=DEMO["seed"], device=device)
+        save_sequence(seq, seq_dir, overwrite=False)
+    synth_s = time.perf_counter() - t0
+    info = run_chain(seq_dir, out, preset=preset, iterations=iterations, device=device, track_iterations=track_iterations,
+                     export_resolution=export_resolution, extra_timings={"synth_s": synth_s})
+    info["load_average_start"] = load0
+    from .fileio import write_json
+
+    write_json(out / "run.json", info)
+    return info
+
+
+def format_ablation_table(rows: list[dict]) -> str:
+    from .evaluate import HEADLINE_KEYS
+
+    head = "| variant | " + " | ".join(label for _, label in HEADLINE_KEYS) + " |"
+    sep = "|---" * (len(HEADLINE_KEYS) + 1) + "|"
+    lines = [head, sep]
+    for r in rows:
+        vals = ["–" if r["metrics"].get(k) is None else f"{r['metrics'][k]:.2f}" for k, _ in HEADLINE_KEYS]
+        lines.append(f"| {r['variant']} | " + " | ".join(vals) + " |")
+    return "\n".join(lines)
+
+
+def run_fit_ablation(sequence_path, out, *, preset: str = "tiny", iterations: int | None = None, device: str = "cpu",
+                     tracked=None, gt_params: bool = False, export_resolution: int | None = None, variants=None,
+                     track_iterations: int | None = None) -> dict:
+    """Fit, export and evaluate every variant of ``ABLATIONS`` on one sequence (same parameters:
+    ``tracked``, else the tracker is run once into OUT/track unless ``gt_params``)."""
+    from .evaluate import evaluate_run, headline
+    from .export import export_run
+    from .fileio import atomic_path, write_json
+    from .train import FitConfig
+
+    out = pathlib.Path(out)
+    seq = _load_sequence(sequence_path)
+    if seq.ground_truth is None:
+        raise UserError("SEQ: the fit ablation needs a sequence with ground truth (a synthetic sequence)")
+    t_start = time.perf_counter()
+    load0 = _loadavg()
+    if tracked is None and not gt_params:
+        from .commands.track import _config
+        from .tracking_eval import track_sequence_to_folder
+
+        if not (out / "track" / "tracked_params.json").exists():
+            track_sequence_to_folder(seq, out / "track", config=_config("full", track_iterations), device=device,
+                                     source=str(sequence_path), video=False)
+        tracked = out / "track"
+    rows = []
+    names = variants or list(ABLATIONS)
+    for name in names:
+        if name not in ABLATIONS:
+            raise UserError(f"--variants: unknown {name!r}; choose from {', '.join(ABLATIONS)}")
+        overrides = dict(ABLATIONS[name], device=device)
+        if iterations is not None:
+            overrides["iterations"] = int(iterations)
+        config = FitConfig.preset_named(preset, **overrides)
+        run_dir = out / name
+        t0 = time.perf_counter()
+        print(f"fit-ablation: {name}", file=sys.stderr)
+        fit_sequence(sequence_path, run_dir, config, tracked=tracked, gt_params=gt_params, sequence=seq,
+                     resume=(run_dir / "checkpoints").exists())
+        export_run(run_dir, resolution=export_resolution or (96 if preset == "tiny" else 256), device=device)
+        metrics = evaluate_run(run_dir, seq, device=device, sequence_path=sequence_path)
+        rows.append({"variant": name, "metrics": headline(metrics), "seconds": time.perf_counter() - t0,
+                     "iterations": metrics["iteration"]})
+    table = format_ablation_table(rows)
+    result = {"format": "warpavatar.fit_ablation", "sequence": str(sequence_path), "preset": preset,
+              "iterations": rows[0]["iterations"] if rows else None, "params": "ground_truth" if gt_params else "tracked",
+              "device": device, "load_average_start": load0, "load_average_end": _loadavg(),
+              "seconds": time.perf_counter() - t_start, "rows": rows}
+    write_json(out / "ablation.json", result)
+    with atomic_path(out / "ablation.md") as tmp:
+        tmp.write_text(f"# Fit ablation on `{sequence_path}`\n\npreset {preset}, {result['iterations']} iterations, "
+                       f"parameters: {result['params']}, device {device}\n\n{table}\n\nPer-variant reports: "
+                       + ", ".join(f"[{r['variant']}]({r['variant']}/report.md)" for r in rows) + "\n")
+    result["table"] = table
+    return result

@@ -1,0 +1,705 @@
+"""Fitting a head avatar to a sequence: :class:`FitConfig` and :class:`Trainer`.
+
+A run folder (``RUN``) holds everything later steps need, so export and evaluation read the
+run alone (plus the ground-truth sequence for evaluation)::
+
+    RUN/fit_config.json        FitConfig, the AvatarConfig used, sequence path, parameter source
+    RUN/frames.npz             per-frame inputs the avatar was trained with (pose, expression,
+                               shape, translation, scale, hand vertices / faces) and cameras
+    RUN/checkpoints/ckpt_NNNNNN.pt   model + optimiser states + RNG states + iteration + history
+    RUN/model.pt               the final checkpoint (same content)
+    RUN/history.json           loss terms per iteration
+    RUN/loss_curve.png         the loss terms (log scale)
+    RUN/val/iter_NNNNNN.png    a validation frame: render | ground-truth image | |difference|
+
+Every file is written atomically (temporary name + rename), so an interrupted fit leaves only
+complete checkpoints and resume continues from the newest one with the saved RNG states:
+the losses after a resume equal those of an uninterrupted run (CPU, one thread).
+
+Parameters: the per-frame face / hand parameters come from the tracker
+(``tracked_params.json``), the sequence's initial estimates, or — clearly labelled, for
+upper-bound experiments only — the synthetic ground truth. The tracker's scale is about the
+root joint (``v = s (v_lbs − J_0) + J_0 + t``); the avatar's head model scales about the
+origin, so the translation handed to the avatar is ``t + (1 − s) J_0``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import pathlib
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .errors import UserError
+
+__all__ = [
+    "FitConfig",
+    "Trainer",
+    "FrameData",
+    "frame_data_from_params",
+    "resolve_params",
+    "load_run",
+    "latest_checkpoint",
+    "ProgressBar",
+    "cpu_threads",
+    "PARAM_SOURCES",
+]
+
+PARAM_SOURCES = ("tracked", "estimate", "ground_truth")
+
+
+@dataclass
+class FitConfig:
+    """How to fit the avatar (one field per knob; the avatar's own sizes live in AvatarConfig)."""
+
+    preset: str = "tiny"  # "tiny" (CPU, minutes) or "full" (GPU, the released sizes) AvatarConfig
+    iterations: int = 1000  # optimisation steps in total (a resume continues up to this count)
+    frames_per_step: int = 1  # frames drawn per step (each with config.rays_per_frame rays)
+    checkpoint_every: int = 100  # write checkpoints/ckpt_NNNNNN.pt every K iterations (and at the end)
+    keep_checkpoints: int = 2  # how many of the newest checkpoints to keep on disk
+    image_every: int = 100  # render the validation frame every K iterations (0: only at the end)
+    validation_frame: int | None = None  # frame index of the validation picture; None: the frame with most hand pixels
+    validation_size: int = 64  # longest side [px] of the validation render (the camera is rescaled)
+    seed: int = 0  # seeds the networks' initialisation and every random draw of the fit
+    device: str = "cpu"  # torch / Warp device: "cpu" or "cuda"
+    cpu_threads: int | None = 1  # torch threads on CPU while fitting (1 is ~20x faster on 2 cores); None: leave as is
+    use_prior: bool = True  # supervise the contact blendshapes N with the PCA prior (ablation: free offsets)
+    contact_loss: bool = True  # the L_contact term (ablation: off)
+    contact_net: bool = True  # the contact deformer B_N (ablation: off, B_N = 0 and frozen)
+    anchor_weight: float = 1.0  # weight of the template anchor mean|f_d| (normalised) at posed head-model vertices (0: off; see docs/fit.md)
+    anchor_samples: int = 256  # head-model vertices per frame and step for the anchor
+    params_source: str = "estimate"  # where the per-frame parameters came from: tracked / estimate / ground_truth
+    progress: bool = True  # draw a progress bar on stderr
+    avatar_overrides: dict = field(default_factory=dict)  # AvatarConfig fields to override (e.g. rays_per_frame)
+
+    @classmethod
+    def tiny(cls, **overrides) -> "FitConfig":
+        """CPU preset: the tiny avatar, 1000 steps of one frame (~2-4 min on a 2-core CPU at 64 px)."""
+        return dataclasses.replace(cls(preset="tiny", iterations=1000, checkpoint_every=250, image_every=250), **overrides)
+
+    @classmethod
+    def full(cls, **overrides) -> "FitConfig":
+        """GPU preset: the released network sizes, 2048 rays, 50k steps, pictures every 2500."""
+        base = cls(preset="full", iterations=50_000, checkpoint_every=2500, image_every=2500, validation_size=256,
+                   device="cuda", cpu_threads=None)
+        return dataclasses.replace(base, **overrides)
+
+    @classmethod
+    def preset_named(cls, name: str, **overrides) -> "FitConfig":
+        if name == "tiny":
+            return cls.tiny(**overrides)
+        if name == "full":
+            return cls.full(**overrides)
+        raise UserError(f"--preset: expected 'tiny' or 'full', got {name!r}")
+
+    def avatar_config(self, latent_count: int):
+        """The AvatarConfig of this fit (preset sizes, ablation switches, overrides)."""
+        from .avatar.config import AvatarConfig
+
+        base = AvatarConfig.tiny if self.preset == "tiny" else AvatarConfig.full
+        overrides = dict(self.avatar_overrides)
+        if not self.contact_loss:
+            overrides["contact_weight"] = 0.0
+        if not self.contact_net:
+            # B_N is identically zero: the contact and regulariser terms have nothing to move
+            overrides["contact_weight"] = 0.0
+            overrides["reg_weight"] = 0.0
+        return base(latent_count=int(latent_count), **overrides)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "FitConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in known})
+
+
+@contextlib.contextmanager
+def cpu_threads(count: int | None, device: str):
+    """Temporarily set torch's intra-op thread count (CPU only); restored afterwards."""
+    if count is None or not str(device).startswith("cpu"):
+        yield
+        return
+    old = torch.get_num_threads()
+    torch.set_num_threads(int(count))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+class ProgressBar:
+    """One-line progress on stderr: iteration, loss, it/s and ETA."""
+
+    def __init__(self, total: int, *, start: int = 0, label: str = "fit", stream=None, width: int = 24, enabled: bool = True):
+        self.total, self.start, self.label, self.width = int(total), int(start), label, width
+        self.stream = stream or sys.stderr
+        self.enabled = enabled
+        self.t0 = time.perf_counter()
+        self._last = 0.0
+
+    def update(self, i: int, loss: float, *, force: bool = False) -> None:
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if not force and now - self._last < 0.25 and i < self.total:
+            return
+        self._last = now
+        done = max(i - self.start, 0)
+        rate = done / max(now - self.t0, 1e-9)
+        eta = (self.total - i) / rate if rate > 0 else float("inf")
+        fill = int(self.width * i / max(self.total, 1))
+        eta_s = "--:--" if not math.isfinite(eta) else f"{int(eta) // 60:d}:{int(eta) % 60:02d}"
+        self.stream.write(f"\r{self.label} [{'#' * fill}{'.' * (self.width - fill)}] {i}/{self.total} "
+                          f"loss {loss:.4g} {rate:.2f} it/s ETA {eta_s}  ")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+# ------------------------------------------------------------------------------------------
+# per-frame inputs
+
+
+@dataclass
+class FrameData:
+    """Everything per frame the avatar needs, as host tensors (T frames, H x W images).
+
+    pose [T, 15] rad, expression [T, E], shape [T, S], translation [T, 3] m and scale [T] in the
+    head model's convention (scale about the origin, then translation); hand_vertices [T, Vh, 3]
+    world m (or None), hand_faces [Fh, 3], hand_canonical [Vh, 3] (the hand model's rest mesh);
+    cameras: T PinholeCameras; images [T, H, W, 3] float in [0, 1]; face_masks / hand_masks
+    [T, H, W] bool (or None when loaded from a run without images); names: T frame stems.
+    """
+
+    pose: torch.Tensor
+    expression: torch.Tensor
+    shape: torch.Tensor
+    translation: torch.Tensor
+    scale: torch.Tensor
+    hand_vertices: torch.Tensor | None
+    hand_faces: torch.Tensor | None
+    hand_canonical: torch.Tensor | None
+    cameras: list
+    names: list
+    hand_side: str = "right"
+    images: torch.Tensor | None = None
+    face_masks: torch.Tensor | None = None
+    hand_masks: torch.Tensor | None = None
+
+    @property
+    def frame_count(self) -> int:
+        return int(self.pose.shape[0])
+
+    def batch(self, indices, device, *, images: bool = True, cameras=None):
+        """A FrameBatch of the frames ``indices`` on ``device`` (images and masks when asked)."""
+        from .avatar.deformer import FrameBatch
+
+        idx = torch.as_tensor(indices, dtype=torch.long).reshape(-1)
+        cams = cameras if cameras is not None else [self.cameras[int(i)] for i in idx]
+        kw = {}
+        if images and self.images is not None:
+            kw["image"] = self.images[idx].to(device)
+            kw["face_mask"] = self.face_masks[idx].to(device)
+            kw["hand_mask"] = None if self.hand_masks is None else self.hand_masks[idx].to(device)
+        return FrameBatch(
+            frame_index=idx.to(device), cameras=[c.to(device=device) for c in cams], pose=self.pose[idx].to(device),
+            expression=self.expression[idx].to(device), shape=self.shape[idx].to(device),
+            translation=self.translation[idx].to(device), scale=self.scale[idx].to(device),
+            hand_vertices=None if self.hand_vertices is None else self.hand_vertices[idx].to(device), **kw,
+        )  # fmt: skip
+
+    def save(self, path) -> None:
+        """frames.npz (arrays) with the cameras as JSON inside."""
+        from .fileio import atomic_path
+
+        arrays = {k: getattr(self, k).numpy() for k in ("pose", "expression", "shape", "translation", "scale")}
+        if self.hand_vertices is not None:
+            arrays.update(hand_vertices=self.hand_vertices.numpy(), hand_faces=self.hand_faces.numpy(),
+                          hand_canonical=self.hand_canonical.numpy())
+        arrays["meta_json"] = np.array(json.dumps({"cameras": [c.to_dict() for c in self.cameras], "names": list(self.names),
+                                                   "hand_side": self.hand_side}))
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **arrays)
+
+    @classmethod
+    def load(cls, path) -> "FrameData":
+        from .camera import PinholeCamera
+
+        path = pathlib.Path(path)
+        if not path.exists():
+            raise UserError(f"{path}: missing (not a fit run folder?)")
+        with np.load(path) as z:
+            meta = json.loads(str(z["meta_json"]))
+            t = {k: torch.from_numpy(z[k].copy()) for k in z.files if k != "meta_json"}
+        return cls(
+            pose=t["pose"], expression=t["expression"], shape=t["shape"], translation=t["translation"], scale=t["scale"],
+            hand_vertices=t.get("hand_vertices"), hand_faces=t.get("hand_faces"), hand_canonical=t.get("hand_canonical"),
+            cameras=[PinholeCamera.from_dict(c) for c in meta["cameras"]], names=list(meta["names"]),
+            hand_side=meta.get("hand_side", "right"),
+        )  # fmt: skip
+
+
+def resolve_params(sequence, source: str, tracked=None) -> dict:
+    """The per-frame parameter dict (tracking layout, scales about the root) of ``source``.
+
+    source: "tracked" (``tracked``: a tracked_params.json or a folder holding one), "estimate"
+    (the sequence's initial estimates) or "ground_truth" (synthetic data only; an upper bound).
+    """
+    if source == "tracked":
+        from .tracking_eval import load_tracked_params
+
+        if tracked is None:
+            raise UserError("--tracked: needed for parameter source 'tracked'")
+        p = pathlib.Path(tracked)
+        if p.is_dir():
+            p = p / "tracked_params.json"
+        params = load_tracked_params(p)
+        if params["face"]["pose"].shape[0] != sequence.frame_count:
+            raise UserError(f"{p}: {params['face']['pose'].shape[0]} frames, the sequence has {sequence.frame_count}")
+        return params
+    if source == "estimate":
+        from .tracking import initial_params
+
+        return initial_params(sequence)
+    if source == "ground_truth":
+        gt = sequence.ground_truth
+        if gt is None:
+            raise UserError("--gt-params: the sequence has no ground truth")
+        face = {k: np.asarray(v, dtype=np.float64) for k, v in gt.face.items()}
+        hand = {k: np.asarray(v, dtype=np.float64) for k, v in gt.hand.items()}
+        face["scale"], hand["scale"] = 1.0, 1.0
+        return {"face": face, "hand": hand}
+    raise UserError(f"parameter source: expected one of {', '.join(PARAM_SOURCES)}, got {source!r}")
+
+
+def build_models(hand_side: str = "right"):
+    """The procedural head and hand (the models the tracker's parameters belong to)."""
+    from .models.procedural_hand import build_procedural_hand
+    from .models.procedural_head import build_procedural_head
+
+    return build_procedural_head(), build_procedural_hand(side=hand_side)
+
+
+def frame_data_from_params(sequence, params: dict, head, hand) -> FrameData:
+    """Convert a params dict (scales about the root joint) into the avatar's per-frame inputs."""
+    from .tracking import pose_models
+
+    T = sequence.frame_count
+    f = params["face"]
+    shape = torch.as_tensor(np.asarray(f["shape"]), dtype=torch.float32)[: head.shape_count]
+    shape_t = shape[None].expand(T, -1).contiguous()
+    with torch.no_grad():
+        rest = head(shape=shape[None], skinning="torch")
+        j0 = rest.joints[0, 0].float()  # the root joint does not move with the pose
+        s = float(f.get("scale", 1.0))
+        translation = torch.as_tensor(np.asarray(f["translation"]), dtype=torch.float32) + (1.0 - s) * j0
+        _, hand_out = pose_models(head, hand, params, skinning="torch")
+        hand_v = hand_out["vertices"].float().contiguous()
+        hshape = torch.as_tensor(np.asarray(params["hand"]["shape"]), dtype=torch.float32)[: hand.shape_count]
+        hand_rest = hand(shape=hshape[None], skinning="torch").vertices[0].float()
+    imgs = torch.from_numpy(np.ascontiguousarray(sequence.images)).float() / 255.0
+    from .tracking import hand_side_of
+
+    return FrameData(
+        pose=torch.as_tensor(np.asarray(f["pose"]), dtype=torch.float32),
+        expression=torch.as_tensor(np.asarray(f["expression"]), dtype=torch.float32),
+        shape=shape_t, translation=translation.contiguous(), scale=torch.full((T,), s, dtype=torch.float32),
+        hand_vertices=hand_v, hand_faces=hand.faces.long().clone(), hand_canonical=hand_rest,
+        cameras=list(sequence.cameras), names=list(sequence.frame_names), hand_side=hand_side_of(sequence),
+        images=imgs, face_masks=torch.from_numpy(np.asarray(sequence.face_masks, dtype=bool)),
+        hand_masks=None if sequence.hand_masks is None else torch.from_numpy(np.asarray(sequence.hand_masks, dtype=bool)),
+    )  # fmt: skip
+
+
+# ------------------------------------------------------------------------------------------
+# the avatar of a fit
+
+
+def build_avatar(config: FitConfig, frame_count: int, head, hand_faces, hand_canonical):
+    """The HeadAvatar of a fit (seeded; prior / contact network per the ablation switches)."""
+    from .avatar.model import HandAvatar, HeadAvatar
+
+    cfg = config.avatar_config(frame_count)
+    prior = None
+    if config.use_prior:
+        from .prior import load_default_prior
+
+        prior = load_default_prior()
+    torch.manual_seed(int(config.seed))
+    hand = None if hand_faces is None else HandAvatar(hand_faces, hand_canonical, cfg)
+    avatar = HeadAvatar(head, cfg, prior=prior, hand=hand)
+    if not config.contact_net:
+        # φ's output layer at zero and frozen: B_N = Σ φ_k N_k ≡ 0 and nothing in the contact deformer trains
+        with torch.no_grad():
+            last = avatar.contact.coefficient_net[-1]
+            last.weight.zero_()
+            last.bias.zero_()
+        for p in avatar.contact.parameters():
+            p.requires_grad_(False)
+    return avatar.to(config.device)
+
+
+def make_optimizers(avatar, config: FitConfig):
+    groups = avatar.parameter_groups()
+    lr = avatar.config.learning_rate
+    opts = [torch.optim.Adam(groups["main"], lr=lr)]
+    if config.contact_net:
+        opts.append(torch.optim.Adam(groups["contact"], lr=lr))
+    return opts
+
+
+def latest_checkpoint(run) -> pathlib.Path | None:
+    """The newest ``checkpoints/ckpt_NNNNNN.pt`` of a run folder (None: none)."""
+    files = sorted(pathlib.Path(run, "checkpoints").glob("ckpt_[0-9][0-9][0-9][0-9][0-9][0-9].pt"))
+    return files[-1] if files else None
+
+
+def _pick_validation_frame(data: FrameData) -> int:
+    if data.hand_masks is None:
+        return data.frame_count // 2
+    return int(data.hand_masks.flatten(1).sum(1).argmax())
+
+
+def _scaled_camera(cam, size: int):
+    """The camera at an image whose longest side is ``size`` pixels (same field of view)."""
+    from .camera import PinholeCamera
+
+    f = size / max(cam.width, cam.height)
+    if abs(f - 1.0) < 1e-9:
+        return cam
+    d = cam.to_dict()
+    w, h = max(1, round(cam.width * f)), max(1, round(cam.height * f))
+    fx, fy = w / cam.width, h / cam.height
+    d.update(width=w, height=h, fx=d["fx"] * fx, fy=d["fy"] * fy, cx=d["cx"] * fx, cy=d["cy"] * fy)
+    return PinholeCamera.from_dict(d)
+
+
+def render_frame(avatar, data: FrameData, index: int, *, device, camera=None, chunk: int = 4096) -> dict:
+    """Render every pixel of frame ``index`` (optionally through another camera of the same pose).
+
+    Returns numpy {"rgb" [H, W, 3] in [0, 1], "normal" [H, W, 3] world unit normals (0 off the
+    face), "label" [H, W] (0 background, 1 face, 2 hand), "depth" [H, W] ray length m (0 off)}.
+    """
+    from .avatar.model import RayBatch, sample_rays
+
+    frame = data.batch([index], device, images=False, cameras=None if camera is None else [camera])
+    cam = frame.cameras[0]
+    H, W = cam.height, cam.width
+    rays = sample_rays(frame)
+    state = avatar.prepare(frame)
+    rgb, nrm, lab, dep = [], [], [], []
+    for s in range(0, H * W, chunk):
+        sub = RayBatch(pixels=rays.pixels[:, s : s + chunk], origins=rays.origins[:, s : s + chunk],
+                       directions=rays.directions[:, s : s + chunk])
+        out = avatar.render_rays(state, sub)
+        face = out["label"] == 1
+        rgb.append(out["rgb"].detach())
+        nrm.append(torch.where(face[..., None], out["normals"].detach(), torch.zeros_like(out["normals"])))
+        lab.append(out["label"].detach())
+        dep.append(torch.where(face, out["face_t"].detach(), torch.zeros_like(out["face_t"])))
+    cat = lambda xs: torch.cat(xs, dim=1)[0].cpu().numpy()  # noqa: E731
+    return {"rgb": cat(rgb).reshape(H, W, 3).clip(0, 1), "normal": cat(nrm).reshape(H, W, 3),
+            "label": cat(lab).reshape(H, W), "depth": cat(dep).reshape(H, W)}
+
+
+def normal_image(normal: np.ndarray, camera) -> np.ndarray:
+    """World unit normals [H, W, 3] → a picture in the camera frame ((n + 1) / 2, white off-surface)."""
+    R = camera.R.detach().cpu().numpy().astype(np.float64) if hasattr(camera.R, "detach") else np.asarray(camera.R)
+    n_cam = normal @ R.T
+    # OpenCV camera (y down, z forward) → the usual normal-map colours (x right, y up, z toward the viewer)
+    n_vis = n_cam * np.array([1.0, -1.0, -1.0])
+    img = 0.5 * (n_vis + 1.0)
+    off = np.linalg.norm(normal, axis=-1) < 0.5
+    img[off] = 1.0
+    return img.clip(0, 1)
+
+
+# ------------------------------------------------------------------------------------------
+# the trainer
+
+
+class Trainer:
+    """Fit a HeadAvatar to the frames of a sequence, with checkpoints and resume.
+
+    Args:
+        data: :class:`FrameData` (with images and masks).
+        config: :class:`FitConfig`.
+        out: the run folder.
+        sequence_path: recorded in fit_config.json (export / evaluation read it from there).
+    """
+
+    def __init__(self, data: FrameData, config: FitConfig, out, *, sequence_path=None, head=None):
+        if config.device.startswith("cuda") and not torch.cuda.is_available():
+            raise UserError("--device: cuda requested but no CUDA device is available")
+        if config.iterations < 1:
+            raise UserError(f"--iterations: expected >= 1, got {config.iterations}")
+        self.data = data
+        self.config = config
+        self.out = pathlib.Path(out)
+        self.sequence_path = None if sequence_path is None else str(sequence_path)
+        self.head = head if head is not None else build_models(data.hand_side)[0]
+        self.avatar = build_avatar(config, data.frame_count, self.head, data.hand_faces, data.hand_canonical)
+        self.optimizers = make_optimizers(self.avatar, config)
+        self.generator = torch.Generator(device="cpu")
+        self.generator.manual_seed(int(config.seed) + 1)
+        self.iteration = 0
+        self.history: list[dict] = []
+        self.validation_frame = config.validation_frame if config.validation_frame is not None else _pick_validation_frame(data)
+        if not 0 <= self.validation_frame < data.frame_count:
+            raise UserError(f"validation_frame: expected 0..{data.frame_count - 1}, got {self.validation_frame}")
+        self.timings = {}
+
+    # ---- state --------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "format": "warpavatar.fit_checkpoint",
+            "iteration": self.iteration,
+            "model": self.avatar.state_dict(),
+            "optimizers": [o.state_dict() for o in self.optimizers],
+            "generator": self.generator.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+            "numpy_rng": np.random.get_state(),
+            "history": self.history,
+            "fit_config": self.config.to_dict(),
+            "avatar_config": dataclasses.asdict(self.avatar.config),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if state.get("format") != "warpavatar.fit_checkpoint":
+            raise UserError("checkpoint: not a warpavatar fit checkpoint")
+        self.avatar.load_state_dict(state["model"])
+        if len(state["optimizers"]) != len(self.optimizers):
+            raise UserError("checkpoint: optimiser count differs (was it made with other ablation switches?)")
+        for o, s in zip(self.optimizers, state["optimizers"]):
+            o.load_state_dict(s)
+        self.generator.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])
+        if state.get("cuda_rng") is not None and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(state["cuda_rng"])
+        np.random.set_state(state["numpy_rng"])
+        self.iteration = int(state["iteration"])
+        self.history = list(state["history"])
+
+    def save_checkpoint(self) -> pathlib.Path:
+        from .fileio import atomic_path
+
+        path = self.out / "checkpoints" / f"ckpt_{self.iteration:06d}.pt"
+        with atomic_path(path) as tmp:
+            torch.save(self.state_dict(), tmp)
+        files = sorted((self.out / "checkpoints").glob("ckpt_[0-9][0-9][0-9][0-9][0-9][0-9].pt"))
+        for old in files[: max(0, len(files) - max(1, self.config.keep_checkpoints))]:
+            old.unlink(missing_ok=True)
+        return path
+
+    def resume(self) -> bool:
+        """Load the newest checkpoint of the run folder; False when there is none."""
+        ckpt = latest_checkpoint(self.out)
+        if ckpt is None:
+            return False
+        self.load_state_dict(torch.load(ckpt, map_location=self.config.device, weights_only=False))
+        return True
+
+    # ---- outputs ------------------------------------------------------------------------------
+    def write_setup(self) -> None:
+        from .fileio import write_json
+
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.data.save(self.out / "frames.npz")
+        write_json(self.out / "fit_config.json", {
+            "format": "warpavatar.fit_run", "version": 1, "sequence": self.sequence_path,
+            "fit": self.config.to_dict(), "avatar": dataclasses.asdict(self.avatar.config),
+            "frame_count": self.data.frame_count, "frame_names": list(self.data.names),
+            "validation_frame": self.validation_frame,
+        })  # fmt: skip
+
+    def write_validation_image(self) -> pathlib.Path:
+        """render | ground truth | |difference| of the validation frame, at ``validation_size``."""
+        import cv2
+
+        from .fileio import write_png
+
+        i = self.validation_frame
+        cam = _scaled_camera(self.data.cameras[i], self.config.validation_size)
+        was_training = self.avatar.training
+        self.avatar.eval()
+        try:
+            r = render_frame(self.avatar, self.data, i, device=self.config.device, camera=cam)
+        finally:
+            self.avatar.train(was_training)
+        gt = self.data.images[i].numpy()
+        gt = cv2.resize(gt, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+        diff = np.abs(r["rgb"] - gt).mean(-1, keepdims=True).repeat(3, -1)
+        normals = normal_image(r["normal"], cam)
+        panel = np.concatenate([r["rgb"], gt, normals, diff.clip(0, 1)], axis=1)
+        path = self.out / "val" / f"iter_{self.iteration:06d}.png"
+        write_png(path, panel)
+        return path
+
+    def write_history(self) -> None:
+        from .fileio import write_json
+
+        write_json(self.out / "history.json", self.history)
+        write_loss_curve(self.out / "loss_curve.png", self.history)
+
+    # ---- the loop -----------------------------------------------------------------------------
+    def step(self) -> dict:
+        idx = torch.randint(self.data.frame_count, (self.config.frames_per_step,), generator=self.generator)
+        frame = self.data.batch(idx, self.config.device)
+        if self.config.anchor_weight > 0:
+            logs = self._anchored_step(frame)
+        else:
+            logs = self.avatar.training_step(frame, self.optimizers, generator=self.generator)
+        self.iteration += 1
+        logs = {"iteration": self.iteration, **logs}
+        self.history.append(logs)
+        return logs
+
+    def _anchored_step(self, frame) -> dict:
+        """HeadAvatar.training_step plus the template anchor: mean |f_d| (units of the
+        normalisation radius) at random vertices of the posed head-model mesh of the frame.
+
+        Why: silhouettes and colour of a near-frontal video leave the depth of the surface free
+        along the camera rays; on the synthetic sequences the tiny avatar's surface drifts
+        ~10 cm behind the true face within ~25 steps (mask + eikonal alone already do it), and
+        never returns. The tracked head model pins the surface to the right depth; its weight is
+        small against the photometric terms, which shape the details."""
+        av, cfg = self.avatar, self.config
+        for opt in self.optimizers:
+            opt.zero_grad(set_to_none=True)
+        terms = av.losses(frame, generator=self.generator)
+        state = av.prepare(frame)
+        V = state.head_vertices.shape[1]
+        ids = torch.randint(V, (int(cfg.anchor_samples),), generator=self.generator).to(state.head_vertices.device)
+        pts = state.head_vertices[:, ids].detach()
+        f = av.deformed_sdf(pts, state) / (state.scale * av.norm_radius)[:, None]
+        anchor = f.abs().mean()
+        total = terms["total"] + cfg.anchor_weight * anchor
+        total.backward()
+        for opt in self.optimizers:
+            opt.step()
+        logs = {k: float(v.detach()) for k, v in terms.items() if k != "total"}
+        logs["anchor"] = float(anchor.detach()) * cfg.anchor_weight
+        logs["total"] = float(total.detach())
+        return logs
+
+    def fit(self, *, resume: bool = False, stop_after: int | None = None) -> list[dict]:
+        """Train up to ``config.iterations`` (continuing a checkpoint with ``resume``).
+
+        ``stop_after``: stop after that many iterations of this call (used to test resume).
+        Returns the history (one dict of loss terms per iteration).
+        """
+        cfg = self.config
+        with cpu_threads(cfg.cpu_threads, cfg.device):
+            self.write_setup()
+            if resume and not self.resume():
+                print(f"fit: no checkpoint in {self.out / 'checkpoints'}; starting from iteration 0", file=sys.stderr)
+            bar = ProgressBar(cfg.iterations, start=self.iteration, enabled=cfg.progress)
+            t0 = time.perf_counter()
+            ran = 0
+            while self.iteration < cfg.iterations and (stop_after is None or ran < stop_after):
+                logs = self.step()
+                ran += 1
+                if not math.isfinite(logs["total"]):
+                    raise RuntimeError(f"fit: the loss became {logs['total']} at iteration {self.iteration}")
+                bar.update(self.iteration, logs["total"])
+                last = self.iteration == cfg.iterations
+                if cfg.checkpoint_every and (self.iteration % cfg.checkpoint_every == 0 or last):
+                    self.save_checkpoint()
+                    self.write_history()
+                if (cfg.image_every and self.iteration % cfg.image_every == 0) or last:
+                    self.write_validation_image()
+            bar.update(self.iteration, self.history[-1]["total"] if self.history else float("nan"), force=True)
+            bar.close()
+            self.timings["fit_s"] = time.perf_counter() - t0
+            self.timings["iterations_this_call"] = ran
+            if self.iteration >= cfg.iterations:
+                self.save_final()
+        return self.history
+
+    def save_final(self) -> None:
+        from .fileio import atomic_path
+
+        with atomic_path(self.out / "model.pt") as tmp:
+            torch.save(self.state_dict(), tmp)
+        self.write_history()
+
+
+def write_loss_curve(path, history: list[dict]) -> None:
+    """A PNG of every loss term per iteration (log scale, light smoothing)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .fileio import atomic_path
+
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+    if history:
+        keys = [k for k in history[0] if k != "iteration"]
+        its = np.array([h["iteration"] for h in history])
+        for k in keys:
+            y = np.array([abs(h.get(k, np.nan)) for h in history], dtype=np.float64)
+            if not np.any(y > 0):
+                continue
+            w = max(1, len(y) // 50)
+            ys = np.convolve(np.nan_to_num(y), np.ones(w) / w, mode="same") if w > 1 else y
+            ax.plot(its, np.maximum(ys, 1e-12), label=k, lw=2.0 if k == "total" else 1.0)
+        ax.set_yscale("log")
+        ax.legend(fontsize=7, ncol=2)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("weighted loss")
+    ax.set_title("avatar fit")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+
+
+# ------------------------------------------------------------------------------------------
+# reading a run back
+
+
+def load_run(run, *, device: str = "cpu", checkpoint=None):
+    """(avatar in eval mode, FrameData, run info dict) of a finished (or checkpointed) run folder."""
+    run = pathlib.Path(run)
+    if not run.is_dir():
+        raise UserError(f"RUN: {run} is not a folder")
+    info_path = run / "fit_config.json"
+    if not info_path.exists():
+        raise UserError(f"RUN: {run} has no fit_config.json (not a fit run folder)")
+    try:
+        info = json.loads(info_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise UserError(f"{info_path}: not valid JSON ({exc})") from None
+    if info.get("format") != "warpavatar.fit_run":
+        raise UserError(f"{info_path}: format: expected 'warpavatar.fit_run'")
+    ckpt = pathlib.Path(checkpoint) if checkpoint else (run / "model.pt" if (run / "model.pt").exists() else latest_checkpoint(run))
+    if ckpt is None or not ckpt.exists():
+        raise UserError(f"RUN: {run} has no model.pt or checkpoint (did the fit run?)")
+    data = FrameData.load(run / "frames.npz")
+    config = FitConfig.from_dict(info["fit"])
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise UserError("--device: cuda requested but no CUDA device is available")
+    config = dataclasses.replace(config, device=device)
+    head = build_models(data.hand_side)[0]
+    avatar = build_avatar(config, data.frame_count, head, data.hand_faces, data.hand_canonical)
+    state = torch.load(ckpt, map_location=device, weights_only=False)
+    avatar.load_state_dict(state["model"])
+    avatar.eval()
+    info["checkpoint"] = str(ckpt)
+    info["iteration"] = int(state["iteration"])
+    return avatar, data, info
