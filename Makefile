@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/warpavatar demo --out runs/demo
+	$(VENV)/bin/warpavatar run --synthetic-demo --out runs/demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -13,6 +13,9 @@ SMALL_ARGS = {
     "example_models.py": [],
     "example_mesh_sdf.py": ["--frames", "2", "--points", "2000"],
     "example_render.py": ["--resolution", "48"],
+    "example_tissue_press.py": ["--subdivisions", "2"],
+    "example_synth_track.py": ["--frames", "3", "--resolution", "40", "--iterations", "12"],
+    "example_avatar.py": ["--iterations", "10", "--track-iterations", "6", "--export-resolution", "24", "--resolution", "40"],
 }
 
 
