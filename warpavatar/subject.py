@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from .models.base import ParametricModel
+from .models.procedural_head import _smoothstep, _window  # the head model's smooth bumps
 
 __all__ = ["Subject", "make_subject", "SKIN_TONES", "HAIR_COLOURS"]
 
@@ -73,14 +74,6 @@ class Subject:
     skin_tone: tuple
 
 
-def _smoothstep(t):
-    t = np.clip(t, 0.0, 1.0)
-    return t * t * (3.0 - 2.0 * t)
-
-
-def _window(p, center, radii):
-    q2 = (((p - np.asarray(center)) / np.asarray(radii)) ** 2).sum(-1)
-    return np.clip(1.0 - q2, 0.0, None) ** 3
 
 
 def _vertex_normals(verts, faces):

@@ -43,6 +43,7 @@ import numpy as np
 import torch
 
 from .base import ParametricModel
+from .mano import MANO_JOINT_NAMES, hand_keypoints  # one joint order and keypoint assembly for both hands
 
 __all__ = [
     "HandModel",
@@ -57,14 +58,6 @@ __all__ = [
     "buried_vertex_fraction",
 ]
 
-MANO_JOINT_NAMES = [
-    "wrist",
-    "index1", "index2", "index3",
-    "middle1", "middle2", "middle3",
-    "pinky1", "pinky2", "pinky3",
-    "ring1", "ring2", "ring3",
-    "thumb1", "thumb2", "thumb3",
-]  # fmt: skip
 MANO_PARENTS = [-1, 0, 1, 2, 0, 4, 5, 0, 7, 8, 0, 10, 11, 0, 13, 14]
 
 # The mesh is constructed as the LEFT hand (thumb on +z); the right hand is its mirror image.
@@ -537,8 +530,6 @@ class HandModel(ParametricModel):
     def landmarks(self, vertices: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
         """OpenPose hand keypoints [B, 21, 3] (m): wrist, then thumb, index, middle, ring, pinky
         from base to tip; the 4th point of each finger is its fingertip vertex, the rest are joints."""
-        from .mano import hand_keypoints  # one assembly for MANO and the procedural hand
-
         return hand_keypoints(joints, vertices, self.fingertip_vertices)
 
 
