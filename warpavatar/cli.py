@@ -66,13 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .commands import COMMAND_MODULES
 
     for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(f"warpavatar.commands.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"warpavatar.commands.{name}":
-                raise
-            continue  # capability not built yet
-        module.register(sub)
+        importlib.import_module(f"warpavatar.commands.{name}").register(sub)
     return parser
 
 
