@@ -178,7 +178,7 @@ def mesh_metrics(
             vmask[region_gt.to(device).long()] = True
         region_faces = vmask[gf].any(1)  # [F_gt]
 
-    p_pts, p_face = _sample_surface(pv, pf, samples, generator)  # TODO(lead): share with ops.sampling
+    p_pts, p_face = _sample_surface(pv, pf, samples, generator)
     g_pts, g_face = _sample_surface(gv, gf, samples, generator)
     p_normals = _face_normals(pv, pf)
     g_normals = _face_normals(gv, gf)
@@ -242,20 +242,9 @@ def _face_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-20)
 
 
-# TODO(lead): share with ops.sampling
 def _sample_surface(vertices: torch.Tensor, faces: torch.Tensor, count: int, generator: torch.Generator | None):
-    """Area-uniform surface samples: (points [count, 3], face ids [count] long).
+    """Area-uniform surface samples: (points [count, 3], face ids [count] long)."""
+    from .sampling import interpolate_surface, sample_surface
 
-    A face is drawn with probability ∝ its area, then a uniform point in it by the square-root
-    barycentric map (u = 1 − √r₁, v = √r₁ (1 − r₂), w = √r₁ r₂).
-    """
-    a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
-    area = 0.5 * torch.cross(b - a, c - a, dim=-1).norm(dim=-1)
-    if not float(area.sum()) > 0:
-        raise ValueError("faces: the mesh has zero surface area, nothing to sample")
-    face = torch.multinomial(area.double(), count, replacement=True, generator=generator)
-    r = torch.rand((count, 2), device=vertices.device, dtype=vertices.dtype, generator=generator)
-    s = r[:, :1].sqrt()
-    u, v, w = 1.0 - s, s * (1.0 - r[:, 1:]), s * r[:, 1:]
-    points = u * a[face] + v * b[face] + w * c[face]
-    return points, face
+    face, bary = sample_surface(vertices, faces, count, generator=generator)
+    return interpolate_surface(vertices, faces, face, bary), face
