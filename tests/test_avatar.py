@@ -295,3 +295,77 @@ def test_losses_and_backward_on_device(head, device):
     terms = av.training_step(frame, av.make_optimizers(), generator=torch.Generator().manual_seed(0))
     assert all(math.isfinite(v) for v in terms.values()), terms
     assert terms["contact"] >= 0 and terms["total"] > 0
+
+
+def _fingertip_hand(av):
+    """A 'hand' whose small 'fingertip' ball dips ~4 mm into the initial sphere in front of the
+    face, its big 'palm' ball 6 cm in front, clear of the face: the penetrated area is ~1 % of
+    the hand's, like a finger pressing a cheek."""
+    surface_z = float(av.center[2]) + av.init_radius
+    tip, tip_f = _sphere_hand([0.0, float(av.center[1]), surface_z + 0.006], 0.01)
+    palm, palm_f = _sphere_hand([0.0, float(av.center[1]), surface_z + 0.08], 0.05)
+    return torch.cat([tip, palm]), torch.cat([tip_f, palm_f + tip.shape[0]])
+
+
+def test_contact_samples_find_a_small_penetration(head):
+    """Regression: uniform hand samples mostly missed a fingertip-sized penetration, so L_contact
+    was 0 on most steps while L_reg shrank B_N on every step (B_N stayed ~0 in fits)."""
+    torch.manual_seed(0)
+    cfg = AvatarConfig.tiny(contact_samples=64)
+    av0 = HeadAvatar(head, cfg)
+    verts, faces = _fingertip_hand(av0)
+    av = HeadAvatar(head, cfg, hand=HandAvatar(faces, verts, cfg))
+    frame = _frame(head, _camera(), hand_vertices=verts, image=False)
+    state = av.prepare(frame)
+    with torch.no_grad():
+        dense = av.hand.sample_surface(verts[None], 20000, torch.Generator().manual_seed(1))
+        inside_fraction = float((av.deformed_sdf(dense, state) < 0).float().mean())
+        kept = av.contact_samples(state, generator=torch.Generator().manual_seed(0))
+        kept_fraction = float((av.deformed_sdf(kept, state) < 0).float().mean())
+    assert kept.shape == (1, 64, 3)
+    assert 0.002 < inside_fraction < 0.08  # a small part of the hand is inside (init sphere ± ~1 cm)
+    # 8 candidates per kept sample: the kept set is (nearly) 8x richer in penetrating points
+    assert kept_fraction > 5 * inside_fraction
+    # kept samples lie on the hand mesh
+    assert float(av.hand.sdf(kept, verts[None]).abs().max()) < 1e-5
+
+    # a few contact-optimiser steps: gradients reach φ and N from the first step, B_N at the
+    # fingertip grows and L_contact drops
+    tip_canonical = state.canonical_vertices.new_tensor([[[0.0, float(av.center[1]), float(av.center[2]) + av.init_radius]]])
+    bn0 = float(av.contact_offsets(tip_canonical, state).detach().norm())
+    opt = torch.optim.Adam(av.parameter_groups()["contact"], lr=5e-3)
+    first = None
+    for step in range(8):
+        opt.zero_grad()
+        contact, reg = av.contact_terms(state, generator=torch.Generator().manual_seed(step))
+        (cfg.contact_weight * contact + cfg.reg_weight * reg).backward()
+        if first is None:
+            first = float(contact.detach())
+            assert max(float(p.grad.abs().max()) for p in av.contact.coefficient_net.parameters()) > 0
+            assert max(float(p.grad.abs().max()) for p in av.contact.blendshape_net.parameters()) > 0
+        opt.step()
+    last, _ = av.contact_terms(state, generator=torch.Generator().manual_seed(0))
+    assert first > 0 and float(last.detach()) < 0.5 * first
+    assert float(av.contact_offsets(tip_canonical, state).detach().norm()) > 3 * bn0
+
+
+def test_deformed_sdf_without_contact_ignores_the_contact_deformer(head):
+    """The fit's template anchor uses with_contact=False: it must neither see B_N nor push on it
+    (on the full surface it pulled the face back into the hand and drove B_N to ~0)."""
+    torch.manual_seed(0)
+    av = HeadAvatar(head, AvatarConfig.tiny())
+    with torch.no_grad():  # a clearly non-zero B_N
+        av.contact.coefficient_net[-1].bias.fill_(0.5)
+    frame = _frame(head, _camera(), image=False)
+    pts = head.v_template[None, ::97].float() * 1.02
+    full = av.deformed_sdf(pts, frame)
+    plain = av.deformed_sdf(pts, frame, with_contact=False)
+    plain.sum().backward()
+    assert all(p.grad is None or float(p.grad.abs().max()) == 0.0 for p in av.contact.parameters())
+    assert any(p.grad is not None and float(p.grad.abs().max()) > 0 for p in av.geometry.parameters())
+    with torch.no_grad():
+        av.contact.coefficient_net[-1].weight.zero_()
+        av.contact.coefficient_net[-1].bias.zero_()
+        zeroed = av.deformed_sdf(pts, frame)
+    assert torch.allclose(plain.detach(), zeroed, atol=1e-6)
+    assert float((full.detach() - plain.detach()).abs().max()) > 1e-4

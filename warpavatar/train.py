@@ -585,7 +585,10 @@ class Trainer:
         V = state.head_vertices.shape[1]
         ids = torch.randint(V, (int(cfg.anchor_samples),), generator=self.generator).to(state.head_vertices.device)
         pts = state.head_vertices[:, ids].detach()
-        f = av.deformed_sdf(pts, state) / (state.scale * av.norm_radius)[:, None]
+        # without B_N: the template is the untouched head; where the hand presses in, the
+        # anchor on the full surface pulled the face back into the hand (up to 5 mm deep on
+        # index_cheek) and its gradient drove the contact offsets B_N to ~0
+        f = av.deformed_sdf(pts, state, with_contact=False) / (state.scale * av.norm_radius)[:, None]
         anchor = f.abs().mean()
         total = terms["total"] + cfg.anchor_weight * anchor
         total.backward()

@@ -70,6 +70,12 @@ class AvatarConfig:
     lbs_jitter: float = 0.002  # std [m] of the normal jitter of those samples (points near the mesh)
     contact_weight: float = 1000.0  # L_contact = mean relu(-sdf) at hand-surface samples
     contact_samples: int = 1024  # hand-surface samples per frame for L_contact
+    # candidates per kept L_contact sample: the hand surface is drawn contact_candidates x
+    # contact_samples times, the face SDF evaluated there without gradients, and the
+    # contact_samples most penetrating candidates kept. Why: the penetrated part of the hand is
+    # ~0.5 % of its area, so uniform samples mostly miss it (L_contact = 0 on most steps) while
+    # L_reg shrinks B_N on every step; 1 = plain uniform samples
+    contact_candidates: int = 8
     reg_weight: float = 10.0  # L_reg = mean |B_N| on face samples outside the hand
     reg_margin: float = 0.0  # [m] face samples with hand SDF > margin count as "outside"
     eikonal_weight: float = 0.1  # |grad sdf| = 1 on canonical samples (released code's SDF variant)

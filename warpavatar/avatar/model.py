@@ -254,11 +254,13 @@ class HeadAvatar(nn.Module):
         params = {k: v.detach() for k, v in self.geometry.named_parameters()}
         return functional_call(self.geometry, params, (u,))
 
-    def canonicalize(self, points_d: torch.Tensor, state: FrameState, *, contact_only: bool = False) -> dict:
+    def canonicalize(self, points_d: torch.Tensor, state: FrameState, *, contact_only: bool = False,
+                     with_contact: bool = True) -> dict:
         """x_d [B, N, 3] world m -> x_c and the fields used on the way.
 
         With ``contact_only`` the deformation network runs without gradients, so the result
         depends on the trainable parameters only through B_N (the contact-only loss terms).
+        With ``with_contact`` False, B_N is left out (zero): the head without hand contact.
         Returns "x_c" [B, N, 3] m, "u_c" normalised, "E", "P", "W" (network outputs at x_d),
         "B_N" [B, N, 3] normalised and "A" [B, N, 3, 3] the blended skinning rotation.
         """
@@ -268,13 +270,16 @@ class HeadAvatar(nn.Module):
             E, P, W = self.deformer(u_p, state.condition)
             offsets = blend_offsets(state.expression, E, state.pose_features, P) * self.norm_radius
         x_c0 = inverse_deform(x_p, W, state.transforms, offsets)
-        B_N = self.contact.offsets(self.normalise(x_c0), state.frame_index)
+        if with_contact:
+            B_N = self.contact.offsets(self.normalise(x_c0), state.frame_index)
+        else:
+            B_N = torch.zeros_like(x_c0)
         x_c = x_c0 - B_N * self.norm_radius
         return {"x_c": x_c, "u_c": self.normalise(x_c), "E": E, "P": P, "W": W, "B_N": B_N,
                 "A": blended_rotation(W, state.transforms)}
 
-    def _deformed_sdf_normalised(self, points_d, state, *, contact_only=False):
-        c = self.canonicalize(points_d, state, contact_only=contact_only)
+    def _deformed_sdf_normalised(self, points_d, state, *, contact_only=False, with_contact=True):
+        c = self.canonicalize(points_d, state, contact_only=contact_only, with_contact=with_contact)
         f, feat = self._geometry(c["u_c"], frozen=contact_only)
         return f, feat, c
 
@@ -282,12 +287,13 @@ class HeadAvatar(nn.Module):
         size = max(1, self.config.chunk_size // max(1, points_d.shape[0]))
         return torch.cat([fn(points_d[:, i : i + size]) for i in range(0, points_d.shape[1], size)], dim=1)
 
-    def deformed_sdf(self, points_d: torch.Tensor, frame: FrameBatch | FrameState) -> torch.Tensor:
+    def deformed_sdf(self, points_d: torch.Tensor, frame: FrameBatch | FrameState, *, with_contact: bool = True) -> torch.Tensor:
         """Signed distance [m] (negative inside) of the deformed face at world points [B, N, 3]
-        (chunked; differentiable when grad mode is on). For marching-cubes export per frame."""
+        (chunked; differentiable when grad mode is on). For marching-cubes export per frame.
+        ``with_contact`` False: without the contact deformation B_N (the head as if untouched)."""
         state = self.prepare(frame)
         world = (state.scale * self.norm_radius)[:, None]
-        return self._chunked(lambda p: self._deformed_sdf_normalised(p, state)[0] * world, points_d)
+        return self._chunked(lambda p: self._deformed_sdf_normalised(p, state, with_contact=with_contact)[0] * world, points_d)
 
     def canonical_sdf(self, points_c: torch.Tensor) -> torch.Tensor:
         """Signed distance [m] of the canonical surface at canonical points [..., 3]."""
@@ -459,11 +465,31 @@ class HeadAvatar(nn.Module):
         else:
             with torch.no_grad():
                 outside = self.hand.sdf(face_points, hand_verts.float()) > cfg.reg_margin
-            hand_pts = self.hand.sample_surface(hand_verts.float().detach(), cfg.contact_samples, generator)
+            hand_pts = self.contact_samples(state, generator=generator)
             f_hand, _, _ = self._deformed_sdf_normalised(hand_pts, state, contact_only=True)
             contact = L.contact_loss(f_hand)
         reg = L.contact_regulariser(c["B_N"], outside)
         return contact, reg
+
+    def contact_samples(self, frame: FrameBatch | FrameState, *, generator=None) -> torch.Tensor:
+        """Hand-surface points [B, contact_samples, 3] m for L_contact, biased to the contact.
+
+        ``contact_candidates`` x ``contact_samples`` area-uniform candidates per frame; the
+        deformed face SDF is evaluated at them without gradients and the ``contact_samples``
+        with the lowest SDF (deepest inside the face, else nearest to it) are kept. Uniform
+        samples would mostly miss the penetrated part of the hand (a fingertip: ~0.5 % of its
+        area), leaving L_contact zero on most steps while L_reg shrinks B_N on every step."""
+        cfg = self.config
+        state = self.prepare(frame)
+        hand_verts = state.frame.hand_vertices.float().detach()
+        factor = max(1, int(cfg.contact_candidates))
+        pts = self.hand.sample_surface(hand_verts, cfg.contact_samples * factor, generator)
+        if factor == 1:
+            return pts
+        with torch.no_grad():
+            f = self._chunked(lambda p: self._deformed_sdf_normalised(p, state, contact_only=True)[0], pts)
+            keep = f.topk(cfg.contact_samples, dim=1, largest=False).indices
+        return torch.gather(pts, 1, keep[..., None].expand(-1, -1, 3))
 
     # ---- training ------------------------------------------------------------------------------
     def training_step(self, frame: FrameBatch, optimizers, *, generator=None) -> dict[str, float]:
