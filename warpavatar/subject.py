@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from .models.base import ParametricModel
-from .models.procedural_head import _smoothstep, _window  # the head model's smooth bumps
+from .models.procedural_head import _smoothstep, _vertex_normals, _window  # the head model's own helpers
 
 __all__ = ["Subject", "make_subject", "SKIN_TONES", "HAIR_COLOURS"]
 
@@ -74,14 +74,6 @@ class Subject:
     skin_tone: tuple
 
 
-
-
-def _vertex_normals(verts, faces):
-    fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
-    vn = np.zeros_like(verts)
-    for k in range(3):
-        np.add.at(vn, faces[:, k], fn)
-    return vn / np.linalg.norm(vn, axis=1, keepdims=True)
 
 
 def _value_noise(p, rng, *, octaves=3, base_freq=20.0):

@@ -37,6 +37,7 @@ import torch
 
 from .camera import PinholeCamera
 from .errors import UserError
+from .models.procedural_hand import vertex_normals
 from .sequence import GroundTruth, Sequence
 
 __all__ = [
@@ -145,12 +146,6 @@ def _smooth_path(rng, T: int, dims: int, *, keys: int = 3) -> np.ndarray:
     i = np.minimum(np.floor(u).astype(int), keys - 1)
     w = 0.5 - 0.5 * np.cos(np.pi * (u - i))
     return kv[i] * (1 - w)[:, None] + kv[i + 1] * w[:, None]
-
-
-def _vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    from .models.procedural_hand import vertex_normals
-
-    return vertex_normals(vertices, faces)
 
 
 # ------------------------------------------------------------------------------------------
@@ -534,8 +529,8 @@ def generate_sequence(
     t0 = time.perf_counter()
     camera = _camera(R)
     cameras = [camera] * T
-    face_n = _vertex_normals(face_v, head.faces)
-    hand_n = _vertex_normals(hand_v, hand.faces)
+    face_n = vertex_normals(face_v, head.faces)
+    hand_n = vertex_normals(hand_v, hand.faces)
     attrs = [torch.cat([subject.face_colors[None].expand(T, -1, -1), face_n], -1), torch.cat([subject.hand_colors[None].expand(T, -1, -1), hand_n], -1)]
     meshes = [(face_v.to(dev), head.faces.to(dev)), (hand_v.to(dev), hand.faces.to(dev))]
     with torch.no_grad():
