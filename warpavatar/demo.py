@@ -37,7 +37,8 @@ def place_hand_on_cheek(
     the region normal until its deepest vertex is ``touch_depth`` [m] inside the head surface.
     Returns (R, t, hand_vertices [V_h, 3]).
     """
-    from .ops.mesh_sdf import mesh_sdf
+    from .ops.mesh_sdf import MeshSequence
+    from .scenarios import offset_for_depth
 
     ids = head.region(region)
     centre = head_vertices[ids].mean(0)
@@ -51,21 +52,13 @@ def place_hand_on_cheek(
     with torch.no_grad():
         rest = hand(pose=hand_pose, skinning="warp").vertices[0]
     palm = rest[hand.region("palm")].mean(0)
-    rotated = (rest - palm) @ R.T
-    # start 5 cm out and slide in until the deepest point is touch_depth inside
-    start = centre + 0.05 * normal
-    lo, hi = 0.0, 0.08
-    faces = head.faces
-    for _ in range(30):  # bisection on the offset along −normal
-        mid = 0.5 * (lo + hi)
-        points = rotated + start - mid * normal
-        depth = -mesh_sdf(points, head_vertices, faces).sdf.min()
-        if depth > touch_depth:
-            hi = mid
-        else:
-            lo = mid
-    t = start - lo * normal - R @ palm
-    return R, t, rotated + start - lo * normal
+    placed = (rest - palm) @ R.T + centre  # palm centre on the region centroid
+    # slide along −normal (from outside) until the deepest hand vertex is touch_depth inside
+    verts = head_vertices.detach().to(torch.float32).contiguous()
+    faces = head.faces.to(verts.device)
+    s = offset_for_depth(placed.numpy(), (-normal).numpy(), touch_depth, verts, faces, MeshSequence(verts, faces))
+    shift = -float(s) * normal
+    return R, centre + shift - R @ palm, placed + shift
 
 
 def run_demo(*, out: str = "runs/demo", device: str = "cpu", resolution: int = 384) -> dict:

@@ -299,9 +299,10 @@ def hand_penetration_depth(hand_points, head_vertices, head_faces, *, meshes=Non
     return (-sdf.min(dim=1).values).double().cpu().numpy()
 
 
-def _offset_for_depth(points, direction, depth, head_vertices, head_faces, meshes, *, lo=-0.15, hi=0.04):
-    """Offset s [m] such that points + s·direction penetrate the head by ``depth`` (first
-    crossing from outside: a coarse scan, then bisection)."""
+def offset_for_depth(points, direction, depth, head_vertices, head_faces, meshes, *, lo=-0.15, hi=0.04):
+    """Offset s [m] such that points [N, 3] + s·direction penetrate the head by ``depth`` [m]
+    (first crossing from outside: a coarse scan over [lo, hi], then bisection). ``meshes`` is a
+    :class:`~warpavatar.ops.mesh_sdf.MeshSequence` holding ``head_vertices``."""
     ss = np.linspace(lo, hi, 77)  # 2.5 mm apart
     d = hand_penetration_depth(points[None] + ss[:, None, None] * direction, head_vertices, head_faces, meshes=meshes)
     above = np.nonzero(d >= depth)[0]
@@ -357,8 +358,8 @@ def scenario_hand_frames(params: ScenarioParams, head, hand, head_vertices=None,
     faces = torch.as_tensor(surf.faces, dtype=torch.int64, device=device)
     V_t = torch.as_tensor(V, dtype=torch.float32, device=device)  # one tensor for the BVH and every query: no refits
     meshes = MeshSequence(V_t, faces)
-    s_hover = _offset_for_depth(placed, d, -params.gap, V_t, faces, meshes)
-    s_press = _offset_for_depth(placed, d, params.depth, V_t, faces, meshes)
+    s_hover = offset_for_depth(placed, d, -params.gap, V_t, faces, meshes)
+    s_press = offset_for_depth(placed, d, params.depth, V_t, faces, meshes)
     frames, offsets = [], []
     for k in range(params.approach_frames + 1):
         s = s_hover + (s_press - s_hover) * k / max(params.approach_frames, 1)
@@ -371,7 +372,7 @@ def scenario_hand_frames(params: ScenarioParams, head, hand, head_vertices=None,
         t = _unit(t - (t @ n_t) * n_t) * params.slide_sign
         for k in range(1, params.slide_frames + 1):
             shifted = placed + (params.slide_length * k / params.slide_frames) * t
-            s = _offset_for_depth(shifted, d, params.depth, V_t, faces, meshes)
+            s = offset_for_depth(shifted, d, params.depth, V_t, faces, meshes)
             frames.append(shifted + s * d)
             offsets.append(s)
     for _ in range(params.hold_frames):
