@@ -31,6 +31,7 @@ __all__ = [
     "mesh_patch",
     "pin_skin_vertices",
     "smooth_vertex_field",
+    "smoothed_vertex_normals",
     "convex_curvature",
 ]
 
@@ -93,6 +94,13 @@ def smooth_vertex_field(values: np.ndarray, faces: np.ndarray, iterations: int, 
         mean = np.where(has.reshape(shape), s / np.maximum(deg, 1).reshape(shape), v)
         v = keep * v + (1.0 - keep) * mean
     return v
+
+
+def smoothed_vertex_normals(vertices: np.ndarray, faces: np.ndarray, iterations: int = 4) -> np.ndarray:
+    """Unit vertex normals [V, 3] smoothed over the mesh graph, so the skull offset and the
+    press directions follow the skin's overall shape rather than its facets."""
+    n = smooth_vertex_field(vertex_normals(vertices, faces), faces, iterations)
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
 def convex_curvature(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
@@ -208,8 +216,7 @@ def build_head_tissue(
         e, nu = head_tissue_stiffness(v, regions, faces=f)
         youngs_modulus = e if youngs_modulus is None else youngs_modulus
         poisson_ratio = nu if poisson_ratio is None else poisson_ratio
-    normals = smooth_vertex_field(vertex_normals(v, f), f, 4)
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    normals = smoothed_vertex_normals(v, f)
     return build_tissue_model(
         v, f, thickness=thickness, layers=layers, youngs_modulus=youngs_modulus,
         poisson_ratio=poisson_ratio, density=density, normals=normals, copies=copies, device=device,

@@ -74,13 +74,11 @@ class SimSettings:
 
 
 def _head_fields(vertices, faces, regions):
-    from .sims.head_tissue import head_tissue_stiffness, head_tissue_thickness, smooth_vertex_field
-    from .sims.tissue import vertex_normals
+    from .sims.head_tissue import head_tissue_stiffness, head_tissue_thickness, smoothed_vertex_normals
 
     thickness = head_tissue_thickness(vertices, regions, faces=faces)
     youngs, poisson = head_tissue_stiffness(vertices, regions, faces=faces)
-    normals = smooth_vertex_field(vertex_normals(vertices, faces), faces, 4)
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    normals = smoothed_vertex_normals(vertices, faces)
     return dict(thickness=thickness, youngs=youngs, poisson=poisson, normals=normals)
 
 

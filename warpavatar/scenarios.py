@@ -116,14 +116,6 @@ def _surface(head, vertices=None) -> HeadSurface:
     return HeadSurface.from_model(head, vertices)
 
 
-def _smooth_normals(vertices, faces) -> np.ndarray:
-    from .sims.head_tissue import smooth_vertex_field
-    from .sims.tissue import vertex_normals
-
-    n = smooth_vertex_field(vertex_normals(vertices, faces), faces, 4)
-    return n / np.linalg.norm(n, axis=1, keepdims=True)
-
-
 def _unit(v):
     return v / np.linalg.norm(v)
 
@@ -248,7 +240,9 @@ def sample_scenario(
         region = options[int(g.integers(len(options)))]
     elif region not in surf.regions:
         raise UserError(f"region: the head has no region {region!r}; known: {sorted(surf.regions)}")
-    normals = _smooth_normals(surf.vertices, surf.faces)
+    from .sims.head_tissue import smoothed_vertex_normals
+
+    normals = smoothed_vertex_normals(surf.vertices, surf.faces)
     cand = _candidates(kind, surf, region, normals)
     target = int(cand[g.integers(len(cand))])
     pose = _base_pose(kind, hand)
@@ -330,7 +324,9 @@ def scenario_hand_frames(params: ScenarioParams, head, hand, head_vertices=None,
 
     surf = _surface(head, head_vertices)
     V = surf.vertices
-    normals = _smooth_normals(V, surf.faces)
+    from .sims.head_tissue import smoothed_vertex_normals
+
+    normals = smoothed_vertex_normals(V, surf.faces)
     p_t = V[params.target_vertex]
     n_t = normals[params.target_vertex]
     up = np.array([0.0, 1.0, 0.0])
