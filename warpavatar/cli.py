@@ -31,9 +31,11 @@ def _cmd_model(args) -> None:
         f"components, {int(model.landmark_faces.shape[0])} landmarks, regions: {', '.join(sorted(model.regions)) or '-'}"
     )
     if args.out:
+        import torch
+
         from .fileio import write_mesh_ply
 
-        with __import__("torch").no_grad():
+        with torch.no_grad():
             out = model(skinning="torch")
         write_mesh_ply(args.out, out.vertices[0].numpy(), model.faces.numpy())
         print(f"wrote {args.out}")
