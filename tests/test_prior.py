@@ -135,6 +135,30 @@ def test_pca_recovers_low_rank_variance(tmp_path):
     assert back.n_samples == N
 
 
+def test_localized_prior_equals_pca_of_the_cut_data():
+    # full-rank prior (K = N − 1 components): restricting it to a vertex set must give exactly
+    # the PCA of the data cut to that set (an independent build_pca of the masked data)
+    rng = np.random.default_rng(1)
+    V, N = 30, 12
+    data = rng.normal(size=(N, V, 3)) * 1e-3
+    prior = build_pca(data, N - 1)
+    mask = np.zeros(V, dtype=bool)
+    mask[5:17] = True
+    local = prior.localized(mask)
+    cut = np.where(mask[None, :, None], data, 0.0)
+    ref = build_pca(cut, N - 1)
+    assert local.n_components == ref.n_components
+    np.testing.assert_allclose(local.explained_variance, ref.explained_variance, rtol=1e-4)
+    np.testing.assert_allclose(local.mean, ref.mean, atol=1e-7)
+    # same subspace (signs of components are arbitrary): the projectors agree
+    a = local.basis.reshape(local.n_components, -1).astype(np.float64)
+    b = ref.basis.reshape(ref.n_components, -1).astype(np.float64)
+    np.testing.assert_allclose(a.T @ a, b.T @ b, atol=1e-5)
+    assert np.all(local.basis[:, ~mask] == 0.0)
+    with pytest.raises(ValueError, match=r"mask: expected shape \[30\]"):
+        prior.localized(np.ones(7, dtype=bool))
+
+
 def test_decaf_importer(tmp_path):
     good = tmp_path / "deforms.npy"
     np.save(good, np.random.default_rng(0).normal(size=(3, 5023, 3)).astype(np.float32) * 1e-3)

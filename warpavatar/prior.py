@@ -415,6 +415,33 @@ class PcaPrior:
         return PcaPrior(self.mean, self.basis[:k], self.explained_variance[:k], self.explained_variance_ratio[:k],
                         self.total_variance, self.n_samples, self.source)
 
+    def localized(self, mask, n_components: int | None = None) -> "PcaPrior":
+        """The prior restricted to the vertices ``mask`` (bool [V]): zero mean and basis elsewhere.
+
+        Its basis is the eigen-decomposition of the prior's covariance restricted to those
+        vertices, Σ_SS = B_S diag(λ) B_Sᵀ — what a PCA of the same data cut to the vertex set S
+        gives, up to the prior's own truncation — so a contact deformation near S is expressed
+        without the components' energy at other contact sites. Computed from the K × K matrix
+        diag(√λ) B_S B_Sᵀ diag(√λ). ``n_components``: keep at most this many (default K)."""
+        m = np.asarray(mask, dtype=bool)
+        if m.shape != (self.vertex_count,):
+            raise ValueError(f"mask: expected shape [{self.vertex_count}], got {list(m.shape)}")
+        K = self.n_components
+        B = self.basis[:, m].reshape(K, -1).astype(np.float64)  # [K, 3|S|]
+        sq = np.sqrt(np.maximum(self.explained_variance.astype(np.float64), 0.0))
+        w, u = np.linalg.eigh(sq[:, None] * (B @ B.T) * sq[None, :])
+        w, u = w[::-1], u[:, ::-1]
+        keep = int(min(n_components or K, int((w > max(w[0], 0.0) * 1e-10).sum())))
+        if keep < 1:
+            raise UserError("mask: the prior has no variance on these vertices")
+        local = ((B.T * sq) @ u[:, :keep]) / np.sqrt(w[:keep])  # [3|S|, keep], orthonormal columns
+        basis = np.zeros((keep, self.vertex_count, 3), dtype=np.float32)
+        basis[:, m] = local.T.reshape(keep, -1, 3)
+        mean = np.where(m[:, None], self.mean, 0.0).astype(np.float32)
+        var = w[:keep]
+        return PcaPrior(mean, basis, var.astype(np.float32), (var / self.total_variance if self.total_variance > 0 else np.zeros(keep)).astype(np.float32),
+                        self.total_variance, self.n_samples, f"{self.source} (localised to {int(m.sum())} vertices)")
+
     def save(self, path) -> None:
         """.npz, float32 arrays: mean, basis, explained_variance, explained_variance_ratio,
         total_variance (scalar), n_samples (scalar), source (str)."""
