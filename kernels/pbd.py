@@ -25,7 +25,18 @@ __all__ = [
     "collide_particles_mesh",
     "update_velocities",
     "tet_volumes",
+    "FIXED_POINT_SCALE",
+    "copy_offset",
+    "gather_skin_surface",
+    "push_skin_from_hand_samples",
+    "apply_skin_push",
 ]
+
+# Fixed-point scale of the skin-push accumulators (units per metre; the sums are in m², scaled
+# by its square): integer atomic sums are exact and order independent, so the scatter from many
+# hand samples onto shared skin vertices stays bitwise deterministic on the GPU. A 2 cm push
+# adds 4.6e14 units: int64 holds ~10⁴ of them per vertex.
+FIXED_POINT_SCALE = wp.constant(float(2**30))
 
 
 @wp.kernel
@@ -239,6 +250,186 @@ def update_velocities(
     """v = (x_new − x_start) / dt, scaled by ``damping_factor`` ∈ [0, 1]."""
     tid = wp.tid()
     particle_qd[tid] = (q_new[tid] - q_start[tid]) * (damping_factor / dt)
+
+
+@wp.func
+def copy_offset(copy: int, grid: int, spacing: float):
+    """Where copy ``copy`` sits in the shared skin-surface BVH: the copies are laid out on a
+    ``grid``³ lattice ``spacing`` metres apart, so one BVH holds every copy's skin and a query
+    from copy c (shifted by the same offset) can only find copy c's triangles."""
+    return wp.vec3(float(copy % grid), float((copy // grid) % grid), float(copy // (grid * grid))) * spacing
+
+
+@wp.kernel
+def gather_skin_surface(
+    q: wp.array(dtype=wp.vec3),
+    skin_particle: wp.array(dtype=wp.int32),
+    skin_copy: wp.array(dtype=wp.int32),
+    grid: int,
+    spacing: float,
+    # outputs
+    points: wp.array(dtype=wp.vec3),
+):
+    """Skin vertex positions of all copies, each copy shifted by :func:`copy_offset`, as the
+    points of the shared skin ``wp.Mesh`` (refit afterwards)."""
+    i = wp.tid()
+    points[i] = q[skin_particle[i]] + copy_offset(skin_copy[i], grid, spacing)
+
+
+@wp.func
+def _barycentric(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
+    """Barycentric weights of p (a point of triangle abc) for a, b, c, clamped to [0, 1]."""
+    e0 = b - a
+    e1 = c - a
+    d = p - a
+    d00 = wp.dot(e0, e0)
+    d01 = wp.dot(e0, e1)
+    d11 = wp.dot(e1, e1)
+    d20 = wp.dot(d, e0)
+    d21 = wp.dot(d, e1)
+    den = d00 * d11 - d01 * d01
+    if den <= 0.0:
+        return wp.vec3(1.0 / 3.0, 1.0 / 3.0, 1.0 / 3.0)
+    wb = wp.clamp((d11 * d20 - d01 * d21) / den, 0.0, 1.0)
+    wc = wp.clamp((d00 * d21 - d01 * d20) / den, 0.0, 1.0)
+    wa = wp.max(0.0, 1.0 - wb - wc)
+    total = wa + wb + wc
+    return wp.vec3(wa, wb, wc) / total
+
+
+@wp.kernel
+def push_skin_from_hand_samples(
+    skin_mesh: wp.uint64,
+    skin_points: wp.array(dtype=wp.vec3),
+    skin_indices: wp.array(dtype=wp.int32),
+    skin_particle: wp.array(dtype=wp.int32),
+    particle_inv_mass: wp.array(dtype=float),
+    collider_ids: wp.array2d(dtype=wp.uint64),
+    sample_face: wp.array(dtype=wp.int32),
+    sample_uv: wp.array(dtype=wp.vec2),
+    box_lo: wp.vec3,
+    box_hi: wp.vec3,
+    q_start: wp.array(dtype=wp.vec3),
+    margin: float,
+    query_distance: float,
+    friction: float,
+    dt: float,
+    grid: int,
+    spacing: float,
+    # outputs
+    accumulator: wp.array2d(dtype=wp.int64),
+):
+    """Hand-surface samples push the skin TRIANGLES they are under (the complement of
+    :func:`collide_particles_mesh`, which keeps skin VERTICES out of the hand): without it a
+    finger narrower than the skin's triangles slips between the vertices and the skin tents.
+
+    Thread = (copy c, collider k, sample s), sample point p = the collider's surface point
+    (face, u, v), shifted to copy c's place in the shared skin BVH. If p is inside the skin (the
+    sign of the closest feature's pseudo-normal; the skin patch is open but its boundary is far
+    from the hand), the point-triangle constraint C = signed distance − margin >= 0, with the
+    hand point kinematic, moves vertex j of the closest triangle by w_j b_j C n / Σ w_i b_i²
+    (b: barycentric weights of the closest point, n: outward), and takes out the triangle point's
+    tangential slip against the hand surface up to ``friction`` × |C| (Coulomb). The moves go into
+    ``accumulator[skin vertex] = (Σ ω Δx, Σ ω)`` with ω = b |Δx|, in fixed point (m², see
+    FIXED_POINT_SCALE); :func:`apply_skin_push` moves the vertex by their ω-weighted mean.
+    Why weight by |Δx|: samples on the flank of a finger want less than the one under its tip;
+    a plain b-weighted mean then leaves the tip inside where it balances the tissue's restoring
+    force (measured on the 4 mm procedural skin, 8 mm index press: 0.7 mm left inside; with ω,
+    0.24 mm; taking the largest push instead overshoots the press depth by 2 mm). ``box_lo``/``box_hi``: the copy's
+    skin box grown by the query distance and room for deformation (unshifted)."""
+    tid = wp.tid()
+    S = sample_face.shape[0]
+    K = collider_ids.shape[1]
+    s = tid % S
+    k = (tid // S) % K
+    c = tid // (S * K)
+    mesh = collider_ids[c, k]
+    if mesh == wp.uint64(0):
+        return
+    uv = sample_uv[s]
+    p0 = wp.mesh_eval_position(mesh, sample_face[s], uv[0], uv[1])
+    # outside the skin's box (grown by the query distance): no skin within reach, and keeping the
+    # query inside the box is what stops it finding a neighbouring copy's skin
+    if p0[0] < box_lo[0] or p0[1] < box_lo[1] or p0[2] < box_lo[2] or p0[0] > box_hi[0] or p0[1] > box_hi[1] or p0[2] > box_hi[2]:
+        return
+    p = p0 + copy_offset(c, grid, spacing)
+    res = wp.mesh_query_point_sign_normal(skin_mesh, p, query_distance)
+    if not res.result:
+        return
+    f = res.face
+    j0 = skin_indices[3 * f]
+    j1 = skin_indices[3 * f + 1]
+    j2 = skin_indices[3 * f + 2]
+    x0 = skin_points[j0]
+    x1 = skin_points[j1]
+    x2 = skin_points[j2]
+    cp = wp.mesh_eval_position(skin_mesh, f, res.u, res.v)
+    delta = p - cp
+    dist = wp.length(delta)
+    sgn = wp.where(res.sign < 0.0, -1.0, 1.0)
+    n = wp.normalize(wp.cross(x1 - x0, x2 - x0))
+    if dist > 1.0e-9:
+        n = delta * (sgn / dist)
+    C = dist * sgn - margin
+    if C >= 0.0:
+        return
+    b = _barycentric(cp, x0, x1, x2)
+    w0 = particle_inv_mass[skin_particle[j0]]
+    w1 = particle_inv_mass[skin_particle[j1]]
+    w2 = particle_inv_mass[skin_particle[j2]]
+    den = w0 * b[0] * b[0] + w1 * b[1] * b[1] + w2 * b[2] * b[2]
+    if den <= 0.0:
+        return
+    # friction (as in collide_particles_mesh): the triangle's point under the sample should move
+    # with the hand surface; its tangential slip over the step is removed up to friction × |C|
+    slip = wp.vec3()
+    if friction > 0.0:
+        j0p = skin_particle[j0]
+        j1p = skin_particle[j1]
+        j2p = skin_particle[j2]
+        start = b[0] * q_start[j0p] + b[1] * q_start[j1p] + b[2] * q_start[j2p]
+        now = b[0] * x0 + b[1] * x1 + b[2] * x2 - copy_offset(c, grid, spacing)
+        rel = (now + C * n - start) - wp.mesh_eval_velocity(mesh, sample_face[s], uv[0], uv[1]) * dt
+        rel_t = rel - wp.dot(rel, n) * n
+        lt = wp.length(rel_t)
+        if lt > 0.0:
+            slip = rel_t * wp.min(1.0, friction * (-C) / lt)
+    for m in range(3):
+        j = j0
+        w = w0
+        if m == 1:
+            j = j1
+            w = w1
+        if m == 2:
+            j = j2
+            w = w2
+        bm = b[m]
+        if w > 0.0 and bm > 0.0:
+            dx = (w * bm / den) * (C * n - slip)  # Δx_j of this constraint (normal push, minus slip)
+            weight = bm * wp.length(dx)  # [m]: deeper pushes count more
+            scale = FIXED_POINT_SCALE * FIXED_POINT_SCALE  # weight·Δx is in m²
+            wp.atomic_add(accumulator, j, 0, wp.int64(wp.round(weight * dx[0] * scale)))
+            wp.atomic_add(accumulator, j, 1, wp.int64(wp.round(weight * dx[1] * scale)))
+            wp.atomic_add(accumulator, j, 2, wp.int64(wp.round(weight * dx[2] * scale)))
+            wp.atomic_add(accumulator, j, 3, wp.int64(wp.round(weight * scale)))
+
+
+@wp.kernel
+def apply_skin_push(
+    skin_particle: wp.array(dtype=wp.int32),
+    # outputs
+    accumulator: wp.array2d(dtype=wp.int64),
+    q: wp.array(dtype=wp.vec3),
+):
+    """Move each skin particle by the ω-weighted mean of its pushes
+    (:func:`push_skin_from_hand_samples`) and clear the accumulator."""
+    i = wp.tid()
+    weight = accumulator[i, 3]
+    total = wp.vec3(float(accumulator[i, 0]), float(accumulator[i, 1]), float(accumulator[i, 2]))
+    for m in range(4):
+        accumulator[i, m] = wp.int64(0)
+    if weight > wp.int64(0):
+        q[skin_particle[i]] = q[skin_particle[i]] + total * (1.0 / float(weight))
 
 
 @wp.kernel

@@ -6,13 +6,15 @@ One :meth:`SolverXPBD.step`:
    kinematic (skull) particles go to the head transform or to the explicit targets;
 2. reset the Lagrange multipliers, then ``iterations`` times: project the stable Neo-Hookean tet
    constraints (coupled deviatoric + hydrostatic 2×2 solve per tet) colour by colour, then push
-   particles out of the hand colliders (contact margin, optional Coulomb friction against the
-   hand surface motion);
+   hand-surface samples out of the skin triangles (when ``hand_samples`` are given: the skin of
+   every copy sits in one shared, refitted BVH), then push particles out of the hand colliders
+   (contact margin, optional Coulomb friction against the hand surface motion);
 3. v = (x − x_start) / dt, damped by ``max(0, 1 − damping · dt)``.
 
 Determinism: the tet sweep is Gauss-Seidel over a graph colouring (tets of one colour share no
-free particle) and contacts write only their own particle, so no step uses atomics and results
-are bitwise reproducible on CPU and GPU for a given input. On CPU, where Warp runs a launch's
+free particle), particle contacts write only their own particle, and the hand-sample pushes onto
+shared skin vertices are summed with integer (fixed-point) atomics, which are exact and order
+independent; so results are bitwise reproducible on CPU and GPU for a given input. On CPU, where Warp runs a launch's
 threads serially, all colours go in one launch (identical result, far fewer launches); on GPU one
 launch per colour. Copies never share particles, so a batched model gives per copy exactly the
 result of a single-copy model.
@@ -24,7 +26,7 @@ import numpy as np
 import warp as wp
 
 from ..kernels import pbd
-from .tissue import HandCollider, TissueControl, TissueModel, TissueState
+from .tissue import HandCollider, HandSurfaceSamples, TissueControl, TissueModel, TissueState, hand_surface_samples
 
 __all__ = ["SolverXPBD", "simulate_press"]
 
@@ -45,6 +47,10 @@ class SolverXPBD:
         winding_number: inside test by winding number (open hand meshes; colliders must be built
             with ``winding_number=True``) instead of angle-weighted normals.
         color_launches: one launch per colour even on CPU (on GPU always).
+        hand_samples: :class:`~warpavatar.sims.tissue.HandSurfaceSamples` of the colliders' mesh
+            (every collider must share those faces): these points of the hand push the skin
+            triangles they get under, so a finger cannot slip between skin vertices. None: only
+            skin vertices collide (a coarse skin then tents around a narrow finger).
     """
 
     def __init__(
@@ -59,6 +65,7 @@ class SolverXPBD:
         query_distance: float = 0.02,
         winding_number: bool = False,
         color_launches: bool | None = None,
+        hand_samples: HandSurfaceSamples | None = None,
     ):
         if iterations < 1:
             raise ValueError(f"iterations: expected >= 1, got {iterations}")
@@ -77,6 +84,61 @@ class SolverXPBD:
         self._q_start = wp.zeros(model.particle_count, dtype=wp.vec3, device=device)
         self._lambda = wp.zeros(model.tet_count, dtype=wp.vec2, device=device)
         self._no_targets = wp.zeros(1, dtype=wp.vec3, device=device)
+        self._skin = None if hand_samples is None or hand_samples.count == 0 else self._build_skin_surface(hand_samples)
+
+    def _build_skin_surface(self, samples: HandSurfaceSamples) -> dict:
+        """The shared skin BVH of all copies (copy c shifted by ``pbd.copy_offset``) and the
+        hand-sample arrays. The spacing keeps every copy's skin box, grown by the query distance
+        and room for deformation, apart from the next copy's."""
+        m = self.model
+        dev = m.device
+        C, V, P0 = m.copies, m.skin_vertex_count, m.particles_per_copy
+        rest = m.particle_q_np[:V].astype(np.float64)
+        grow = self.query_distance + 0.05
+        lo, hi = rest.min(0) - grow, rest.max(0) + grow
+        spacing = float((hi - lo).max() + 2.0 * self.query_distance + 0.01)
+        grid = int(np.ceil(C ** (1.0 / 3.0) - 1e-9))
+        while grid**3 < C:
+            grid += 1
+        copies = np.repeat(np.arange(C, dtype=np.int32), V)
+        particle = (copies * P0 + np.tile(np.arange(V, dtype=np.int32), C)).astype(np.int32)
+        faces = (np.asarray(m.skin_faces, dtype=np.int64)[None] + (np.arange(C) * V)[:, None, None]).reshape(-1)
+        skin = dict(
+            grid=grid,
+            spacing=spacing,
+            lo=wp.vec3(*lo.tolist()),
+            hi=wp.vec3(*hi.tolist()),
+            particle=wp.array(particle, dtype=wp.int32, device=dev),
+            copy=wp.array(copies, dtype=wp.int32, device=dev),
+            points=wp.zeros(C * V, dtype=wp.vec3, device=dev),
+            indices=wp.array(faces.astype(np.int32), dtype=wp.int32, device=dev),
+            accumulator=wp.zeros((C * V, 4), dtype=wp.int64, device=dev),
+            sample_face=wp.array(samples.face, dtype=wp.int32, device=dev),
+            sample_uv=wp.array(samples.uv, dtype=wp.vec2, device=dev),
+            samples=samples.count,
+        )
+        wp.launch(pbd.gather_skin_surface, dim=C * V, inputs=[m.particle_q, skin["particle"], skin["copy"], grid, spacing],
+                  outputs=[skin["points"]], device=dev)
+        skin["mesh"] = wp.Mesh(points=skin["points"], indices=skin["indices"])
+        return skin
+
+    def _push_skin_from_hand(self, q: wp.array, control: TissueControl, dt: float) -> None:
+        m, sk, dev = self.model, self._skin, self.model.device
+        n_skin = m.copies * m.skin_vertex_count
+        wp.launch(pbd.gather_skin_surface, dim=n_skin, inputs=[q, sk["particle"], sk["copy"], sk["grid"], sk["spacing"]],
+                  outputs=[sk["points"]], device=dev)
+        sk["mesh"].refit()
+        K = control.collider_ids.shape[1]
+        wp.launch(
+            pbd.push_skin_from_hand_samples,
+            dim=m.copies * K * sk["samples"],
+            inputs=[sk["mesh"].id, sk["points"], sk["indices"], sk["particle"], m.particle_inv_mass, control.collider_ids,
+                    sk["sample_face"], sk["sample_uv"], sk["lo"], sk["hi"], self._q_start, self.contact_margin,
+                    self.query_distance, self.friction, dt, sk["grid"], sk["spacing"]],
+            outputs=[sk["accumulator"]],
+            device=dev,
+        )
+        wp.launch(pbd.apply_skin_push, dim=n_skin, inputs=[sk["particle"]], outputs=[sk["accumulator"], q], device=dev)
 
     def step(self, state_in: TissueState, state_out: TissueState, control: TissueControl | None, dt: float) -> None:
         """Advance ``state_in`` by ``dt`` [s] into ``state_out`` (may be the same object)."""
@@ -128,6 +190,8 @@ class SolverXPBD:
                     outputs=[q, self._lambda],
                     device=dev,
                 )
+            if has_colliders and self._skin is not None:
+                self._push_skin_from_hand(q, control, dt)
             if has_colliders:
                 wp.launch(
                     pbd.collide_particles_mesh,
@@ -169,6 +233,7 @@ def simulate_press(
     friction: float = 0.5,
     contact_margin: float = 2.0e-4,
     winding_number: bool = False,
+    hand_sample_spacing: float | None = 0.002,
     state: TissueState | None = None,
 ) -> np.ndarray:
     """Quasi-static skin response to a kinematic hand, frame by frame.
@@ -186,6 +251,8 @@ def simulate_press(
         hand_faces: [Fh, 3] int, wound outward.
         substeps, iterations, dt: solver steps per frame, sweeps per step, step length [s].
         settle_steps, settle_tolerance: extra steps per frame and the stop criterion [m].
+        hand_sample_spacing: [m] spacing of the hand-surface samples that push skin triangles
+            (:func:`~warpavatar.sims.tissue.hand_surface_samples`); None: skin vertices only.
         friction, contact_margin, winding_number: see :class:`SolverXPBD`. Friction defaults to
             0.5 (finger on skin): without it a finger tip pressing a vertex of a coarse skin can
             make the vertex slip around the tip instead of denting.
@@ -207,6 +274,7 @@ def simulate_press(
         contact_margin=contact_margin,
         friction=friction,
         winding_number=winding_number,
+        hand_samples=None if hand_sample_spacing is None else hand_surface_samples(frames[0, 0], hand_faces, spacing=hand_sample_spacing),
     )
     control = model.control()
     hands = []

@@ -35,6 +35,8 @@ __all__ = [
     "TissueState",
     "TissueControl",
     "HandCollider",
+    "HandSurfaceSamples",
+    "hand_surface_samples",
     "build_tissue_model",
     "vertex_normals",
     "lame_parameters",
@@ -167,6 +169,41 @@ class HandCollider:
         self._points.assign(vertices)
         self.mesh.refit()
         self._host_points = vertices.copy()
+
+
+@dataclass
+class HandSurfaceSamples:
+    """Points on a hand mesh given by triangle and barycentric coordinates, so they follow the
+    mesh as it moves: ``face`` int32 [S], ``uv`` float32 [S, 2] (Warp's ``mesh_eval_position``
+    (face, u, v) convention). Shared by every collider built on the same faces."""
+
+    face: np.ndarray
+    uv: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return int(len(self.face))
+
+
+def hand_surface_samples(vertices, faces, *, spacing: float = 0.002) -> HandSurfaceSamples:
+    """Samples covering every triangle of a hand mesh at most ``spacing`` [m] apart along its
+    edges (a barycentric lattice of n = ceil(longest edge / spacing) steps per triangle,
+    corners and edges included)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    if spacing <= 0:
+        raise ValueError(f"spacing: expected > 0, got {spacing}")
+    edges = np.stack([np.linalg.norm(v[f[:, a]] - v[f[:, b]], axis=1) for a, b in ((0, 1), (1, 2), (2, 0))], 1)
+    steps = np.maximum(1, np.ceil(edges.max(1) / spacing)).astype(np.int64)
+    face_ids, uvs = [], []
+    for n in np.unique(steps):
+        ids = np.nonzero(steps == n)[0]
+        i, j = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
+        keep = (i + j) <= n
+        lattice = np.stack([i[keep], j[keep]], 1).astype(np.float64) / n  # [L, 2]
+        face_ids.append(np.repeat(ids, len(lattice)))
+        uvs.append(np.tile(lattice, (len(ids), 1)))
+    return HandSurfaceSamples(np.concatenate(face_ids).astype(np.int32), np.concatenate(uvs).astype(np.float32))
 
 
 @dataclass

@@ -151,11 +151,32 @@ def test_press_displacement_is_local(press, head):
     assert mag.max() > 0.007  # the touched vertex follows the finger ~8 mm in
     assert dist[np.argmax(mag)] < 0.01
     assert mag[dist > 0.04].max() < 5e-4
-    # neighbours (one edge, ~11 mm, away) are dragged along by the elastic coupling, and less
-    # than the touched vertex: the bonded 1 cm layer confines the dent to about its thickness
+    # neighbours (one edge, ~11 mm, away) go down too: the finger pushes the triangles between
+    # them and the touched vertex (hand-sample contact), and the tissue couples them; less than
+    # the touched vertex, which sits under the finger tip
     ring = (dist > 0.005) & (dist < 0.015)
     assert ring.sum() == 5
-    assert mag[ring].min() > 1e-4 and mag[ring].mean() > 2e-4 and mag[ring].max() < 0.5 * mag.max()
+    assert mag[ring].min() > 1e-3 and mag[ring].max() < mag.max()
+
+
+def _finger_cut_depth(skin_points, skin_faces, finger_vertices, finger_faces):
+    """Deepest point of the finger's surface inside the deformed skin [m] (trimesh, dense samples)."""
+    f = trimesh.Trimesh(finger_vertices, finger_faces, process=False)
+    pts = np.concatenate([f.vertices, trimesh.sample.sample_surface_even(f, 3000, seed=0)[0]])
+    skin = trimesh.Trimesh(skin_points, skin_faces, process=False)
+    return max(0.0, float(trimesh.proximity.signed_distance(skin, pts).max()))  # trimesh: positive inside
+
+
+def test_finger_does_not_cut_the_skin(press, head, finger, model):
+    V = model.skin_vertex_count
+    assert _finger_cut_depth(press["q"][:V], head.faces, press["pressed"], finger.faces) <= 5e-4
+    # the check has teeth: with skin vertices alone colliding, the 8 mm finger sinks between the
+    # 11 mm skin triangles
+    hover, _ = finger_at(head, finger, 0, -0.002)
+    state = model.state()
+    simulate_press(model, [hover, press["pressed"]], finger.faces, substeps=8, iterations=10, dt=0.01, friction=0.5,
+                   state=state, hand_sample_spacing=None)
+    assert _finger_cut_depth(state.particle_q.numpy()[:V], head.faces, press["pressed"], finger.faces) > 1e-3
 
 
 def test_press_preserves_volume(press, model):
