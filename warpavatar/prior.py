@@ -292,7 +292,7 @@ def generate_prior_dataset(
             completed events; ``config["complete"]`` is False).
         progress: callback(done_events, total_events, seconds) after each batch.
     """
-    from .scenarios import SCENARIO_KINDS, HeadSurface, scenario_hand_frames
+    from .scenarios import SCENARIO_KINDS, HeadSurface, scenario_hand_frames_many
 
     if events < 1:
         raise UserError(f"events: expected >= 1, got {events}")
@@ -332,9 +332,8 @@ def generate_prior_dataset(
         # the approach frames are collinear and the hold frames repeat the last one: simulating
         # hover → press (→ slide frames) follows the same path with far fewer settle phases
         trajectories = []
-        for i in members:
+        for i, frames in zip(members, scenario_hand_frames_many([params[i] for i in members], surf, hand, device=device)):
             p = params[i]
-            frames = scenario_hand_frames(p, surf, hand, device=device)
             trajectories.append(frames[[0] + list(range(p.press_frame, p.press_frame + p.slide_frames + 1))])
         T = max(len(t) for t in trajectories)
         trajectories = [np.concatenate([t, np.repeat(t[-1:], T - len(t), 0)]) for t in trajectories]  # pad: hold

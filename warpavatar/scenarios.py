@@ -31,6 +31,9 @@ __all__ = [
     "HeadSurface",
     "sample_scenario",
     "scenario_hand_frames",
+    "scenario_hand_frames_many",
+    "offset_for_depth",
+    "offsets_for_depth",
     "hand_penetration_depth",
 ]
 
@@ -156,10 +159,12 @@ def _base_pose(kind: str, hand) -> np.ndarray:
     return pose
 
 
-def _hand_vertices(hand, pose) -> tuple[np.ndarray, np.ndarray]:
+def _hand_vertices(hand, poses) -> tuple[np.ndarray, np.ndarray]:
+    """Posed hand vertices [E, Vh, 3] and joints [E, J, 3] (hand frame, m) of poses [E, 48], in
+    one batched forward."""
     with torch.no_grad():
-        out = hand(pose=torch.as_tensor(np.asarray(pose), dtype=torch.float32)[None], skinning="torch")
-    return out.vertices[0].double().numpy(), out.joints[0].double().numpy()
+        out = hand(pose=torch.as_tensor(np.asarray(poses), dtype=torch.float32).reshape(-1, 48), skinning="torch")
+    return out.vertices.double().numpy(), out.joints.double().numpy()
 
 
 def _contact_geometry(kind: str, hand, verts, joints):
@@ -274,42 +279,352 @@ def sample_scenario(
 
 # -- trajectories ----------------------------------------------------------------------------
 
+_SCAN_OFFSETS = 77  # coarse scan samples over [lo, hi] (2.5 mm apart for the default range)
+_BISECTION_STEPS = 14  # (b − a) = 2.5 mm / 2¹⁴ ≈ 0.15 µm, far below the simulator's resolution
+_QUERY_POINTS = 1 << 22  # query points per mesh_sdf launch: bounds its buffers (~60 B a point)
+_FULL_RADIUS = 1.0  # search radius [m] of an unrestricted penetration query
+_RADIUS_MARGIN = 0.005  # slack [m] on the restricted search radius of the depth search
+# slack [m] on the Lipschitz bounds of the depth search: far above the float32 rounding of the
+# points and distances (~1e-8 m at head scale), far below anything the search resolves
+_LIPSCHITZ_SLACK = 1.0e-6
+
+
+def _signed_distance(points: torch.Tensor, V_t, faces, meshes, max_distance: float) -> torch.Tensor:
+    """Signed distance [m] [S, N] float64 (negative inside) of points [S, N, 3] (any float dtype,
+    on the meshes' device) to the head held by ``meshes``, in launches of at most
+    ``_QUERY_POINTS`` points."""
+    from .ops.mesh_sdf import mesh_sdf
+
+    per = max(1, _QUERY_POINTS // max(1, int(points.shape[1])))
+    out = []
+    with torch.no_grad():
+        for c in range(0, int(points.shape[0]), per):
+            sdf = mesh_sdf(points[c : c + per].to(torch.float32), V_t, faces, meshes=meshes, max_distance=max_distance).sdf
+            out.append(sdf.double())
+    return torch.cat(out) if out else torch.zeros((0, int(points.shape[1])), dtype=torch.float64, device=points.device)
+
+
+def _penetration(points: torch.Tensor, V_t, faces, meshes, max_distance: float) -> torch.Tensor:
+    """Deepest penetration [m] (max over points of −sdf) of each point set [S, N, 3]: [S] float64."""
+    return -_signed_distance(points, V_t, faces, meshes, max_distance).min(dim=1).values
+
 
 def hand_penetration_depth(hand_points, head_vertices, head_faces, *, meshes=None) -> np.ndarray:
     """Deepest penetration [m] of points into the (rest) head, per frame: max over points of
     −signed distance (negative: the points are that far outside). ``hand_points`` [K, N, 3]."""
-    from .ops.mesh_sdf import mesh_sdf
+    from .ops.mesh_sdf import MeshSequence
 
     pts = torch.as_tensor(np.asarray(hand_points), dtype=torch.float32)
     if pts.ndim == 2:
         pts = pts[None]
-    if meshes is not None:
-        pts = pts.to(meshes.device)
     # pass tensors through unchanged so a given MeshSequence recognises them and skips the refit
     verts = head_vertices if torch.is_tensor(head_vertices) else torch.as_tensor(np.asarray(head_vertices), dtype=torch.float32)
     faces = head_faces if torch.is_tensor(head_faces) else torch.as_tensor(np.asarray(head_faces), dtype=torch.int64)
-    with torch.no_grad():
-        sdf = mesh_sdf(pts, verts, faces, meshes=meshes, max_distance=1.0).sdf
-    return (-sdf.min(dim=1).values).double().cpu().numpy()
+    if meshes is None:
+        meshes = MeshSequence(verts, faces)
+    return _penetration(pts.to(meshes.device), verts, faces, meshes, _FULL_RADIUS).cpu().numpy()
 
 
-def offset_for_depth(points, direction, depth, head_vertices, head_faces, meshes, *, lo=-0.15, hi=0.04):
+def _is_closed_surface(faces) -> bool:
+    """Whether the triangles close up consistently: every directed edge occurs once and so does
+    its reverse. Then the winding-number sign flips only on the surface and the signed distance
+    is 1-Lipschitz in the query point (on an open mesh it jumps across the holes' caps)."""
+    f = np.asarray(torch.as_tensor(faces).cpu().numpy(), dtype=np.int64)
+    e = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    n = int(f.max()) + 1
+    key = e[:, 0] * n + e[:, 1]
+    return len(np.unique(key)) == len(key) and bool(np.isin(e[:, 1] * n + e[:, 0], key).all())
+
+
+def _depth_search(points, directions, job_set, job_depth, V_t, faces, meshes, *, lo, hi, job_names=None, closed=None) -> np.ndarray:
+    """Offsets s [J] [m] such that point set ``job_set[j]`` moved by s·direction penetrates the
+    head by ``job_depth[j]`` [m]: the first crossing from outside of a scan of ``_SCAN_OFFSETS``
+    samples over [lo, hi], then ``_BISECTION_STEPS`` bisection steps, all jobs together (each scan
+    round and each bisection step is one mesh query).
+
+    points [S, N, 3] and directions [S, 3]: float64 tensors on the meshes' device; job_set [J]
+    long, job_depth [J] float64 (jobs of one set share its scan). ``job_names[j]`` prefixes job
+    j's error message (an unplaceable job raises ValueError). ``closed``: whether the head is a
+    closed surface (default: checked from ``faces``).
+
+    On an open head every scan sample is queried in one launch and every query searches the
+    full radius. On a closed head the signed distance is 1-Lipschitz, so a point moves its
+    penetration by at most ``reach`` (the sample step times the direction's length) per sample,
+    and the same crossings and bisection decisions come from far fewer and cheaper queries:
+
+    * scan: a sample at penetration p rules out the next ⌈(depth − p)/reach⌉ − 1 samples, so
+      each round queries every set's next sample that could reach its shallowest uncrossed depth;
+    * radius: a point farther than r from the skin reads "r outside", which decides "penetration
+      ≥ depth" exactly for −r < depth unless some point is deeper than r. Before a job's first
+      crossing the previous sample is shallower than its depth, so no point is deeper than
+      depth + reach < r at any queried sample or bisection midpoint; only sample 0, having no
+      predecessor, is queried at the full radius;
+    * bisection: a point whose penetration at the bracket's outer end plus reach stays below the
+      depth cannot decide any midpoint's comparison and is dropped.
+    """
+    dev = points.device
+    S, N, J = int(points.shape[0]), int(points.shape[1]), int(job_set.shape[0])
+    K = _SCAN_OFFSETS
+    closed = _is_closed_surface(faces) if closed is None else bool(closed)
+    ss = torch.as_tensor(np.linspace(lo, hi, K), dtype=torch.float64, device=dev)
+    reach = (float(ss[1] - ss[0]) * directions.norm(dim=1)).clamp(min=1e-12)  # [S]
+    radius = _FULL_RADIUS
+    if closed:
+        bound = torch.maximum(-job_depth, job_depth + reach[job_set]).max()
+        radius = min(_FULL_RADIUS, float(bound) + _RADIUS_MARGIN)
+    window = 1 if closed else K  # samples per set per scan round
+    steps = torch.arange(window, device=dev)
+
+    # 1. scan: crossing[j] = first sample at or beyond job j's depth (−1: none so far)
+    crossing = torch.full((J,), -1, dtype=torch.int64, device=dev)
+    next_sample = torch.zeros(S, dtype=torch.int64, device=dev)
+    row_of = torch.empty(S, dtype=torch.int64, device=dev)
+    uncrossed = torch.ones(J, dtype=torch.bool, device=dev)
+    first_round = True
+    while True:
+        need = torch.full((S,), float("inf"), dtype=torch.float64, device=dev)  # shallowest uncrossed depth
+        need.scatter_reduce_(0, job_set[uncrossed], job_depth[uncrossed], "amin")
+        active = torch.nonzero(torch.isfinite(need) & (next_sample < K)).flatten()
+        if active.numel() == 0:
+            break
+        A = int(active.numel())
+        row_of[active] = torch.arange(A, device=dev)
+        idx = next_sample[active, None] + steps  # [A, window]
+        valid = idx < K
+        offsets = ss[idx.clamp(max=K - 1)]
+        per = max(1, _QUERY_POINTS // (window * N))  # sets per launch
+        pen = torch.cat([
+            _penetration(
+                (points[active[c : c + per], None] + offsets[c : c + per, :, None, None] * directions[active[c : c + per], None, None]).reshape(-1, N, 3),
+                V_t, faces, meshes, _FULL_RADIUS if first_round else radius,
+            ).view(-1, window)
+            for c in range(0, A, per)
+        ])
+        pen = torch.where(valid, pen, torch.full_like(pen, -float("inf")))
+        first_round = False
+        in_round = torch.zeros(S, dtype=torch.bool, device=dev)
+        in_round[active] = True
+        jobs = torch.nonzero(uncrossed & in_round[job_set]).flatten()
+        rows = row_of[job_set[jobs]]
+        hit = pen[rows] >= job_depth[jobs, None]  # [Ja, window]
+        has = hit.any(dim=1)
+        first_hit = torch.argmax(hit.to(torch.int32), dim=1)
+        crossing[jobs[has]] = idx[rows[has], first_hit[has]]
+        uncrossed[jobs[has]] = False
+        jump = torch.ones(A, dtype=torch.int64, device=dev)
+        if closed:
+            need.fill_(float("inf"))
+            need.scatter_reduce_(0, job_set[uncrossed], job_depth[uncrossed], "amin")
+            gain = (need[active] - pen[:, -1] - _LIPSCHITZ_SLACK) / reach[active]
+            jump = torch.ceil(gain.clamp(min=1.0, max=float(K))).to(torch.int64)
+        next_sample[active] = idx[:, -1] + jump
+    bad = torch.nonzero(crossing <= 0).flatten()
+    if bad.numel():
+        j = int(bad[0])
+        s = int(job_set[j])
+        full = _penetration(points[s][None] + ss[:, None, None] * directions[s], V_t, faces, meshes, _FULL_RADIUS)
+        name = "" if job_names is None else job_names[j]
+        raise ValueError(
+            f"{name}could not place the hand at depth {float(job_depth[j]) * 1000:.2f} mm "
+            f"(scan depths {float(full.min()) * 1000:.1f}..{float(full.max()) * 1000:.1f} mm)"
+        )
+
+    # 2. bisection of [a, b] = the samples around the crossing, all jobs per query
+    a, b = ss[crossing - 1], ss[crossing]
+    P, D = points[job_set], directions[job_set][:, None]
+    if closed:
+        outer = -_signed_distance(P + a[:, None, None] * D, V_t, faces, meshes, radius)  # [J, N]
+        keep = outer + reach[job_set, None] >= job_depth[:, None] - _LIPSCHITZ_SLACK
+        count = keep.sum(dim=1)  # >= 1: the deepest point at b is kept
+        order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, : int(count.max())]
+        # pad with a kept point of the same set: a duplicate leaves the max unchanged
+        order = torch.where(torch.arange(order.shape[1], device=dev) < count[:, None], order, order[:, :1])
+        P = torch.gather(P, 1, order[..., None].expand(-1, -1, 3))
+    for _ in range(_BISECTION_STEPS):
+        m = 0.5 * (a + b)
+        inside = _penetration(P + m[:, None, None] * D, V_t, faces, meshes, radius) >= job_depth
+        b = torch.where(inside, m, b)
+        a = torch.where(inside, a, m)
+    return (0.5 * (a + b)).cpu().numpy()
+
+
+def _head_tensors(head_vertices, head_faces, meshes):
+    """(vertices, faces) as tensors on the meshes' device (the given tensors when they already
+    are: a MeshSequence recognises the very tensor it holds and skips the refit)."""
+    dev = meshes.device
+    verts = head_vertices if torch.is_tensor(head_vertices) else torch.as_tensor(np.asarray(head_vertices), dtype=torch.float32, device=dev)
+    faces = head_faces if torch.is_tensor(head_faces) else torch.as_tensor(np.asarray(head_faces), dtype=torch.int64, device=dev)
+    return verts, faces
+
+
+def offsets_for_depth(points, directions, depths, head_vertices, head_faces, meshes, *, lo=-0.15, hi=0.04) -> np.ndarray:
+    """Offsets s [m] such that each point set + s·direction penetrates the head by ``depths`` [m]
+    (first crossing from outside: a coarse scan over [lo, hi], then bisection), for all sets at
+    once: one mesh query for every scan, then one per bisection step.
+
+    points: [E, N, 3] [m], or a list of E arrays [N_e, 3]. directions: [E, 3] (or [3] for all).
+    depths: [E] (one per set) or [E, D] (D depths per set, sharing its scan). Returns [E] or
+    [E, D]. ``meshes``: a :class:`~warpavatar.ops.mesh_sdf.MeshSequence` holding
+    ``head_vertices``. Raises ValueError naming the set and the depth it cannot be placed at."""
+    if isinstance(points, (list, tuple)):
+        sets = [np.asarray(p, dtype=np.float64).reshape(-1, 3) for p in points]
+        if not sets or min(len(p) for p in sets) == 0:
+            raise ValueError("points: expected a non-empty list of non-empty arrays [N_e, 3]")
+        n = max(len(p) for p in sets)
+        # pad with copies of a set's own point: the max over the set is unchanged
+        points = np.stack([np.concatenate([p, np.repeat(p[:1], n - len(p), 0)]) for p in sets])
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 3 or points.shape[2] != 3 or points.shape[1] == 0:
+        raise ValueError(f"points: expected shape [E, N, 3] with N >= 1, got {list(points.shape)}")
+    E = points.shape[0]
+    directions = np.array(np.broadcast_to(np.asarray(directions, dtype=np.float64), (E, 3)))
+    depths = np.asarray(depths, dtype=np.float64)
+    if depths.ndim not in (1, 2) or depths.shape[0] != E:
+        raise ValueError(f"depths: expected shape [{E}] or [{E}, D], got {list(depths.shape)}")
+    per_set = depths.reshape(E, -1)
+    dev = meshes.device
+    verts, faces = _head_tensors(head_vertices, head_faces, meshes)
+    job_set = np.repeat(np.arange(E), per_set.shape[1])
+    out = _depth_search(
+        torch.as_tensor(points, device=dev),
+        torch.as_tensor(directions, device=dev),
+        torch.as_tensor(job_set, device=dev),
+        torch.as_tensor(per_set.reshape(-1), device=dev),
+        verts, faces, meshes, lo=lo, hi=hi,
+        job_names=[f"point set {e}: " for e in job_set],
+    )
+    return out.reshape(depths.shape)
+
+
+def offset_for_depth(points, direction, depth, head_vertices, head_faces, meshes, *, lo=-0.15, hi=0.04) -> float:
     """Offset s [m] such that points [N, 3] + s·direction penetrate the head by ``depth`` [m]
     (first crossing from outside: a coarse scan over [lo, hi], then bisection). ``meshes`` is a
-    :class:`~warpavatar.ops.mesh_sdf.MeshSequence` holding ``head_vertices``."""
-    ss = np.linspace(lo, hi, 77)  # 2.5 mm apart
-    d = hand_penetration_depth(points[None] + ss[:, None, None] * direction, head_vertices, head_faces, meshes=meshes)
-    above = np.nonzero(d >= depth)[0]
-    if len(above) == 0 or above[0] == 0:
-        raise ValueError(f"could not place the hand at depth {depth * 1000:.2f} mm (scan depths {d.min() * 1000:.1f}..{d.max() * 1000:.1f} mm)")
-    a, b = ss[above[0] - 1], ss[above[0]]
-    for _ in range(14):  # (b − a) = 2.5 mm / 2¹⁴ ≈ 0.15 µm, far below the simulator's resolution
-        m = 0.5 * (a + b)
-        if hand_penetration_depth(points + m * direction, head_vertices, head_faces, meshes=meshes)[0] >= depth:
-            b = m
-        else:
-            a = m
-    return 0.5 * (a + b)
+    :class:`~warpavatar.ops.mesh_sdf.MeshSequence` holding ``head_vertices``. One set of
+    :func:`offsets_for_depth`."""
+    dev = meshes.device
+    verts, faces = _head_tensors(head_vertices, head_faces, meshes)
+    out = _depth_search(
+        torch.as_tensor(np.asarray(points, dtype=np.float64).reshape(1, -1, 3), device=dev),
+        torch.as_tensor(np.asarray(direction, dtype=np.float64).reshape(1, 3), device=dev),
+        torch.zeros(1, dtype=torch.int64, device=dev),
+        torch.tensor([float(depth)], dtype=torch.float64, device=dev),
+        verts, faces, meshes, lo=lo, hi=hi,
+    )
+    return float(out[0])
+
+
+# per-event geometry (numpy, head frame) shared by the single and the batched entry points
+
+_UP = np.array([0.0, 1.0, 0.0])
+
+
+def _approach_direction(params: ScenarioParams, n_t) -> np.ndarray:
+    """Unit approach direction (inward) at a target of smoothed normal ``n_t``, tilted."""
+    base_dir = _unit(0.3 * -n_t + _UP) if params.kind == "chin_rest" else -n_t  # chin_rest: mostly upward
+    tangent = _frame(base_dir, _UP)
+    axis = np.cos(params.tilt_azimuth) * tangent[:, 1] + np.sin(params.tilt_azimuth) * tangent[:, 2]
+    return _rodrigues(axis, params.tilt) @ base_dir
+
+
+def _scene_secondary(kind: str, hand, p_t) -> np.ndarray:
+    """The head-frame direction the hand's secondary axis turns toward."""
+    if kind in ("index_poke", "two_finger_press", "palm_cheek"):
+        return _UP  # pokes and presses: the back of the hand up; palm_cheek: fingers up the face
+    if kind == "chin_rest":  # fingers across, wrist on the hand's side
+        return np.array([1.0 if getattr(hand, "side", "right") == "right" else -1.0, 0.0, 0.0])
+    return np.array([0.0, -0.11, 0.08]) - p_t  # jaw_slide: fingers along the jaw line, toward the chin
+
+
+def _slide_tangent(params: ScenarioParams, p_t, n_t) -> np.ndarray:
+    """Unit slide direction along the jaw line: toward the ear (or back toward the chin)."""
+    ear = np.array([np.sign(p_t[0]) * 0.07, -0.01, -0.01])
+    t = ear - p_t
+    return _unit(t - (t @ n_t) * n_t) * params.slide_sign
+
+
+def _place_event(params: ScenarioParams, surf: HeadSurface, normals, hand, verts, joints):
+    """(hand vertices with the contact point on the target vertex [Vh, 3], approach direction [3],
+    rotation [3, 3], slid copies [slide_frames, Vh, 3]) of one event; ``verts``/``joints`` the
+    posed hand in its own frame."""
+    p_t = surf.vertices[params.target_vertex]
+    n_t = normals[params.target_vertex]
+    d = _approach_direction(params, n_t)
+    # hand orientation: hand direction a_h → d, hand secondary → scene secondary, then the roll
+    c_h, a_h, s_h = _contact_geometry(params.kind, hand, verts, joints)
+    R = _rodrigues(d, params.roll) @ _frame(d, _scene_secondary(params.kind, hand, p_t)) @ _frame(a_h, s_h).T
+    placed = (verts - c_h) @ R.T + p_t
+    slid = np.zeros((0,) + placed.shape)
+    if params.slide_frames:
+        t = _slide_tangent(params, p_t, n_t)
+        slid = np.stack([placed + (params.slide_length * k / params.slide_frames) * t for k in range(1, params.slide_frames + 1)])
+    return placed, d, R, slid
+
+
+def _event_frames(params: ScenarioParams, placed, d, slid, s_hover, s_press, s_slide):
+    """Frames [frames, Vh, 3] float32 and per-frame offsets of one event from its searched offsets."""
+    frames, offsets = [], []
+    for k in range(params.approach_frames + 1):
+        s = s_hover + (s_press - s_hover) * k / max(params.approach_frames, 1)
+        frames.append(placed + s * d)
+        offsets.append(s)
+    for shifted, s in zip(slid, s_slide):
+        frames.append(shifted + s * d)
+        offsets.append(s)
+    for _ in range(params.hold_frames):
+        frames.append(frames[-1].copy())
+        offsets.append(offsets[-1])
+    return np.stack(frames).astype(np.float32), np.array(offsets)
+
+
+def scenario_hand_frames_many(params_list, head, hand, head_vertices=None, *, device="cpu", return_info: bool = False):
+    """Hand vertices [frames_e, Vh, 3] (head frame, metres) of each event in ``params_list``: the
+    frames of :func:`scenario_hand_frames` for every event, computed together (the head's normals
+    and BVH once, one batched hand forward, one mesh query for all coarse scans, then one per
+    bisection step). Returns a list (and with ``return_info`` a list of info dicts as well).
+    Raises ValueError naming the event and the depth when an event cannot be placed."""
+    from .ops.mesh_sdf import MeshSequence
+    from .sims.head_tissue import smoothed_vertex_normals
+
+    params_list = list(params_list)
+    if not params_list:
+        return ([], []) if return_info else []
+    surf = _surface(head, head_vertices)
+    normals = smoothed_vertex_normals(surf.vertices, surf.faces)
+    verts, joints = _hand_vertices(hand, np.stack([np.asarray(p.pose, dtype=np.float64) for p in params_list]))
+    placements = [_place_event(p, surf, normals, hand, v, j) for p, v, j in zip(params_list, verts, joints)]
+    # point sets: each event's placed hand (hover and press search it), then its slid copies
+    sets, dirs, job_set, job_depth, names = [], [], [], [], []
+    for i, (p, (placed, d, _, slid)) in enumerate(zip(params_list, placements)):
+        base = len(sets)
+        sets.append(placed)
+        dirs.append(d)
+        job_set += [base, base]
+        job_depth += [-p.gap, p.depth]
+        names += [f"event {i} ({p.kind}, hover): ", f"event {i} ({p.kind}, press): "]
+        for k, shifted in enumerate(slid, 1):
+            job_set.append(len(sets))
+            job_depth.append(p.depth)
+            names.append(f"event {i} ({p.kind}, slide frame {k}): ")
+            sets.append(shifted)
+            dirs.append(d)
+    V_t = torch.as_tensor(surf.vertices, dtype=torch.float32, device=device)  # one tensor for the BVH and every query: no refits
+    faces = torch.as_tensor(surf.faces, dtype=torch.int64, device=device)
+    meshes = MeshSequence(V_t, faces)
+    offsets = _depth_search(
+        torch.as_tensor(np.stack(sets), device=device),
+        torch.as_tensor(np.stack(dirs), device=device),
+        torch.as_tensor(job_set, dtype=torch.int64, device=device),
+        torch.as_tensor(job_depth, dtype=torch.float64, device=device),
+        V_t, faces, meshes, lo=-0.15, hi=0.04, job_names=names,
+    )
+    out, infos, j = [], [], 0
+    for p, (placed, d, R, slid) in zip(params_list, placements):
+        n = 2 + len(slid)
+        frames, offs = _event_frames(p, placed, d, slid, offsets[j], offsets[j + 1], offsets[j + 2 : j + n])
+        j += n
+        out.append(frames)
+        infos.append({"direction": d, "rotation": R, "offsets": offs})
+    return (out, infos) if return_info else out
 
 
 def scenario_hand_frames(params: ScenarioParams, head, hand, head_vertices=None, *, return_info: bool = False, device="cpu"):
@@ -319,62 +634,7 @@ def scenario_hand_frames(params: ScenarioParams, head, hand, head_vertices=None,
     template). Frame 0 hovers ``gap`` outside, frame ``press_frame`` penetrates the rest head by
     ``depth``; jaw_slide then slides ``slide_length`` along the jaw line at the same depth; the last
     ``hold_frames`` repeat the final pose. With ``return_info`` also a dict (approach direction,
-    rotation, per-frame offsets). ``device``: where the depth queries run (cuda for big batches)."""
-    from .ops.mesh_sdf import MeshSequence
-
-    surf = _surface(head, head_vertices)
-    V = surf.vertices
-    from .sims.head_tissue import smoothed_vertex_normals
-
-    normals = smoothed_vertex_normals(V, surf.faces)
-    p_t = V[params.target_vertex]
-    n_t = normals[params.target_vertex]
-    up = np.array([0.0, 1.0, 0.0])
-    # 1. approach direction (inward), tilted
-    if params.kind == "chin_rest":
-        base_dir = _unit(0.3 * -n_t + up)  # mostly upward
-    else:
-        base_dir = -n_t
-    tangent = _frame(base_dir, up)
-    axis = np.cos(params.tilt_azimuth) * tangent[:, 1] + np.sin(params.tilt_azimuth) * tangent[:, 2]
-    d = _rodrigues(axis, params.tilt) @ base_dir
-    # 2. hand orientation: hand direction a_h → d, hand secondary → scene secondary
-    verts, joints = _hand_vertices(hand, params.pose)
-    c_h, a_h, s_h = _contact_geometry(params.kind, hand, verts, joints)
-    if params.kind in ("index_poke", "two_finger_press"):
-        s_w = up  # the back of the hand up
-    elif params.kind == "palm_cheek":
-        s_w = up  # fingers up the face
-    elif params.kind == "chin_rest":
-        s_w = np.array([1.0 if getattr(hand, "side", "right") == "right" else -1.0, 0.0, 0.0])  # fingers across, wrist on the hand's side
-    else:  # jaw_slide: fingers along the jaw line, toward the chin
-        s_w = np.array([0.0, -0.11, 0.08]) - p_t
-    R = _rodrigues(d, params.roll) @ _frame(d, s_w) @ _frame(a_h, s_h).T
-    placed = (verts - c_h) @ R.T + p_t  # contact point on the target vertex
-    faces = torch.as_tensor(surf.faces, dtype=torch.int64, device=device)
-    V_t = torch.as_tensor(V, dtype=torch.float32, device=device)  # one tensor for the BVH and every query: no refits
-    meshes = MeshSequence(V_t, faces)
-    s_hover = offset_for_depth(placed, d, -params.gap, V_t, faces, meshes)
-    s_press = offset_for_depth(placed, d, params.depth, V_t, faces, meshes)
-    frames, offsets = [], []
-    for k in range(params.approach_frames + 1):
-        s = s_hover + (s_press - s_hover) * k / max(params.approach_frames, 1)
-        frames.append(placed + s * d)
-        offsets.append(s)
-    if params.slide_frames:
-        # slide along the jaw line: the tangent toward the ear (or back toward the chin)
-        ear = np.array([np.sign(p_t[0]) * 0.07, -0.01, -0.01])
-        t = ear - p_t
-        t = _unit(t - (t @ n_t) * n_t) * params.slide_sign
-        for k in range(1, params.slide_frames + 1):
-            shifted = placed + (params.slide_length * k / params.slide_frames) * t
-            s = offset_for_depth(shifted, d, params.depth, V_t, faces, meshes)
-            frames.append(shifted + s * d)
-            offsets.append(s)
-    for _ in range(params.hold_frames):
-        frames.append(frames[-1].copy())
-        offsets.append(offsets[-1])
-    out = np.stack(frames).astype(np.float32)
-    if return_info:
-        return out, {"direction": d, "rotation": R, "offsets": np.array(offsets)}
-    return out
+    rotation, per-frame offsets). ``device``: where the depth queries run (cuda for big batches).
+    Many events: :func:`scenario_hand_frames_many` (same frames, far faster)."""
+    frames, infos = scenario_hand_frames_many([params], head, hand, head_vertices, device=device, return_info=True)
+    return (frames[0], infos[0]) if return_info else frames[0]
