@@ -16,8 +16,8 @@ import warp as wp
 from warpavatar.errors import UserError
 from warpavatar.models.procedural_hand import build_procedural_hand
 from warpavatar.prior import (
-    PcaPrior, SimSettings, build_pca, deformation_error, generate_prior_dataset, import_decaf_deforms,
-    reconstruction_curve, simulate_deformation,
+    PcaPrior, SimSettings, build_pca, deformation_error, event_sites, generate_prior_dataset, import_decaf_deforms,
+    reconstruction_curve, simulate_deformation, site_reconstruction_curve,
 )
 from warpavatar.scenarios import SCENARIO_KINDS, HeadSurface, sample_scenario, scenario_hand_frames
 from warpavatar.sims.head_tissue import _edges, head_tissue_thickness
@@ -157,6 +157,38 @@ def test_localized_prior_equals_pca_of_the_cut_data():
     assert np.all(local.basis[:, ~mask] == 0.0)
     with pytest.raises(ValueError, match=r"mask: expected shape \[30\]"):
         prior.localized(np.ones(7, dtype=bool))
+
+
+def test_event_sites_split_bilateral_regions():
+    verts = np.array([[0.05, 0, 0], [-0.05, 0, 0], [0.0, 0, 0], [0.04, 0, 0]])
+    sites = event_sites(["jaw", "jaw", "chin", "cheek_left"], [0, 1, 2, 3], verts)
+    assert list(sites) == ["jaw_left", "jaw_right", "chin_centre", "cheek_left"]
+
+
+def test_site_curve_equals_separate_pcas():
+    # two sites whose events live on disjoint vertices, each rank 2: per-site priors with 2
+    # components reconstruct every held-out event exactly, the global prior needs 4
+    rng = np.random.default_rng(3)
+    V = 40
+    basis = np.zeros((4, V, 3))
+    basis[0, :20], basis[1, :20] = rng.normal(size=(2, 20, 3))
+    basis[2, 20:], basis[3, 20:] = rng.normal(size=(2, 20, 3))
+
+    def draw(n, site):
+        c = rng.normal(size=(n, 2)) * 1e-3
+        return np.einsum("nk,kvc->nvc", c, basis[2 * site : 2 * site + 2])
+
+    train = np.concatenate([draw(30, 0), draw(30, 1)])
+    test = np.concatenate([draw(5, 0), draw(5, 1)])
+    tr_sites = np.array(["a"] * 30 + ["b"] * 30)
+    te_sites = np.array(["a"] * 5 + ["b"] * 5)
+    site_rows = site_reconstruction_curve(train, tr_sites, test, te_sites, components=(1, 2))
+    global_rows = reconstruction_curve(train, test, components=(2, 4))
+    assert site_rows[1]["relative"] < 1e-4 and site_rows[0]["relative"] > 0.1
+    assert global_rows[0]["relative"] > 0.3 and global_rows[1]["relative"] < 1e-4
+    # an unseen site is reconstructed as zero: 100 % error for its events
+    only = site_reconstruction_curve(train[:30], tr_sites[:30], test[5:], te_sites[5:], components=(2,))
+    assert abs(only[0]["relative"] - 1.0) < 1e-9
 
 
 def test_decaf_importer(tmp_path):

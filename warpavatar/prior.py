@@ -37,6 +37,8 @@ __all__ = [
     "load_dataset",
     "build_pca",
     "reconstruction_curve",
+    "event_sites",
+    "site_reconstruction_curve",
     "import_decaf_deforms",
     "simulate_deformation",
     "deformation_error",
@@ -519,6 +521,52 @@ def reconstruction_curve(train, test, components=(5, 10, 20, 30, 50, 100)) -> li
         kk = min(k, prior.n_components)
         err = deformation_error(prior.reconstruct(coeffs[..., :kk]), test)
         rows.append({"components": int(k), "used": kk, "rms_mm": err["rms_mm"], "relative": err["relative"], "test_rms_mm": err["sim_rms_mm"]})
+    return rows
+
+
+# regions that span both sides of the face: their events form one site per side
+_BILATERAL_REGIONS = ("jaw", "forehead", "chin", "nose")
+
+
+def event_sites(regions, target_vertices, head_vertices, *, midline: float = 0.01) -> np.ndarray:
+    """Contact site of each event: its region, split into ``<region>_left`` / ``_right`` /
+    ``_centre`` for regions that span both sides (the target vertex's x beyond ±``midline`` m;
+    +x is the subject's left). regions: str [N]; target_vertices: int [N]; head_vertices [V, 3]."""
+    regions = np.asarray(regions).astype(str)
+    x = np.asarray(head_vertices)[np.asarray(target_vertices, dtype=np.int64), 0]
+    side = np.where(x > midline, "_left", np.where(x < -midline, "_right", "_centre"))
+    split = np.isin(regions, _BILATERAL_REGIONS)
+    return np.where(split, np.char.add(regions, side), regions)
+
+
+def site_reconstruction_curve(train, train_sites, test, test_sites, components=(5, 10, 20, 30, 50, 100)) -> list[dict]:
+    """Held-out error of per-site priors: each test event is reconstructed by the PCA of the
+    training events of its own site (the prior a capture at that site would give). Rows as in
+    :func:`reconstruction_curve`; ``relative`` = RMS error over all test events / their RMS
+    displacement; ``used`` = the largest component count any site could use (sites with fewer
+    than 2 training events reconstruct their test events as zero)."""
+    train, test = np.asarray(train), np.asarray(test)
+    train_sites, test_sites = np.asarray(train_sites).astype(str), np.asarray(test_sites).astype(str)
+    err2 = np.zeros(len(components))
+    used = np.zeros(len(components), dtype=np.int64)
+    ref2 = float((test.astype(np.float64) ** 2).sum())
+    for site in np.unique(test_sites):
+        te = test[test_sites == site].astype(np.float64)
+        tr = train[train_sites == site]
+        if len(tr) < 2:
+            err2 += float((te**2).sum())
+            continue
+        prior = build_pca(tr, min(max(components), len(tr) - 1))
+        coeffs = prior.project(te)
+        for i, k in enumerate(components):
+            kk = min(k, prior.n_components)
+            used[i] = max(used[i], kk)
+            err2[i] += float(((prior.reconstruct(coeffs[..., :kk]) - te) ** 2).sum())
+    n_vec = test.shape[0] * test.shape[1]
+    rows = []
+    for i, k in enumerate(components):
+        rows.append({"components": int(k), "used": int(used[i]), "rms_mm": 1000.0 * np.sqrt(err2[i] / n_vec),
+                     "relative": float(np.sqrt(err2[i] / ref2)) if ref2 > 0 else 0.0, "test_rms_mm": 1000.0 * np.sqrt(ref2 / n_vec)})
     return rows
 
 
