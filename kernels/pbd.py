@@ -29,6 +29,7 @@ __all__ = [
     "copy_offset",
     "gather_skin_surface",
     "push_skin_from_hand_samples",
+    "flag_hand_samples_near_skin",
     "apply_skin_push",
 ]
 
@@ -277,36 +278,55 @@ def gather_skin_surface(
 
 
 @wp.func
-def _barycentric(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
-    """Barycentric weights of p (a point of triangle abc) for a, b, c, clamped to [0, 1]."""
-    e0 = b - a
-    e1 = c - a
-    d = p - a
-    d00 = wp.dot(e0, e0)
-    d01 = wp.dot(e0, e1)
-    d11 = wp.dot(e1, e1)
-    d20 = wp.dot(d, e0)
-    d21 = wp.dot(d, e1)
-    den = d00 * d11 - d01 * d01
-    if den <= 0.0:
-        return wp.vec3(1.0 / 3.0, 1.0 / 3.0, 1.0 / 3.0)
-    wb = wp.clamp((d11 * d20 - d01 * d21) / den, 0.0, 1.0)
-    wc = wp.clamp((d00 * d21 - d01 * d20) / den, 0.0, 1.0)
-    wa = wp.max(0.0, 1.0 - wb - wc)
-    total = wa + wb + wc
-    return wp.vec3(wa, wb, wc) / total
+def _closest_point_barycentric(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
+    """Barycentric weights (for a, b, c) of the point of triangle abc closest to p (the
+    region tests of Ericson, Real-Time Collision Detection §5.1.5)."""
+    ab = b - a
+    ac = c - a
+    ap = p - a
+    d1 = wp.dot(ab, ap)
+    d2 = wp.dot(ac, ap)
+    if d1 <= 0.0 and d2 <= 0.0:
+        return wp.vec3(1.0, 0.0, 0.0)
+    bp = p - b
+    d3 = wp.dot(ab, bp)
+    d4 = wp.dot(ac, bp)
+    if d3 >= 0.0 and d4 <= d3:
+        return wp.vec3(0.0, 1.0, 0.0)
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        t = d1 / (d1 - d3)
+        return wp.vec3(1.0 - t, t, 0.0)
+    cp = p - c
+    d5 = wp.dot(ab, cp)
+    d6 = wp.dot(ac, cp)
+    if d6 >= 0.0 and d5 <= d6:
+        return wp.vec3(0.0, 0.0, 1.0)
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        t = d2 / (d2 - d6)
+        return wp.vec3(1.0 - t, 0.0, t)
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        return wp.vec3(0.0, 1.0 - t, t)
+    den = 1.0 / (va + vb + vc)
+    v = vb * den
+    w = vc * den
+    return wp.vec3(1.0 - v - w, v, w)
 
 
 @wp.kernel
 def push_skin_from_hand_samples(
     skin_mesh: wp.uint64,
-    skin_points: wp.array(dtype=wp.vec3),
+    q: wp.array(dtype=wp.vec3),
     skin_indices: wp.array(dtype=wp.int32),
     skin_particle: wp.array(dtype=wp.int32),
     particle_inv_mass: wp.array(dtype=float),
     collider_ids: wp.array2d(dtype=wp.uint64),
     sample_face: wp.array(dtype=wp.int32),
     sample_uv: wp.array(dtype=wp.vec2),
+    active: wp.array(dtype=wp.int32),
     box_lo: wp.vec3,
     box_hi: wp.vec3,
     q_start: wp.array(dtype=wp.vec3),
@@ -324,9 +344,8 @@ def push_skin_from_hand_samples(
     finger narrower than the skin's triangles slips between the vertices and the skin tents.
 
     Thread = (copy c, collider k, sample s), sample point p = the collider's surface point
-    (face, u, v), shifted to copy c's place in the shared skin BVH. If p is inside the skin (the
-    sign of the closest feature's pseudo-normal; the skin patch is open but its boundary is far
-    from the hand), the point-triangle constraint C = signed distance − margin >= 0, with the
+    (face, u, v), shifted to copy c's place in the shared skin BVH to find the closest skin
+    triangle. If p is below that triangle's plane (inside the skin), the point-triangle constraint C = signed distance − margin >= 0, with the
     hand point kinematic, moves vertex j of the closest triangle by w_j b_j C n / Σ w_i b_i²
     (b: barycentric weights of the closest point, n: outward), and takes out the triangle point's
     tangential slip against the hand surface up to ``friction`` × |C| (Coulomb). The moves go into
@@ -337,7 +356,7 @@ def push_skin_from_hand_samples(
     force (measured on the 4 mm procedural skin, 8 mm index press: 0.7 mm left inside; with ω,
     0.24 mm; taking the largest push instead overshoots the press depth by 2 mm). ``box_lo``/``box_hi``: the copy's
     skin box grown by the query distance and room for deformation (unshifted)."""
-    tid = wp.tid()
+    tid = active[wp.tid()]
     S = sample_face.shape[0]
     K = collider_ids.shape[1]
     s = tid % S
@@ -353,27 +372,36 @@ def push_skin_from_hand_samples(
     if p0[0] < box_lo[0] or p0[1] < box_lo[1] or p0[2] < box_lo[2] or p0[0] > box_hi[0] or p0[1] > box_hi[1] or p0[2] > box_hi[2]:
         return
     p = p0 + copy_offset(c, grid, spacing)
-    res = wp.mesh_query_point_sign_normal(skin_mesh, p, query_distance)
+    res = wp.mesh_query_point_no_sign(skin_mesh, p, query_distance)
     if not res.result:
         return
+    # the BVH (shifted copies) only picks the triangle; the geometry is redone with the copy's
+    # own, unshifted positions, so that the shift's float rounding cannot make copies differ
     f = res.face
     j0 = skin_indices[3 * f]
     j1 = skin_indices[3 * f + 1]
     j2 = skin_indices[3 * f + 2]
-    x0 = skin_points[j0]
-    x1 = skin_points[j1]
-    x2 = skin_points[j2]
-    cp = wp.mesh_eval_position(skin_mesh, f, res.u, res.v)
-    delta = p - cp
+    x0 = q[skin_particle[j0]]
+    x1 = q[skin_particle[j1]]
+    x2 = q[skin_particle[j2]]
+    b = _closest_point_barycentric(p0, x0, x1, x2)
+    cp = b[0] * x0 + b[1] * x1 + b[2] * x2
+    n_face = wp.normalize(wp.cross(x1 - x0, x2 - x0))
+    delta = p0 - cp
     dist = wp.length(delta)
-    sgn = wp.where(res.sign < 0.0, -1.0, 1.0)
-    n = wp.normalize(wp.cross(x1 - x0, x2 - x0))
+    # inside = below the closest triangle's plane, and not beside it: a point whose offset from
+    # the closest point leans more than 45° off the normal sits past an edge (the patch's cut
+    # boundary, a fold), where the plane test says nothing
+    height = wp.dot(delta, n_face)
+    if height >= 0.0 or wp.length(delta - height * n_face) > -height:
+        return
+    sgn = -1.0
+    n = n_face
     if dist > 1.0e-9:
         n = delta * (sgn / dist)
     C = dist * sgn - margin
     if C >= 0.0:
         return
-    b = _barycentric(cp, x0, x1, x2)
     w0 = particle_inv_mass[skin_particle[j0]]
     w1 = particle_inv_mass[skin_particle[j1]]
     w2 = particle_inv_mass[skin_particle[j2]]
@@ -388,8 +416,7 @@ def push_skin_from_hand_samples(
         j1p = skin_particle[j1]
         j2p = skin_particle[j2]
         start = b[0] * q_start[j0p] + b[1] * q_start[j1p] + b[2] * q_start[j2p]
-        now = b[0] * x0 + b[1] * x1 + b[2] * x2 - copy_offset(c, grid, spacing)
-        rel = (now + C * n - start) - wp.mesh_eval_velocity(mesh, sample_face[s], uv[0], uv[1]) * dt
+        rel = (cp + C * n - start) - wp.mesh_eval_velocity(mesh, sample_face[s], uv[0], uv[1]) * dt
         rel_t = rel - wp.dot(rel, n) * n
         lt = wp.length(rel_t)
         if lt > 0.0:
@@ -412,6 +439,40 @@ def push_skin_from_hand_samples(
             wp.atomic_add(accumulator, j, 1, wp.int64(wp.round(weight * dx[1] * scale)))
             wp.atomic_add(accumulator, j, 2, wp.int64(wp.round(weight * dx[2] * scale)))
             wp.atomic_add(accumulator, j, 3, wp.int64(wp.round(weight * scale)))
+
+
+@wp.kernel
+def flag_hand_samples_near_skin(
+    skin_mesh: wp.uint64,
+    collider_ids: wp.array2d(dtype=wp.uint64),
+    sample_face: wp.array(dtype=wp.int32),
+    sample_uv: wp.array(dtype=wp.vec2),
+    box_lo: wp.vec3,
+    box_hi: wp.vec3,
+    radius: float,
+    grid: int,
+    spacing: float,
+    # outputs
+    flags: wp.array(dtype=wp.int32),
+):
+    """flags[(c·K + k)·S + s] = 1 where sample s of collider k of copy c is within ``radius`` of
+    the copy's skin (set only, never cleared: several hand poses can be flagged in turn)."""
+    tid = wp.tid()
+    S = sample_face.shape[0]
+    K = collider_ids.shape[1]
+    s = tid % S
+    k = (tid // S) % K
+    c = tid // (S * K)
+    mesh = collider_ids[c, k]
+    if mesh == wp.uint64(0):
+        return
+    uv = sample_uv[s]
+    p0 = wp.mesh_eval_position(mesh, sample_face[s], uv[0], uv[1])
+    if p0[0] < box_lo[0] or p0[1] < box_lo[1] or p0[2] < box_lo[2] or p0[0] > box_hi[0] or p0[1] > box_hi[1] or p0[2] > box_hi[2]:
+        return
+    res = wp.mesh_query_point_no_sign(skin_mesh, p0 + copy_offset(c, grid, spacing), radius)
+    if res.result:
+        flags[tid] = 1
 
 
 @wp.kernel

@@ -94,7 +94,7 @@ class SolverXPBD:
         dev = m.device
         C, V, P0 = m.copies, m.skin_vertex_count, m.particles_per_copy
         rest = m.particle_q_np[:V].astype(np.float64)
-        grow = self.query_distance + 0.05
+        grow = self.query_distance + 0.02  # the query reach plus room for the skin to move
         lo, hi = rest.min(0) - grow, rest.max(0) + grow
         spacing = float((hi - lo).max() + 2.0 * self.query_distance + 0.01)
         grid = int(np.ceil(C ** (1.0 / 3.0) - 1e-9))
@@ -120,25 +120,61 @@ class SolverXPBD:
         wp.launch(pbd.gather_skin_surface, dim=C * V, inputs=[m.particle_q, skin["particle"], skin["copy"], grid, spacing],
                   outputs=[skin["points"]], device=dev)
         skin["mesh"] = wp.Mesh(points=skin["points"], indices=skin["indices"])
+        skin["active"] = None  # every (copy, collider, sample) until select_hand_samples narrows it
+        skin["active_total"] = 0
         return skin
+
+    def _refresh_skin_surface(self, q: wp.array) -> None:
+        m, sk = self.model, self._skin
+        wp.launch(pbd.gather_skin_surface, dim=m.copies * m.skin_vertex_count, inputs=[q, sk["particle"], sk["copy"], sk["grid"], sk["spacing"]],
+                  outputs=[sk["points"]], device=m.device)
+        sk["mesh"].refit()
+
+    def select_hand_samples(self, state: TissueState, control: TissueControl, *, reset: bool = True) -> int:
+        """Restrict the hand-sample contact to samples within ``query_distance`` of the skin
+        with the colliders where they are now (``reset=False``: add to the last selection, e.g.
+        for the end pose of a move). Returns the number selected. Why: most of a hand is far
+        from the face, and each step would otherwise query the skin BVH from every sample of
+        every copy. The selection must cover every pose the hand takes until the next call
+        (:func:`simulate_press` selects with the start and end pose of each frame's move)."""
+        sk = self._skin
+        if sk is None:
+            return 0
+        m, dev = self.model, self.model.device
+        K = control.collider_ids.shape[1]
+        total = m.copies * K * sk["samples"]
+        if reset or sk.get("flags") is None or sk["flags"].shape[0] != total:
+            sk["flags"] = wp.zeros(total, dtype=wp.int32, device=dev)
+        self._refresh_skin_surface(state.particle_q)
+        wp.launch(pbd.flag_hand_samples_near_skin, dim=total,
+                  inputs=[sk["mesh"].id, control.collider_ids, sk["sample_face"], sk["sample_uv"], sk["lo"], sk["hi"],
+                          self.query_distance, sk["grid"], sk["spacing"]],
+                  outputs=[sk["flags"]], device=dev)
+        ids = np.nonzero(sk["flags"].numpy())[0].astype(np.int32)
+        sk["active"] = wp.array(ids, dtype=wp.int32, device=dev)
+        sk["active_total"] = total
+        return int(len(ids))
 
     def _push_skin_from_hand(self, q: wp.array, control: TissueControl, dt: float) -> None:
         m, sk, dev = self.model, self._skin, self.model.device
-        n_skin = m.copies * m.skin_vertex_count
-        wp.launch(pbd.gather_skin_surface, dim=n_skin, inputs=[q, sk["particle"], sk["copy"], sk["grid"], sk["spacing"]],
-                  outputs=[sk["points"]], device=dev)
-        sk["mesh"].refit()
         K = control.collider_ids.shape[1]
+        total = m.copies * K * sk["samples"]
+        if sk["active"] is None or sk["active_total"] != total:
+            sk["active"] = wp.array(np.arange(total, dtype=np.int32), dtype=wp.int32, device=dev)
+            sk["active_total"] = total
+        if sk["active"].shape[0] == 0:
+            return
+        self._refresh_skin_surface(q)
         wp.launch(
             pbd.push_skin_from_hand_samples,
-            dim=m.copies * K * sk["samples"],
-            inputs=[sk["mesh"].id, sk["points"], sk["indices"], sk["particle"], m.particle_inv_mass, control.collider_ids,
-                    sk["sample_face"], sk["sample_uv"], sk["lo"], sk["hi"], self._q_start, self.contact_margin,
+            dim=sk["active"].shape[0],
+            inputs=[sk["mesh"].id, q, sk["indices"], sk["particle"], m.particle_inv_mass, control.collider_ids,
+                    sk["sample_face"], sk["sample_uv"], sk["active"], sk["lo"], sk["hi"], self._q_start, self.contact_margin,
                     self.query_distance, self.friction, dt, sk["grid"], sk["spacing"]],
             outputs=[sk["accumulator"]],
             device=dev,
         )
-        wp.launch(pbd.apply_skin_push, dim=n_skin, inputs=[sk["particle"]], outputs=[sk["accumulator"], q], device=dev)
+        wp.launch(pbd.apply_skin_push, dim=m.copies * m.skin_vertex_count, inputs=[sk["particle"]], outputs=[sk["accumulator"], q], device=dev)
 
     def step(self, state_in: TissueState, state_out: TissueState, control: TissueControl | None, dt: float) -> None:
         """Advance ``state_in`` by ``dt`` [s] into ``state_out`` (may be the same object)."""
@@ -289,6 +325,14 @@ def simulate_press(
     out = np.zeros((len(frames), C, model.skin_vertex_count, 3), dtype=np.float32)
     prev = frames[0]
     for f in range(len(frames)):
+        # hand samples near the skin at the move's end and start pose (the move is a straight
+        # blend between them, shorter than the query distance per frame in practice)
+        for c in range(C):
+            hands[c].update(frames[f, c], None)
+        solver.select_hand_samples(state, control, reset=True)
+        for c in range(C):
+            hands[c].update(prev[c], None)
+        solver.select_hand_samples(state, control, reset=False)
         for s in range(substeps):
             alpha = (s + 1) / substeps
             for c in range(C):

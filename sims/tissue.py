@@ -203,7 +203,13 @@ def hand_surface_samples(vertices, faces, *, spacing: float = 0.002) -> HandSurf
         lattice = np.stack([i[keep], j[keep]], 1).astype(np.float64) / n  # [L, 2]
         face_ids.append(np.repeat(ids, len(lattice)))
         uvs.append(np.tile(lattice, (len(ids), 1)))
-    return HandSurfaceSamples(np.concatenate(face_ids).astype(np.int32), np.concatenate(uvs).astype(np.float32))
+    face_ids, uvs = np.concatenate(face_ids), np.concatenate(uvs)
+    # corners and edge points are shared by neighbouring triangles: keep one sample per point
+    tri = v[f[face_ids]]
+    points = uvs[:, :1] * tri[:, 0] + uvs[:, 1:] * tri[:, 1] + (1.0 - uvs.sum(1, keepdims=True)) * tri[:, 2]
+    _, first = np.unique(np.round(points / (1e-3 * spacing)).astype(np.int64), axis=0, return_index=True)
+    first = np.sort(first)
+    return HandSurfaceSamples(face_ids[first].astype(np.int32), uvs[first].astype(np.float32))
 
 
 @dataclass
