@@ -16,8 +16,10 @@ free particle), particle contacts write only their own particle, and the hand-sa
 shared skin vertices are summed with integer (fixed-point) atomics, which are exact and order
 independent; so results are bitwise reproducible on CPU and GPU for a given input. On CPU, where Warp runs a launch's
 threads serially, all colours go in one launch (identical result, far fewer launches); on GPU one
-launch per colour. Copies never share particles, so a batched model gives per copy exactly the
-result of a single-copy model.
+launch per colour. Copies never share particles, so a batched model gives per copy the result
+of a single-copy model: exactly without hand samples; with them up to the shared skin BVH's
+choice between equidistant triangles, which the float rounding of each copy's shift can flip
+(micrometres).
 """
 
 from __future__ import annotations

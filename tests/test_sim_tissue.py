@@ -282,8 +282,10 @@ def test_batched_copies_match_single_runs(small_head, finger):
     for c in range(3):
         single = simulate_press(ms, frames[:, c], finger.faces, **kw)
         assert np.linalg.norm(single[-1], axis=1).max() > 0.003
-        np.testing.assert_allclose(batched[:, c], single, atol=1e-6)
-    # and a rerun is bitwise identical (no atomics anywhere)
+        # equal up to the shared skin BVH's choice between equidistant triangles, which the
+        # float rounding of each copy's shift can flip (µm, amplified by friction's stick/slip)
+        np.testing.assert_allclose(batched[:, c], single, atol=1e-5)
+    # and a rerun is bitwise identical (integer atomics only)
     again = simulate_press(mb, frames, finger.faces, **kw)
     assert np.array_equal(again, batched)
 
