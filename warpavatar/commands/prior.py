@@ -71,7 +71,8 @@ def _cmd_sim_prior(args) -> None:
 
     from ..models.procedural_hand import build_procedural_hand
     from ..models.procedural_head import build_procedural_head
-    from ..prior import build_pca, generate_prior_dataset, plot_components, plot_explained_variance, reconstruction_curve
+    from ..prior import (build_pca, event_sites, generate_prior_dataset, plot_components, plot_explained_variance,
+                         reconstruction_curve, site_reconstruction_curve)
 
     head = build_procedural_head()
     hand = build_procedural_hand(side="right")
@@ -85,13 +86,15 @@ def _cmd_sim_prior(args) -> None:
 
     # held-out reconstruction: a PCA of the other events reconstructs every k-th event
     n_test = int(round(args.holdout * ds.event_count))
-    curve = []
+    curve, site_curve = [], []
+    sites = event_sites(ds.meta["region"], ds.meta["target_vertex"], head.v_template.numpy())
     if n_test >= 1 and ds.event_count - n_test >= 2:
         rng = np.random.default_rng(args.seed)
         test = np.zeros(ds.event_count, dtype=bool)
         test[rng.choice(ds.event_count, n_test, replace=False)] = True
         ks = [k for k in (5, 10, 20, 30, 50, 100) if k <= ds.event_count - n_test - 1] or [ds.event_count - n_test - 1]
         curve = reconstruction_curve(ds.displacements[~test], ds.displacements[test], ks)
+        site_curve = site_reconstruction_curve(ds.displacements[~test], sites[~test], ds.displacements[test], sites[test], ks)
     ev_png = pathlib.Path(f"{stem}_variance.png")
     comp_png = pathlib.Path(f"{stem}_components.png")
     plot_explained_variance(prior, ev_png, curve=curve)
@@ -114,6 +117,11 @@ def _cmd_sim_prior(args) -> None:
         lines += ["", f"Held-out reconstruction ({n_test} events not used to build the PCA):", "",
                   "| components | RMS error [mm] | relative to RMS displacement |", "| --- | --- | --- |"]
         lines += [f"| {r['used']} | {r['rms_mm']:.4f} | {100 * r['relative']:.1f} % |" for r in curve]
+        site_names, site_counts = np.unique(sites, return_counts=True)
+        lines += ["", "The same held-out events, each reconstructed by the PCA of the training events at its own",
+                  f"contact site ({', '.join(f'{k} {c}' for k, c in zip(site_names, site_counts))}):", "",
+                  "| components per site | RMS error [mm] | relative to RMS displacement |", "| --- | --- | --- |"]
+        lines += [f"| {r['components']} | {r['rms_mm']:.4f} | {100 * r['relative']:.1f} % |" for r in site_curve]
     report = pathlib.Path(f"{stem}_report.md")
     with atomic_path(report) as tmp:
         tmp.write_text("\n".join(lines) + "\n")
