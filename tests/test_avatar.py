@@ -207,11 +207,11 @@ def test_canonicalize_inverts_the_head_model(head):
 
 def test_contact_terms_reach_only_the_contact_deformer(head):
     torch.manual_seed(0)
-    # a ball straddling the initial sphere's surface in front of the face: part of it is "inside"
-    av0 = HeadAvatar(head, AvatarConfig.tiny())
-    verts, faces = _sphere_hand([0.0, -0.02, float(av0.center[2]) + av0.init_radius], 0.03)
-    hand = HandAvatar(faces, verts, AvatarConfig.tiny())
-    av = HeadAvatar(head, AvatarConfig.tiny(), hand=hand)
+    # a ball straddling the initial surface in front of the face: part of it is "inside"
+    av = HeadAvatar(head, AvatarConfig.tiny())
+    surface_z = _front_surface_z(av, _frame(head, _camera(), image=False))
+    verts, faces = _sphere_hand([0.0, float(av.center[1]), surface_z], 0.03)
+    av.hand = HandAvatar(faces, verts, AvatarConfig.tiny())
     frame = _frame(head, _camera(), hand_vertices=verts, image=False)
     contact, reg = av.contact_terms(frame, generator=torch.Generator().manual_seed(0))
     assert float(contact.detach()) > 0 and float(reg.detach()) > 0
@@ -297,13 +297,27 @@ def test_losses_and_backward_on_device(head, device):
     assert terms["contact"] >= 0 and terms["total"] > 0
 
 
-def _fingertip_hand(av):
-    """A 'hand' whose small 'fingertip' ball dips ~4 mm into the initial sphere in front of the
-    face, its big 'palm' ball 6 cm in front, clear of the face: the penetrated area is ~1 % of
-    the hand's, like a finger pressing a cheek."""
-    surface_z = float(av.center[2]) + av.init_radius
-    tip, tip_f = _sphere_hand([0.0, float(av.center[1]), surface_z + 0.006], 0.01)
-    palm, palm_f = _sphere_hand([0.0, float(av.center[1]), surface_z + 0.08], 0.05)
+def _front_surface_z(av, frame) -> float:
+    """z [m] where the avatar's initial surface crosses the line x = 0, y = centre, in front of
+    the centre (the initial sphere's radius fluctuates by ~1 cm with the random initialisation)."""
+    y, z0 = float(av.center[1]), float(av.center[2])
+    zs = torch.linspace(z0, z0 + 2.0 * av.init_radius, 2001)
+    line = torch.stack([torch.zeros_like(zs), torch.full_like(zs, y), zs], dim=-1)[None]
+    with torch.no_grad():
+        f = av.deformed_sdf(line, frame, with_contact=False)[0]
+    outside = torch.nonzero(f > 0)
+    assert len(outside), "the initial surface does not cross the line"
+    return float(zs[int(outside[0])])
+
+
+def _fingertip_hand(av, frame):
+    """A 'hand' whose small 'fingertip' ball dips ~4 mm into the avatar's initial surface in
+    front of the face, its big 'palm' ball 6 cm in front, clear of the face: the penetrated area
+    is ~1 % of the hand's, like a finger pressing a cheek (the surface found on the avatar itself)."""
+    y = float(av.center[1])
+    surface_z = _front_surface_z(av, frame)
+    tip, tip_f = _sphere_hand([0.0, y, surface_z + 0.006], 0.01)
+    palm, palm_f = _sphere_hand([0.0, y, surface_z + 0.08], 0.05)
     return torch.cat([tip, palm]), torch.cat([tip_f, palm_f + tip.shape[0]])
 
 
@@ -312,9 +326,9 @@ def test_contact_samples_find_a_small_penetration(head):
     was 0 on most steps while L_reg shrank B_N on every step (B_N stayed ~0 in fits)."""
     torch.manual_seed(0)
     cfg = AvatarConfig.tiny(contact_samples=64)
-    av0 = HeadAvatar(head, cfg)
-    verts, faces = _fingertip_hand(av0)
-    av = HeadAvatar(head, cfg, hand=HandAvatar(faces, verts, cfg))
+    av = HeadAvatar(head, cfg)
+    verts, faces = _fingertip_hand(av, _frame(head, _camera(), image=False))
+    av.hand = HandAvatar(faces, verts, cfg)
     frame = _frame(head, _camera(), hand_vertices=verts, image=False)
     state = av.prepare(frame)
     with torch.no_grad():
@@ -369,3 +383,42 @@ def test_deformed_sdf_without_contact_ignores_the_contact_deformer(head):
         zeroed = av.deformed_sdf(pts, frame)
     assert torch.allclose(plain.detach(), zeroed, atol=1e-6)
     assert float((full.detach() - plain.detach()).abs().max()) > 1e-4
+
+
+def test_tiny_contact_network_can_form_a_fingertip_dent(head):
+    """The tiny preset's blendshape network N(x_c, l) must be able to express a ~1 cm dent (a
+    finger pressing a cheek). Regression: with 2 positional-encoding octaves (frequencies 2^k
+    rad per normalised unit, ρ ≈ 0.2 m) the field was too smooth: a direct least-squares fit of
+    B_N to such a dent left ~20 % relative error at the dent, and in fits B_N became a ~3 cm
+    bowl. Reference: a Gaussian dent, 7 mm deep, σ = 5 mm, along -z at the most frontal vertex."""
+    from warpavatar.avatar.deformer import ContactDeformer
+
+    cfg = AvatarConfig.tiny()
+    v = head.v_template.float()
+    lo, hi = v.min(0).values, v.max(0).values
+    centre = 0.5 * (lo + hi)
+    rho = float((v - centre).norm(dim=-1).max()) * cfg.bound_margin
+    tip = v[v[:, 2].argmax()]
+    d = (v - tip).norm(dim=-1)
+    pts = torch.cat([v[d < 0.03], v[d >= 0.03][::8]])  # the dent's surroundings, and the rest thinned
+    dist = (pts - tip).norm(dim=-1)
+    target = torch.zeros_like(pts)
+    target[:, 2] = -0.007 * torch.exp(-0.5 * (dist / 0.005) ** 2)
+    torch.manual_seed(0)
+    net = ContactDeformer(frame_count=1, latent_dim=cfg.contact_latent, components=cfg.contact_components,
+                          width=cfg.contact_width, depth=cfg.contact_depth, frequencies=cfg.contact_frequencies,
+                          coefficient_width=cfg.coefficient_width)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate)
+    u = ((pts - centre) / rho)[None]
+    index = torch.zeros(1, dtype=torch.long)
+    for _ in range(300):
+        opt.zero_grad()
+        loss = ((net.offsets(u, index)[0] * rho - target) ** 2).sum(-1).mean() / 1e-6  # mm²
+        loss.backward()
+        opt.step()
+    fitted = net.offsets(u, index)[0].detach() * rho
+    near = dist < 0.01
+    rel = float((fitted - target)[near].norm(dim=-1).pow(2).mean().sqrt() / target[near].norm(dim=-1).pow(2).mean().sqrt())
+    assert rel < 0.1, rel  # measured: 0.04 with 4 octaves, 0.21 with 2
+    # and it stays local: < 1 mm anywhere beyond 2 cm of the dent
+    assert float(fitted[dist > 0.02].norm(dim=-1).max()) < 1e-3

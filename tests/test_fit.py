@@ -122,6 +122,61 @@ def test_ablation_switches_change_the_model(seq_dir):
     assert full.prior_basis is not None and torch.count_nonzero(full.contact.offsets(pts, torch.zeros(1, dtype=torch.long))) > 0
 
 
+def _site_mask_reference(head, data, radius):
+    """Brute force (numpy, float64): head vertices within ``radius`` of a hand vertex in some frame."""
+    with torch.no_grad():
+        out = head(shape=data.shape, expression=data.expression[:, : head.expression_count], pose=data.pose,
+                   translation=data.translation, scale=data.scale, skinning="torch")
+    hv = data.hand_vertices.double().numpy()
+    mask = np.zeros(head.vertex_count, dtype=bool)
+    for t in range(data.frame_count):
+        v = out.vertices[t].double().numpy()
+        d = np.sqrt(((v[:, None, :] - hv[t][None, :, :]) ** 2).sum(-1)).min(1)
+        mask |= d < radius
+    return mask
+
+
+def test_prior_is_localised_to_the_contact_site(seq_dir, tmp_path):
+    from warpavatar.prior import load_default_prior
+    from warpavatar.train import Trainer, build_models, frame_data_from_params, load_run, resolve_params
+
+    seq = load_sequence(seq_dir)
+    head, hand = build_models("right")
+    data = frame_data_from_params(seq, resolve_params(seq, "ground_truth"), head, hand)
+    radius = 0.03
+    ref = _site_mask_reference(head, data, radius)
+    assert 20 < ref.sum() < 0.2 * head.vertex_count  # a finger on a cheek: a small patch
+    tr = Trainer(data, _config(prior_radius=radius), tmp_path / "run", head=head)
+    basis = tr.avatar.prior_basis  # [n_k, V, 3]
+    k = tr.avatar.config.contact_components
+    assert basis.shape == (k, head.vertex_count, 3)
+    moved = basis.norm(dim=-1).amax(0) > 0
+    assert torch.equal(moved, torch.from_numpy(ref))  # zero exactly off the site, non-zero on it
+    expected = load_default_prior().localized(ref).basis[:k]
+    assert np.allclose(basis.numpy(), expected, atol=1e-6)
+    # orthonormal as k vectors of length 3V
+    flat = basis.reshape(k, -1).double()
+    assert torch.allclose(flat @ flat.T, torch.eye(k, dtype=torch.float64), atol=1e-4)
+    tr.write_setup()
+    info = json.loads((tmp_path / "run" / "fit_config.json").read_text())
+    assert info["prior"] == {"localized": True, "radius_m": radius, "vertex_count": int(ref.sum()), "components": info["prior"]["components"]}
+    assert info["fit"]["prior_radius"] == radius and info["prior"]["components"] >= k
+    # a run folder rebuilds the same localised basis from its frames.npz
+    tr.iteration = 1
+    tr.save_final()
+    av, _, _ = load_run(tmp_path / "run")
+    assert torch.equal(av.prior_basis, basis)
+
+    # no vertex within the radius (hand moved 1 m away) or radius None: the global prior
+    far = dataclasses.replace(data, hand_vertices=data.hand_vertices + torch.tensor([0.0, 0.0, 1.0]))
+    tr_far = Trainer(far, _config(prior_radius=radius), tmp_path / "far", head=head)
+    assert tr_far.avatar.prior_info["localized"] is False and tr_far.avatar.prior_info["vertex_count"] == 0
+    glob = load_default_prior().basis[:k]
+    assert np.allclose(tr_far.avatar.prior_basis.numpy(), glob)
+    tr_none = Trainer(data, _config(prior_radius=None), tmp_path / "none", head=head)
+    assert not tr_none.avatar.prior_info["localized"] and np.allclose(tr_none.avatar.prior_basis.numpy(), glob)
+
+
 @pytest.fixture(scope="module")
 def exported(fitted):
     from warpavatar.export import export_run

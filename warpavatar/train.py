@@ -75,6 +75,10 @@ class FitConfig:
     contact_net: bool = True  # the contact deformer B_N (ablation: off, B_N = 0 and frozen)
     anchor_weight: float = 1.0  # weight of the template anchor mean|f_d| (normalised) at posed head-model vertices (0: off; see docs/fit.md)
     anchor_samples: int = 256  # head-model vertices per frame and step for the anchor
+    # the PCA prior localised to the contact site: head-model vertices within this distance [m]
+    # of the tracked hand in some frame (posed meshes, matched by vertex id); None: the global
+    # prior. Why: the global prior's components mix dents at many sites (docs/fit.md)
+    prior_radius: float | None = 0.03
     params_source: str = "estimate"  # where the per-frame parameters came from: tracked / estimate / ground_truth
     progress: bool = True  # draw a progress bar on stderr
     avatar_overrides: dict = field(default_factory=dict)  # AvatarConfig fields to override (e.g. rays_per_frame)
@@ -328,19 +332,59 @@ def frame_data_from_params(sequence, params: dict, head, hand) -> FrameData:
 # the avatar of a fit
 
 
-def build_avatar(config: FitConfig, frame_count: int, head, hand_faces, hand_canonical):
-    """The HeadAvatar of a fit (seeded; prior / contact network per the ablation switches)."""
+def contact_site_mask(head, data: "FrameData", radius: float) -> torch.Tensor:
+    """bool [V]: head-model vertices within ``radius`` m of a hand vertex in some frame.
+
+    Distances between the posed head-model mesh and the tracked hand mesh of each frame (the
+    fit's own inputs, world space); a vertex id marks the same canonical vertex in every frame,
+    so the union over frames is the contact site in canonical space. All False without a hand."""
+    V = head.vertex_count
+    if data.hand_vertices is None:
+        return torch.zeros(V, dtype=torch.bool)
+    with torch.no_grad():
+        out = head(shape=data.shape[:, : head.shape_count], expression=data.expression[:, : head.expression_count],
+                   pose=data.pose, translation=data.translation, scale=data.scale, skinning="torch")
+        near = torch.zeros(V, dtype=torch.bool)
+        for t in range(data.frame_count):
+            d = torch.cdist(out.vertices[t].float(), data.hand_vertices[t].float()).min(dim=1).values
+            near |= d < float(radius)
+    return near
+
+
+def fit_prior(config: FitConfig, head, data: "FrameData | None"):
+    """(prior or None, info dict) of a fit: the default PCA prior, localised to the contact site
+    (:func:`contact_site_mask`, ``config.prior_radius``) when the fit's frames are given.
+
+    info: {"localized": bool, "radius_m", "vertex_count" (site vertices), "components"}. With no
+    site vertex (the hand never comes within the radius) the global prior is kept."""
+    if not config.use_prior:
+        return None, {"localized": False, "radius_m": None, "vertex_count": None, "components": None}
+    from .prior import load_default_prior
+
+    prior = load_default_prior()
+    info = {"localized": False, "radius_m": config.prior_radius, "vertex_count": None, "components": prior.n_components}
+    if config.prior_radius is not None and data is not None:
+        mask = contact_site_mask(head, data, config.prior_radius)
+        info["vertex_count"] = int(mask.sum())
+        if int(mask.sum()) > 0:
+            prior = prior.localized(mask.numpy())
+            info.update(localized=True, components=prior.n_components)
+    return prior, info
+
+
+def build_avatar(config: FitConfig, frame_count: int, head, hand_faces, hand_canonical, *, data: "FrameData | None" = None):
+    """The HeadAvatar of a fit (seeded; prior / contact network per the ablation switches).
+
+    ``data``: the fit's frames, to localise the prior to the contact site (:func:`fit_prior`);
+    None: the global prior. The avatar's ``prior_info`` records the localisation."""
     from .avatar.model import HandAvatar, HeadAvatar
 
     cfg = config.avatar_config(frame_count)
-    prior = None
-    if config.use_prior:
-        from .prior import load_default_prior
-
-        prior = load_default_prior()
+    prior, prior_info = fit_prior(config, head, data)
     torch.manual_seed(int(config.seed))
     hand = None if hand_faces is None else HandAvatar(hand_faces, hand_canonical, cfg)
     avatar = HeadAvatar(head, cfg, prior=prior, hand=hand)
+    avatar.prior_info = prior_info
     if not config.contact_net:
         # φ's output layer at zero and frozen: B_N = Σ φ_k N_k ≡ 0 and nothing in the contact deformer trains
         with torch.no_grad():
@@ -451,7 +495,7 @@ class Trainer:
         self.out = pathlib.Path(out)
         self.sequence_path = None if sequence_path is None else str(sequence_path)
         self.head = head if head is not None else build_models(data.hand_side)[0]
-        self.avatar = build_avatar(config, data.frame_count, self.head, data.hand_faces, data.hand_canonical)
+        self.avatar = build_avatar(config, data.frame_count, self.head, data.hand_faces, data.hand_canonical, data=data)
         self.optimizers = make_optimizers(self.avatar, config)
         self.generator = torch.Generator(device="cpu")
         self.generator.manual_seed(int(config.seed) + 1)
@@ -523,7 +567,7 @@ class Trainer:
             "format": "warpavatar.fit_run", "version": 1, "sequence": self.sequence_path,
             "fit": self.config.to_dict(), "avatar": dataclasses.asdict(self.avatar.config),
             "frame_count": self.data.frame_count, "frame_names": list(self.data.names),
-            "validation_frame": self.validation_frame,
+            "validation_frame": self.validation_frame, "prior": self.avatar.prior_info,
         })  # fmt: skip
 
     def write_validation_image(self) -> pathlib.Path:
@@ -698,8 +742,18 @@ def load_run(run, *, device: str = "cpu", checkpoint=None):
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise UserError("--device: cuda requested but no CUDA device is available")
     config = dataclasses.replace(config, device=device)
+    if "prior_radius" not in info["fit"]:  # a run from before the localised prior
+        config = dataclasses.replace(config, prior_radius=None)
+    saved = info.get("avatar")
+    if isinstance(saved, dict):
+        # the AvatarConfig the run was trained with, not the preset's current sizes
+        from .avatar.config import AvatarConfig
+
+        known = {f.name for f in dataclasses.fields(AvatarConfig)} - {"latent_count"}
+        fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in saved.items() if k in known}
+        config = dataclasses.replace(config, avatar_overrides=fields)
     head = build_models(data.hand_side)[0]
-    avatar = build_avatar(config, data.frame_count, head, data.hand_faces, data.hand_canonical)
+    avatar = build_avatar(config, data.frame_count, head, data.hand_faces, data.hand_canonical, data=data)
     state = torch.load(ckpt, map_location=device, weights_only=False)
     avatar.load_state_dict(state["model"])
     avatar.eval()

@@ -113,7 +113,7 @@ class AvatarConfig:
             contact_components=4,
             contact_width=32,
             contact_depth=2,
-            contact_frequencies=2,
+            contact_frequencies=4,  # 2 octaves cannot form a ~1 cm dent (docs/avatar.md)
             coefficient_width=16,
             rays_per_frame=256,
             march_steps=24,
