@@ -205,16 +205,15 @@ def deformation_error(pred, sim, *, mask=None) -> dict:
 
 # -- dataset ------------------------------------------------------------------------------------
 
-_META_FIELDS = ("kind", "region", "target_vertex", "depth", "gap", "slide_length", "seed")
-
-
 @dataclass
 class PriorDataset:
     """Simulated contact events.
 
     ``displacements`` [N, V, 3] float32 m: skin displacement of each event's last frame (the
     hand holding at depth, after the slide for jaw_slide), canonical head frame.
-    ``meta``: per-event arrays [N]: kind (str), region (str), target_vertex (int), depth [m],
+    ``meta``: per-event arrays [N]: kind (str), region (str), target_vertex (int),
+    contact_vertex (int: the head vertex under the hand's deepest vertex in the last frame, see
+    :func:`warpavatar.chart_prior.contact_vertex`; −1 in files of older versions), depth [m],
     gap [m], slide_length [m], seed (the event's draw seed); and hand_pose [N, 48].
     ``config``: the generation settings (dict; resuming requires the same)."""
 
@@ -294,6 +293,7 @@ def generate_prior_dataset(
             completed events; ``config["complete"]`` is False).
         progress: callback(done_events, total_events, seconds) after each batch.
     """
+    from .chart_prior import contact_vertex
     from .scenarios import SCENARIO_KINDS, HeadSurface, scenario_hand_frames_many
 
     if events < 1:
@@ -315,6 +315,7 @@ def generate_prior_dataset(
     hand_faces = hand.faces.cpu().numpy()
 
     disp = np.zeros((events, V, 3), dtype=np.float32)
+    contact = np.full(events, -1, dtype=np.int32)
     done = np.zeros(len(batches), dtype=bool)
     ckpt = pathlib.Path(checkpoint) if checkpoint is not None else None
     if ckpt is not None and ckpt.exists():
@@ -322,8 +323,11 @@ def generate_prior_dataset(
             saved = json.loads(str(z["config_json"]))
             if saved != json.loads(json.dumps(config)):
                 raise UserError(f"{ckpt}: checkpoint of a different run ({saved.get('events')} events, seed {saved.get('seed')}); delete it or use --no-resume")
+            if "contact_vertex" not in z.files:
+                raise UserError(f"{ckpt}: checkpoint of an older version (no contact_vertex); delete it or use --no-resume")
             done[:] = z["done"]
             disp[:] = z["displacements"]
+            contact[:] = z["contact_vertex"]
     t0 = time.perf_counter()
     new = 0
     for b, members in enumerate(batches):
@@ -341,12 +345,14 @@ def generate_prior_dataset(
         trajectories = [np.concatenate([t, np.repeat(t[-1:], T - len(t), 0)]) for t in trajectories]  # pad: hold
         out = _simulate_copies(surf.vertices, surf.faces, fields, trajectories, hand_faces, settings, device=device)
         disp[members] = out[-1]
+        for i, t in zip(members, trajectories):
+            contact[i] = contact_vertex(surf.vertices, surf.faces, t[-1])
         done[b] = True
         new += 1
         if ckpt is not None:
             with atomic_path(ckpt) as tmp:
                 with open(tmp, "wb") as fh:
-                    np.savez(fh, config_json=json.dumps(config), done=done, displacements=disp)
+                    np.savez(fh, config_json=json.dumps(config), done=done, displacements=disp, contact_vertex=contact)
         if progress is not None:
             progress(int(sum(len(batches[k]) for k in np.nonzero(done)[0])), events, time.perf_counter() - t0)
     complete = bool(done.all())
@@ -357,6 +363,7 @@ def generate_prior_dataset(
         "kind": np.array([p.kind for p in params]),
         "region": np.array([p.region for p in params]),
         "target_vertex": np.array([p.target_vertex for p in params], dtype=np.int32),
+        "contact_vertex": contact,
         "depth": np.array([p.depth for p in params], dtype=np.float32),
         "gap": np.array([p.gap for p in params], dtype=np.float32),
         "slide_length": np.array([p.slide_length for p in params], dtype=np.float32),

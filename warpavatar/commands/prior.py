@@ -15,6 +15,8 @@ def register(subparsers) -> None:
     p.add_argument("--batch", type=int, default=8, help="events simulated together in one batched model (default 8)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="Warp device for the simulation")
     p.add_argument("--pca-out", default=None, help="PCA .npz (default: OUT_pca.npz beside --out)")
+    p.add_argument("--chart-radius", type=float, default=0.07, help="half-width [m] of the contact chart of the chart prior (default 0.07)")
+    p.add_argument("--chart-resolution", type=int, default=71, help="grid points per side of the contact chart (default 71: 2 mm)")
     p.add_argument("--holdout", type=float, default=0.2, help="fraction of events held out for the reconstruction report (default 0.2)")
     p.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True, help="continue from OUT.partial.npz if present (default on)")
     p.set_defaults(func=_cmd_sim_prior)
@@ -52,6 +54,8 @@ def _cmd_sim_prior(args) -> None:
         raise UserError(f"--components: expected >= 1, got {args.components}")
     if args.batch < 1:
         raise UserError(f"--batch: expected >= 1, got {args.batch}")
+    if args.chart_radius <= 0 or args.chart_resolution < 2:
+        raise UserError(f"--chart-radius, --chart-resolution: expected > 0 and >= 2, got {args.chart_radius}, {args.chart_resolution}")
     if not 0.0 <= args.holdout < 1.0:
         raise UserError(f"--holdout: expected a fraction in [0, 1), got {args.holdout}")
     from ..scenarios import SCENARIO_KINDS
@@ -71,6 +75,7 @@ def _cmd_sim_prior(args) -> None:
 
     from ..models.procedural_hand import build_procedural_hand
     from ..models.procedural_head import build_procedural_head
+    from ..chart_prior import ChartSurface, build_chart_prior, chart_reconstruction_curve
     from ..prior import (build_pca, event_sites, generate_prior_dataset, plot_components, plot_explained_variance,
                          reconstruction_curve, site_reconstruction_curve)
 
@@ -81,12 +86,18 @@ def _cmd_sim_prior(args) -> None:
                                 device=args.device, checkpoint=ckpt, progress=_progress_printer())
     seconds = time.perf_counter() - t0
     ds.save_dataset(out)
-    prior = build_pca(ds.displacements, args.components, source=f"warpavatar sim-prior --events {args.events} --seed {args.seed}")
+    source = f"warpavatar sim-prior --events {args.events} --seed {args.seed}"
+    prior = build_pca(ds.displacements, args.components, source=source)
     prior.save(pca_out)
+    chart_out = pathlib.Path(f"{stem}_chart.npz")
+    surface = ChartSurface(head.v_template.numpy(), head.faces.numpy(), device=args.device)
+    chart_kw = dict(radius=args.chart_radius, resolution=args.chart_resolution)
+    centres = ds.meta["contact_vertex"]
+    build_chart_prior(ds.displacements, centres, surface, n_components=args.components, source=source, **chart_kw).save(chart_out)
 
     # held-out reconstruction: a PCA of the other events reconstructs every k-th event
     n_test = int(round(args.holdout * ds.event_count))
-    curve, site_curve = [], []
+    curve, site_curve, chart_curve = [], [], []
     sites = event_sites(ds.meta["region"], ds.meta["target_vertex"], head.v_template.numpy())
     if n_test >= 1 and ds.event_count - n_test >= 2:
         rng = np.random.default_rng(args.seed)
@@ -95,6 +106,8 @@ def _cmd_sim_prior(args) -> None:
         ks = [k for k in (5, 10, 20, 30, 50, 100) if k <= ds.event_count - n_test - 1] or [ds.event_count - n_test - 1]
         curve = reconstruction_curve(ds.displacements[~test], ds.displacements[test], ks)
         site_curve = site_reconstruction_curve(ds.displacements[~test], sites[~test], ds.displacements[test], sites[test], ks)
+        chart_curve = chart_reconstruction_curve(ds.displacements[~test], centres[~test], ds.displacements[test], centres[test],
+                                                 surface, components=ks, **chart_kw)
     ev_png = pathlib.Path(f"{stem}_variance.png")
     comp_png = pathlib.Path(f"{stem}_components.png")
     plot_explained_variance(prior, ev_png, curve=curve)
@@ -122,12 +135,17 @@ def _cmd_sim_prior(args) -> None:
                   f"contact site ({', '.join(f'{k} {c}' for k, c in zip(site_names, site_counts))}):", "",
                   "| components per site | RMS error [mm] | relative to RMS displacement |", "| --- | --- | --- |"]
         lines += [f"| {r['components']} | {r['rms_mm']:.4f} | {100 * r['relative']:.1f} % |" for r in site_curve]
+        lines += ["", f"The same held-out events with the contact-centred chart prior ({chart_out.name}: radius "
+                  f"{args.chart_radius * 100:.0f} cm, {args.chart_resolution}² grid; error measured on the head's vertices "
+                  f"after decoding; the chart round trip alone leaves {100 * chart_curve[0]['chart_only']:.1f} %):", "",
+                  "| components | RMS error [mm] | relative to RMS displacement |", "| --- | --- | --- |"]
+        lines += [f"| {r['used']} | {r['rms_mm']:.4f} | {100 * r['relative']:.1f} % |" for r in chart_curve]
     report = pathlib.Path(f"{stem}_report.md")
     with atomic_path(report) as tmp:
         tmp.write_text("\n".join(lines) + "\n")
     if ckpt.exists():
         ckpt.unlink()
-    for path in (out, pca_out, ev_png, comp_png, report):
+    for path in (out, pca_out, chart_out, ev_png, comp_png, report):
         print(f"wrote {path}")
 
 
