@@ -41,7 +41,11 @@ __all__ = [
     "contact_vertex",
     "build_chart_prior",
     "chart_reconstruction_curve",
+    "load_default_chart_prior",
+    "DEFAULT_CHART_PRIOR_PATH",
 ]
+
+DEFAULT_CHART_PRIOR_PATH = pathlib.Path(__file__).parent / "assets" / "contact_chart_prior_procedural.npz"
 
 _UP = np.array([0.0, 1.0, 0.0])
 _FORWARD = np.array([0.0, 0.0, 1.0])
@@ -354,3 +358,10 @@ def chart_reconstruction_curve(train, train_centres, test, test_centres, surface
                      "relative": float(np.sqrt(err2 / ref2)) if ref2 > 0 else 0.0, "test_rms_mm": 1000.0 * np.sqrt(ref2 / n_vec),
                      "chart_only": chart_only})
     return rows
+
+
+def load_default_chart_prior() -> ChartPrior:
+    """The shipped chart prior of the default procedural head (see docs/prior.md)."""
+    if not DEFAULT_CHART_PRIOR_PATH.exists():
+        raise FileNotFoundError(f"{DEFAULT_CHART_PRIOR_PATH}: the shipped chart prior is missing from this install")
+    return ChartPrior.load(DEFAULT_CHART_PRIOR_PATH)
