@@ -2,8 +2,9 @@
 
 The reference it replaces is simulating contact events one model at a time: the same solver
 with ``copies=1``, timed in the same run and multiplied by the number of events. A hand (the
-procedural hand, posed flat) is a collider of every copy, so contact queries are part of the
-step. Events per minute assume ``STEPS_PER_EVENT`` solver steps per event (3 frames of 6
+procedural hand, posed flat, 1 cm in front of the cheek) is a collider of every copy, with its
+surface samples (2 mm) selected near the skin as ``simulate_press`` does, so both contact
+passes (skin vertices vs hand, hand samples vs skin triangles) are part of the step. Events per minute assume ``STEPS_PER_EVENT`` solver steps per event (3 frames of 6
 substeps plus settling, as in ``warpavatar sim-prior``).
 """
 
@@ -25,7 +26,7 @@ def _setup(copies: int, device: str, iterations: int):
     from ..models.procedural_head import build_procedural_head
     from ..sims.head_tissue import build_head_tissue
     from ..sims.solver import SolverXPBD
-    from ..sims.tissue import HandCollider
+    from ..sims.tissue import HandCollider, hand_surface_samples
 
     init_warp()
     head = build_procedural_head()
@@ -41,8 +42,9 @@ def _setup(copies: int, device: str, iterations: int):
     control = model.control()
     for c in range(copies):
         control.set_colliders(c, HandCollider(hv, hand.faces.numpy(), device=wp.get_device(device)))
-    solver = SolverXPBD(model, iterations=iterations, damping=100.0)
+    solver = SolverXPBD(model, iterations=iterations, damping=100.0, hand_samples=hand_surface_samples(hv, hand.faces.numpy()))
     a, b = model.state(), model.state()
+    solver.select_hand_samples(a, control)  # as simulate_press does once per frame
     return model, solver, control, a, b
 
 
