@@ -268,6 +268,26 @@ def test_cli_prior_from_decaf(tmp_path):
     assert p.basis.shape == (3, 5023, 3) and p.basis.dtype == np.float32
 
 
+def test_cli_sim_prior_end_to_end(tmp_path):
+    # the whole command on the procedural head, tiny: every output, the report's three curves
+    out = tmp_path / "p.npz"
+    r = subprocess.run([sys.executable, "-m", "warpavatar.cli", "sim-prior", "--out", str(out), "--events", "4", "--batch", "2",
+                        "--kinds", "index_poke", "--components", "2", "--holdout", "0.5", "--chart-radius", "0.05",
+                        "--chart-resolution", "21"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    for suffix in (".npz", "_pca.npz", "_chart.npz", "_variance.png", "_components.png", "_report.md"):
+        assert (tmp_path / f"p{suffix}").stat().st_size > 0
+    assert not (tmp_path / "p.partial.npz").exists()
+    ds = np.load(out)
+    assert np.all(ds["contact_vertex"] >= 0) and np.abs(ds["displacements"]).max() > 1e-3
+    report = (tmp_path / "p_report.md").read_text()
+    assert "Held-out reconstruction" in report and "per site" in report and "chart prior" in report
+    from warpavatar.chart_prior import ChartPrior
+
+    chart = ChartPrior.load(tmp_path / "p_chart.npz")
+    assert chart.resolution == 21 and chart.radius == 0.05 and chart.n_components >= 1
+
+
 def test_shipped_prior_loads():
     from warpavatar.prior import DEFAULT_PRIOR_PATH, load_default_prior
 
