@@ -286,6 +286,16 @@ def test_cli_sim_prior_end_to_end(tmp_path):
 
     chart = ChartPrior.load(tmp_path / "p_chart.npz")
     assert chart.resolution == 21 and chart.radius == 0.05 and chart.n_components >= 1
+    # prior-build rebuilds the priors of the dataset without simulating: same chart prior
+    (tmp_path / "p_chart.npz").unlink()
+    r = subprocess.run([sys.executable, "-m", "warpavatar.cli", "prior-build", str(out), "--components", "2", "--holdout", "0.5",
+                        "--chart-radius", "0.05", "--chart-resolution", "21"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    again = ChartPrior.load(tmp_path / "p_chart.npz")
+    np.testing.assert_allclose(again.basis, chart.basis, atol=1e-6)
+    r = subprocess.run([sys.executable, "-m", "warpavatar.cli", "prior-build", str(tmp_path / "p_pca.npz")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "not a prior dataset" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
 def test_shipped_prior_loads():

@@ -1,4 +1,4 @@
-"""``warpavatar sim-prior`` and ``warpavatar prior-from-decaf``: build contact-deformation PCA priors."""
+"""``warpavatar sim-prior``, ``prior-build`` and ``prior-from-decaf``: build contact-deformation priors."""
 
 from __future__ import annotations
 
@@ -15,17 +15,39 @@ def register(subparsers) -> None:
     p.add_argument("--batch", type=int, default=8, help="events simulated together in one batched model (default 8)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="Warp device for the simulation")
     p.add_argument("--pca-out", default=None, help="PCA .npz (default: OUT_pca.npz beside --out)")
-    p.add_argument("--chart-radius", type=float, default=0.1, help="half-width [m] of the contact chart of the chart prior (default 0.1: a palm dents more than 7 cm around its centre)")
-    p.add_argument("--chart-resolution", type=int, default=81, help="grid points per side of the contact chart (default 81: 2.5 mm)")
-    p.add_argument("--holdout", type=float, default=0.2, help="fraction of events held out for the reconstruction report (default 0.2)")
+    _chart_and_holdout_options(p)
     p.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True, help="continue from OUT.partial.npz if present (default on)")
     p.set_defaults(func=_cmd_sim_prior)
+
+    p = subparsers.add_parser("prior-build", help="build the priors and the report of an existing sim-prior dataset (no simulation)")
+    p.add_argument("dataset", help="dataset .npz written by sim-prior")
+    p.add_argument("--components", type=int, default=50, help="PCA components kept (default 50)")
+    p.add_argument("--pca-out", default=None, help="PCA .npz (default: DATASET_pca.npz)")
+    _chart_and_holdout_options(p)
+    p.set_defaults(func=_cmd_prior_build)
 
     p = subparsers.add_parser("prior-from-decaf", help="build a FLAME-topology PCA prior from DECAF's deforms.npy")
     p.add_argument("deforms", help="DECAF deforms.npy [frames, 5023, 3]")
     p.add_argument("--out", required=True, help="PCA .npz to write")
     p.add_argument("--components", type=int, default=50, help="PCA components kept (default 50)")
     p.set_defaults(func=_cmd_from_decaf)
+
+
+def _chart_and_holdout_options(p) -> None:
+    p.add_argument("--chart-radius", type=float, default=0.1, help="half-width [m] of the contact chart of the chart prior (default 0.1: a palm dents more than 7 cm around its centre)")
+    p.add_argument("--chart-resolution", type=int, default=81, help="grid points per side of the contact chart (default 81: 2.5 mm)")
+    p.add_argument("--holdout", type=float, default=0.2, help="fraction of events held out for the reconstruction report (default 0.2)")
+
+
+def _check_prior_options(args) -> None:
+    from ..errors import UserError
+
+    if args.components < 1:
+        raise UserError(f"--components: expected >= 1, got {args.components}")
+    if args.chart_radius <= 0 or args.chart_resolution < 2:
+        raise UserError(f"--chart-radius, --chart-resolution: expected > 0 and >= 2, got {args.chart_radius}, {args.chart_resolution}")
+    if not 0.0 <= args.holdout < 1.0:
+        raise UserError(f"--holdout: expected a fraction in [0, 1), got {args.holdout}")
 
 
 def _progress_printer():
@@ -43,21 +65,13 @@ def _progress_printer():
 def _cmd_sim_prior(args) -> None:
     import pathlib
 
-    import numpy as np
-
     from ..errors import UserError
-    from ..fileio import atomic_path
 
     if args.events < 2:
         raise UserError(f"--events: expected >= 2, got {args.events}")
-    if args.components < 1:
-        raise UserError(f"--components: expected >= 1, got {args.components}")
     if args.batch < 1:
         raise UserError(f"--batch: expected >= 1, got {args.batch}")
-    if args.chart_radius <= 0 or args.chart_resolution < 2:
-        raise UserError(f"--chart-radius, --chart-resolution: expected > 0 and >= 2, got {args.chart_radius}, {args.chart_resolution}")
-    if not 0.0 <= args.holdout < 1.0:
-        raise UserError(f"--holdout: expected a fraction in [0, 1), got {args.holdout}")
+    _check_prior_options(args)
     from ..scenarios import SCENARIO_KINDS
 
     if args.kinds:
@@ -75,9 +89,7 @@ def _cmd_sim_prior(args) -> None:
 
     from ..models.procedural_hand import build_procedural_hand
     from ..models.procedural_head import build_procedural_head
-    from ..chart_prior import ChartSurface, build_chart_prior, chart_reconstruction_curve
-    from ..prior import (build_pca, event_sites, generate_prior_dataset, plot_components, plot_explained_variance,
-                         reconstruction_curve, site_reconstruction_curve)
+    from ..prior import generate_prior_dataset
 
     head = build_procedural_head()
     hand = build_procedural_hand(side="right")
@@ -86,21 +98,66 @@ def _cmd_sim_prior(args) -> None:
                                 device=args.device, checkpoint=ckpt, progress=_progress_printer())
     seconds = time.perf_counter() - t0
     ds.save_dataset(out)
-    source = f"warpavatar sim-prior --events {args.events} --seed {args.seed}"
+    written = _write_priors(ds, head, stem, pca_out, args, device=args.device,
+                            header=[f"- events: {ds.event_count} (seed {args.seed}, batch {args.batch}, device {args.device})",
+                                    f"- simulation time this run: {seconds:.0f} s"])
+    if ckpt.exists():
+        ckpt.unlink()
+    for path in [out] + written:
+        print(f"wrote {path}")
+
+
+def _cmd_prior_build(args) -> None:
+    import json
+    import pathlib
+
+    from ..errors import UserError
+    from ..models.procedural_head import build_procedural_head
+    from ..prior import load_dataset
+
+    _check_prior_options(args)
+    ds = load_dataset(args.dataset)
+    head = build_procedural_head()
+    if ds.displacements.shape[1] != head.vertex_count:
+        raise UserError(f"{args.dataset}: displacements of {ds.displacements.shape[1]} vertices; the procedural head has {head.vertex_count}")
+    if "contact_vertex" not in ds.meta or (ds.meta["contact_vertex"] < 0).any():
+        raise UserError(f"{args.dataset}: no contact_vertex per event (a dataset of an older version); regenerate it with sim-prior")
+    stem = pathlib.Path(args.dataset).with_suffix("")
+    pca_out = pathlib.Path(args.pca_out) if args.pca_out else pathlib.Path(f"{stem}_pca.npz")
+    cfg = ds.config or {}
+    header = [f"- events: {ds.event_count} (seed {cfg.get('seed')}, batch {cfg.get('batch')}; priors rebuilt by prior-build)",
+              f"- generation settings: {json.dumps(cfg.get('settings', {}))}"]
+    for path in _write_priors(ds, head, stem, pca_out, args, device="cpu", header=header, seed=int(cfg.get("seed", 0))):
+        print(f"wrote {path}")
+
+
+def _write_priors(ds, head, stem, pca_out, args, *, device: str, header: list, seed: int | None = None) -> list:
+    """Per-vertex PCA, chart prior, plots and the report (three held-out curves) of a dataset."""
+    import pathlib
+
+    import numpy as np
+
+    from ..chart_prior import ChartSurface, build_chart_prior, chart_reconstruction_curve
+    from ..fileio import atomic_path
+    from ..prior import (build_pca, event_sites, plot_components, plot_explained_variance, reconstruction_curve,
+                         site_reconstruction_curve)
+
+    seed = args.seed if seed is None else seed
+    source = f"warpavatar sim-prior --events {ds.event_count} --seed {seed}"
     prior = build_pca(ds.displacements, args.components, source=source)
     prior.save(pca_out)
     chart_out = pathlib.Path(f"{stem}_chart.npz")
-    surface = ChartSurface(head.v_template.numpy(), head.faces.numpy(), device=args.device)
+    surface = ChartSurface(head.v_template.numpy(), head.faces.numpy(), device=device)
     chart_kw = dict(radius=args.chart_radius, resolution=args.chart_resolution)
     centres = ds.meta["contact_vertex"]
     build_chart_prior(ds.displacements, centres, surface, n_components=args.components, source=source, **chart_kw).save(chart_out)
 
-    # held-out reconstruction: a PCA of the other events reconstructs every k-th event
+    # held-out reconstruction: priors of the other events reconstruct a random share of them
     n_test = int(round(args.holdout * ds.event_count))
     curve, site_curve, chart_curve = [], [], []
     sites = event_sites(ds.meta["region"], ds.meta["target_vertex"], head.v_template.numpy())
     if n_test >= 1 and ds.event_count - n_test >= 2:
-        rng = np.random.default_rng(args.seed)
+        rng = np.random.default_rng(seed)
         test = np.zeros(ds.event_count, dtype=bool)
         test[rng.choice(ds.event_count, n_test, replace=False)] = True
         ks = [k for k in (5, 10, 20, 30, 50, 100) if k <= ds.event_count - n_test - 1] or [ds.event_count - n_test - 1]
@@ -115,14 +172,10 @@ def _cmd_sim_prior(args) -> None:
 
     cum = np.cumsum(prior.explained_variance_ratio)
     kinds, counts = np.unique(ds.meta["kind"], return_counts=True)
-    lines = [
-        "# Contact-deformation prior", "",
-        f"- events: {ds.event_count} (seed {args.seed}, batch {args.batch}, device {args.device})",
-        f"- kinds: {', '.join(f'{k} {c}' for k, c in zip(kinds, counts))}",
-        f"- head vertices: {prior.vertex_count}, components kept: {prior.n_components}",
-        f"- simulation time this run: {seconds:.0f} s",
-        "", "| components | explained variance |", "| --- | --- |",
-    ]
+    lines = ["# Contact-deformation prior", "", *header,
+             f"- kinds: {', '.join(f'{k} {c}' for k, c in zip(kinds, counts))}",
+             f"- head vertices: {prior.vertex_count}, components kept: {prior.n_components}",
+             "", "| components | explained variance |", "| --- | --- |"]
     for k in (5, 10, 30):
         if k <= prior.n_components:
             lines.append(f"| {k} | {100 * cum[k - 1]:.1f} % |")
@@ -143,10 +196,7 @@ def _cmd_sim_prior(args) -> None:
     report = pathlib.Path(f"{stem}_report.md")
     with atomic_path(report) as tmp:
         tmp.write_text("\n".join(lines) + "\n")
-    if ckpt.exists():
-        ckpt.unlink()
-    for path in (out, pca_out, chart_out, ev_png, comp_png, report):
-        print(f"wrote {path}")
+    return [pca_out, chart_out, ev_png, comp_png, report]
 
 
 def _cmd_from_decaf(args) -> None:
