@@ -306,3 +306,22 @@ def test_shipped_prior_loads():
     b = p.basis.reshape(p.n_components, -1).astype(np.float64)
     np.testing.assert_allclose(b @ b.T, np.eye(p.n_components), atol=1e-4)
     assert np.all(np.diff(p.explained_variance) <= 1e-12) and DEFAULT_PRIOR_PATH.stat().st_size <= 5 * 2**20
+
+
+def test_shipped_chart_prior_loads_and_places():
+    from warpavatar.chart_prior import DEFAULT_CHART_PRIOR_PATH, ChartSurface, load_default_chart_prior
+    from warpavatar.models.procedural_head import build_procedural_head
+
+    chart = load_default_chart_prior()
+    assert chart.n_components >= 20 and chart.basis.dtype == np.float32 and DEFAULT_CHART_PRIOR_PATH.stat().st_size <= 5 * 2**20
+    b = chart.basis.reshape(chart.n_components, -1).astype(np.float64)
+    np.testing.assert_allclose(b @ b.T, np.eye(chart.n_components), atol=1e-4)
+    head = build_procedural_head()
+    surface = ChartSurface(head.v_template.numpy(), head.faces.numpy())
+    cheek = int(head.regions["cheek_left"][0])
+    placed = chart.at_vertex(surface, cheek, n_components=10)
+    assert placed.vertex_count == head.vertex_count and placed.n_components == 10
+    # the leading component dents the skin near the cheek vertex, not elsewhere
+    mag = np.linalg.norm(placed.basis[0], axis=1)
+    dist = np.linalg.norm(head.v_template.numpy() - head.v_template.numpy()[cheek], axis=1)
+    assert (mag[dist < 0.03] ** 2).sum() > 0.5 * (mag**2).sum()
