@@ -11,6 +11,7 @@ EXAMPLES = pathlib.Path(__file__).resolve().parents[1] / "examples"
 # small-size arguments per example; a new example must be added here
 SMALL_ARGS = {
     "example_models.py": [],
+    "example_chart_prior.py": ["--components", "10"],
     "example_mesh_sdf.py": ["--frames", "2", "--points", "2000"],
     "example_render.py": ["--resolution", "48"],
     "example_tissue_press.py": ["--subdivisions", "2"],
