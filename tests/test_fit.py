@@ -33,10 +33,31 @@ def seq_dir(tmp_path_factory):
     return root / "seq"
 
 
+_CHART = {}  # the module's tiny chart prior file (fixture chart_prior_file): no test depends on the shipped asset
+
+
+@pytest.fixture(scope="module", autouse=True)
+def chart_prior_file(tmp_path_factory):
+    """A small chart prior built from analytic cheek dents on the procedural head (8 components,
+    3 cm, 15 x 15 grid); every fit of this module uses it unless told otherwise."""
+    from warpavatar.chart_prior import ChartSurface, build_chart_prior
+    from warpavatar.train import build_models
+
+    head = build_models("right")[0]
+    surface = ChartSurface(head.v_template.numpy(), head.faces.numpy())
+    events, centres = _dent_events(head, 12, seed=3)
+    path = tmp_path_factory.mktemp("chart") / "chart.npz"
+    build_chart_prior(events, centres, surface, n_components=8, radius=0.03, resolution=15, source="test dents").save(path)
+    _CHART["path"] = str(path)
+    yield path
+    _CHART.clear()
+
+
 def _config(**kw):
     from warpavatar.train import FitConfig
 
-    base = dict(iterations=6, checkpoint_every=3, image_every=3, validation_size=24, progress=False, avatar_overrides=SMALL)
+    base = dict(iterations=6, checkpoint_every=3, image_every=3, validation_size=24, progress=False, avatar_overrides=SMALL,
+                prior_kind="chart", prior_path=_CHART.get("path"), prior_warmup=0)
     base.update(kw)
     return FitConfig.tiny(**base)
 
@@ -146,7 +167,7 @@ def test_prior_is_localised_to_the_contact_site(seq_dir, tmp_path):
     radius = 0.03
     ref = _site_mask_reference(head, data, radius)
     assert 20 < ref.sum() < 0.2 * head.vertex_count  # a finger on a cheek: a small patch
-    tr = Trainer(data, _config(prior_radius=radius), tmp_path / "run", head=head)
+    tr = Trainer(data, _config(prior_kind="localized", prior_path=None, prior_radius=radius), tmp_path / "run", head=head)
     basis = tr.avatar.prior_basis  # [n_k, V, 3]
     k = tr.avatar.config.contact_components
     assert basis.shape == (k, head.vertex_count, 3)
@@ -159,7 +180,10 @@ def test_prior_is_localised_to_the_contact_site(seq_dir, tmp_path):
     assert torch.allclose(flat @ flat.T, torch.eye(k, dtype=torch.float64), atol=1e-4)
     tr.write_setup()
     info = json.loads((tmp_path / "run" / "fit_config.json").read_text())
-    assert info["prior"] == {"localized": True, "radius_m": radius, "vertex_count": int(ref.sum()), "components": info["prior"]["components"]}
+    from warpavatar.prior import DEFAULT_PRIOR_PATH
+
+    assert info["prior"] == {"kind": "localized", "used": "localized", "source": str(DEFAULT_PRIOR_PATH), "localized": True,
+                             "radius_m": radius, "vertex_count": int(ref.sum()), "components": info["prior"]["components"]}
     assert info["fit"]["prior_radius"] == radius and info["prior"]["components"] >= k
     # a run folder rebuilds the same localised basis from its frames.npz
     tr.iteration = 1
@@ -169,12 +193,120 @@ def test_prior_is_localised_to_the_contact_site(seq_dir, tmp_path):
 
     # no vertex within the radius (hand moved 1 m away) or radius None: the global prior
     far = dataclasses.replace(data, hand_vertices=data.hand_vertices + torch.tensor([0.0, 0.0, 1.0]))
-    tr_far = Trainer(far, _config(prior_radius=radius), tmp_path / "far", head=head)
+    tr_far = Trainer(far, _config(prior_kind="localized", prior_path=None, prior_radius=radius), tmp_path / "far", head=head)
     assert tr_far.avatar.prior_info["localized"] is False and tr_far.avatar.prior_info["vertex_count"] == 0
     glob = load_default_prior().basis[:k]
     assert np.allclose(tr_far.avatar.prior_basis.numpy(), glob)
-    tr_none = Trainer(data, _config(prior_radius=None), tmp_path / "none", head=head)
+    tr_none = Trainer(data, _config(prior_kind="localized", prior_path=None, prior_radius=None), tmp_path / "none", head=head)
     assert not tr_none.avatar.prior_info["localized"] and np.allclose(tr_none.avatar.prior_basis.numpy(), glob)
+    tr_glob = Trainer(data, _config(prior_kind="global", prior_path=None), tmp_path / "glob", head=head)
+    assert tr_glob.avatar.prior_info["used"] == "global" and np.allclose(tr_glob.avatar.prior_basis.numpy(), glob)
+
+
+def _dent_events(head, count, seed):
+    """Analytic fingertip dents (numpy): Gaussian pushes (σ 6-10 mm, 2-8 mm deep) along the
+    inward template normal at random cheek vertices. Returns (events [N, V, 3] m, centres [N])."""
+    from warpavatar.sims.head_tissue import smoothed_vertex_normals
+
+    rng = np.random.default_rng(seed)
+    v = head.v_template.double().numpy()
+    n = smoothed_vertex_normals(v, head.faces.numpy())
+    centres = rng.choice(head.regions["cheeks"].numpy(), size=count, replace=False)
+    events = np.zeros((count, len(v), 3))
+    for i, c in enumerate(centres):
+        sigma, depth = rng.uniform(0.006, 0.010), rng.uniform(0.002, 0.008)
+        w = np.exp(-((v - v[c]) ** 2).sum(1) / (2 * sigma**2))
+        events[i] = -depth * w[:, None] * n[c]
+    return events, centres
+
+
+def _contact_reference(head, data):
+    """Brute force with trimesh (float64): per frame the deepest tracked-hand vertex inside the
+    posed head (trimesh's signed distance is positive inside), the head vertex nearest to its
+    closest surface point among that triangle's corners; the deepest frame wins."""
+    import trimesh
+
+    with torch.no_grad():
+        out = head(shape=data.shape, expression=data.expression[:, : head.expression_count], pose=data.pose,
+                   translation=data.translation, scale=data.scale, skinning="torch")
+    faces = head.faces.numpy()
+    best = None
+    for t in range(data.frame_count):
+        mesh = trimesh.Trimesh(out.vertices[t].double().numpy(), faces, process=False)
+        hv = data.hand_vertices[t].double().numpy()
+        depth = trimesh.proximity.signed_distance(mesh, hv)
+        i = int(np.argmax(depth))
+        if best is None or depth[i] > best[0]:
+            closest, _, tri = trimesh.proximity.closest_point(mesh, hv[i : i + 1])
+            corners = faces[tri[0]]
+            vid = int(corners[np.argmin(np.linalg.norm(mesh.vertices[corners] - closest[0], axis=1))])
+            best = (float(depth[i]), t, vid)
+    return best
+
+
+def test_chart_prior_is_placed_at_the_contact_vertex(seq_dir, tmp_path, monkeypatch):
+    from warpavatar import chart_prior
+    from warpavatar.chart_prior import ChartPrior, ChartSurface
+    from warpavatar.errors import UserError
+    from warpavatar.prior import load_default_prior
+    from warpavatar.train import FrameData, FitConfig, Trainer, build_avatar, build_models, contact_centre, frame_data_from_params, load_run, resolve_params
+
+    seq = load_sequence(seq_dir)
+    head, hand = build_models("right")
+    data = frame_data_from_params(seq, resolve_params(seq, "ground_truth"), head, hand)
+    surface = ChartSurface(head.v_template.numpy(), head.faces.numpy())
+    path = pathlib.Path(_CHART["path"])
+
+    depth, frame, vertex = _contact_reference(head, data)
+    assert depth > 0.0  # the synthetic finger presses into the (untouched) head model
+    got = contact_centre(head, data)
+    assert got["vertex"] == vertex and got["frame"] == frame
+    assert got["depth_m"] == pytest.approx(depth, abs=1e-5)
+
+    cfg = _config(prior_kind="chart", prior_path=str(path))
+    tr = Trainer(data, cfg, tmp_path / "run", head=head)
+    k = tr.avatar.config.contact_components
+    expected = ChartPrior.load(path).at_vertex(surface, vertex)
+    assert np.allclose(tr.avatar.prior_basis.numpy(), expected.basis[:k], atol=1e-6)
+    # zero off the chart around the contact vertex: every moving vertex within the chart's square
+    moved = tr.avatar.prior_basis.norm(dim=-1).amax(0) > 0
+    v = head.v_template.double()
+    assert moved[vertex] and 0 < int(moved.sum()) < head.vertex_count // 4
+    tangent = torch.as_tensor(chart_prior.contact_frame(surface.normals[vertex])[:2])  # the chart's (t1, t2)
+    assert float(((v[moved] - v[vertex]) @ tangent.T).abs().max()) <= 0.03 + 1e-6  # inside the 3 cm half-width square
+    tr.write_setup()
+    info = json.loads((tmp_path / "run" / "fit_config.json").read_text())
+    p = info["prior"]
+    assert (p["kind"], p["used"], p["source"], p["centre_vertex"], p["centre_frame"], p["fallback"]) == ("chart", "chart", str(path), vertex, frame, None)
+    assert p["components"] == expected.n_components and p["depth_mm"] == pytest.approx(1000 * depth, abs=1e-2)
+    assert info["fit"]["prior_kind"] == "chart" and info["fit"]["prior_path"] == str(path)
+    # the run folder alone (fit_config.json + frames.npz) rebuilds the same placed prior
+    again = build_avatar(FitConfig.from_dict(info["fit"]), 3, head, hand.faces, hand.v_template, data=FrameData.load(tmp_path / "run" / "frames.npz"))
+    assert torch.equal(again.prior_basis, tr.avatar.prior_basis) and again.prior_info == tr.avatar.prior_info
+    tr.iteration = 1
+    tr.save_final()
+    av, _, _ = load_run(tmp_path / "run")
+    assert torch.equal(av.prior_basis, tr.avatar.prior_basis)
+
+    # the hand never within 1 cm of the head: the global per-vertex prior, recorded
+    far = dataclasses.replace(data, hand_vertices=data.hand_vertices + torch.tensor([0.0, 0.0, 1.0]))
+    assert contact_centre(head, far) is None
+    tr_far = Trainer(far, cfg, tmp_path / "far", head=head)
+    assert tr_far.avatar.prior_info["used"] == "global" and "1 cm" in tr_far.avatar.prior_info["fallback"]
+    assert np.allclose(tr_far.avatar.prior_basis.numpy(), load_default_prior().basis[:k])
+    # the shipped chart asset missing: one clear error naming the file
+    monkeypatch.setattr(chart_prior, "DEFAULT_CHART_PRIOR_PATH", tmp_path / "no_chart_asset.npz")
+    with pytest.raises(UserError, match="no_chart_asset.npz"):
+        Trainer(data, _config(prior_kind="chart", prior_path=None), tmp_path / "missing", head=head)
+    with pytest.raises(UserError, match="--prior-kind"):
+        Trainer(data, _config(prior_kind="pca"), tmp_path / "bad", head=head)
+    # a per-vertex prior given as a chart prior (and the other way round) is refused
+    from warpavatar.prior import DEFAULT_PRIOR_PATH
+
+    with pytest.raises(UserError, match="not a chart prior"):
+        Trainer(data, _config(prior_kind="chart", prior_path=str(DEFAULT_PRIOR_PATH)), tmp_path / "x", head=head)
+    with pytest.raises(UserError, match="not a per-vertex PCA prior|expected mean"):
+        Trainer(data, _config(prior_kind="global", prior_path=str(path)), tmp_path / "y", head=head)
 
 
 @pytest.fixture(scope="module")
@@ -285,3 +417,57 @@ def test_cli_malformed_inputs_are_one_line_errors(seq_dir, fitted, tmp_path):
     assert len(lines) == 1 and "ground truth" in lines[0]
     r = _cli("fit", str(tmp_path / "no_such_seq"), "--out", str(tmp_path / "x"))
     assert r.returncode == 2 and "SEQ" in r.stderr
+    r = _cli("fit", str(seq_dir), "--out", str(tmp_path / "y"), "--prior-path", str(tmp_path / "no_prior.npz"))
+    lines = [ln for ln in r.stderr.strip().splitlines() if "Warp CUDA warning" not in ln]
+    assert r.returncode == 2 and len(lines) == 1 and "--prior-path" in lines[0] and "no_prior.npz" in lines[0], r.stderr
+
+
+def test_warm_start_fits_the_blend_shapes_to_the_prior(seq_dir, tmp_path):
+    from warpavatar.train import Trainer, build_models, frame_data_from_params, resolve_params, warm_start_blendshapes
+
+    seq = load_sequence(seq_dir)
+    head, hand = build_models("right")
+    data = frame_data_from_params(seq, resolve_params(seq, "ground_truth"), head, hand)
+    cold = Trainer(data, _config(), tmp_path / "cold", head=head)
+    before = {k: v.clone() for k, v in cold.avatar.state_dict().items()}
+    r0 = warm_start_blendshapes(cold.avatar, data, steps=0)
+    assert r0["relative_error"] > 0.9  # N starts near zero: ~100 % of the basis left
+    warm = Trainer(data, _config(prior_warmup=150, prior_warmup_samples=128), tmp_path / "warm", head=head)
+    info = warm.avatar.prior_info["warmup"]
+    assert info["steps"] == 150 and info["relative_error"] < 0.8 * r0["relative_error"]
+    # the reported error is the RMS of N - basis over the canonical vertices, recomputed here
+    canon = head.v_template + torch.einsum("vkc,c->vk", head.shapedirs[:, :, : data.shape.shape[1]], data.shape[0])
+    with torch.no_grad():
+        N = warm.avatar.contact.blendshapes(warm.avatar.normalise(canon.float())[None], torch.zeros(1, dtype=torch.long))[0]
+    B = warm.avatar.prior_basis.permute(1, 0, 2)
+    rel0 = float(((N - B) ** 2).sum((-1, -2)).mean().sqrt() / (B**2).sum((-1, -2)).mean().sqrt())
+    assert rel0 == pytest.approx(info["relative_error"], rel=0.05)  # frame 0 alone vs the mean over frames (latents ~equal)
+    # only N's network moved in the contact deformer (latents and φ untouched; the geometry's
+    # initial rescaling is not bit-reproducible between two builds, so it is not compared), and
+    # the fit's own random draws are untouched
+    after = warm.avatar.state_dict()
+    for k, v in before.items():
+        if k.startswith("contact.") and not k.startswith("contact.blendshape_net"):
+            assert torch.equal(v, after[k]), k
+    assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("contact.blendshape_net"))
+    assert torch.equal(cold.generator.get_state(), warm.generator.get_state())
+    assert warm.optimizers[1].param_groups[0]["lr"] == warm.avatar.config.contact_learning_rate
+
+
+def test_contact_delay_holds_the_contact_deformer(seq_dir, tmp_path):
+    from warpavatar.train import Trainer, build_models, frame_data_from_params, resolve_params
+
+    seq = load_sequence(seq_dir)
+    head, hand = build_models("right")
+    data = frame_data_from_params(seq, resolve_params(seq, "ground_truth"), head, hand)
+    tr = Trainer(data, _config(iterations=4, contact_delay=0.5, checkpoint_every=0, image_every=0), tmp_path / "run", head=head)
+    init = {k: v.clone() for k, v in tr.avatar.state_dict().items()}
+    tr.fit(stop_after=2)  # iterations 1-2: held
+    mid = {k: v.clone() for k, v in tr.avatar.state_dict().items()}
+    contact = [k for k in init if k.startswith("contact.")]
+    assert contact and all(torch.equal(init[k], mid[k]) for k in contact)
+    assert any(not torch.equal(init[k], mid[k]) for k in init if k.startswith("geometry."))
+    assert tr.history[0]["contact"] >= 0.0 and "reg" in tr.history[0]  # still computed and logged
+    tr.fit()  # iterations 3-4: the contact deformer trains
+    end = tr.avatar.state_dict()
+    assert any(not torch.equal(mid[k], end[k]) for k in contact)

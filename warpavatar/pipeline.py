@@ -159,11 +159,24 @@ def format_ablation_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _prior_note(rows: list[dict]) -> str:
+    """The prior of the first variant that uses one (kind, what supervised N, source, centre)."""
+    for r in rows:
+        p = r.get("prior") or {}
+        if p.get("kind"):
+            extra = f", centre vertex {p['centre_vertex']}" if p.get("centre_vertex") is not None else ""
+            fb = f", fallback: {p['fallback']}" if p.get("fallback") else ""
+            return f"{p['kind']} (used: {p['used']}, {p.get('components')} components, `{p.get('source')}`{extra}{fb})"
+    return "none"
+
+
 def run_fit_ablation(sequence_path, out, *, preset: str = "tiny", iterations: int | None = None, device: str = "cpu",
                      tracked=None, gt_params: bool = False, export_resolution: int | None = None, variants=None,
-                     track_iterations: int | None = None) -> dict:
+                     track_iterations: int | None = None, prior_kind: str | None = None, prior_path=None) -> dict:
     """Fit, export and evaluate every variant of ``ABLATIONS`` on one sequence (same parameters:
-    ``tracked``, else the tracker is run once into OUT/track unless ``gt_params``)."""
+    ``tracked``, else the tracker is run once into OUT/track unless ``gt_params``).
+    ``prior_kind`` / ``prior_path``: the FitConfig prior of every variant that uses one
+    (None: the FitConfig default kind / that kind's shipped asset)."""
     from .evaluate import evaluate_run, headline
     from .export import export_run
     from .fileio import atomic_path, write_json
@@ -189,6 +202,10 @@ def run_fit_ablation(sequence_path, out, *, preset: str = "tiny", iterations: in
         if name not in ABLATIONS:
             raise UserError(f"--variants: unknown {name!r}; choose from {', '.join(ABLATIONS)}")
         overrides = dict(ABLATIONS[name], device=device)
+        if prior_kind is not None:
+            overrides["prior_kind"] = prior_kind
+        if prior_path is not None:
+            overrides["prior_path"] = str(pathlib.Path(prior_path).resolve())
         if iterations is not None:
             overrides["iterations"] = int(iterations)
         config = FitConfig.preset_named(preset, **overrides)
@@ -199,17 +216,19 @@ def run_fit_ablation(sequence_path, out, *, preset: str = "tiny", iterations: in
                      resume=(run_dir / "checkpoints").exists())
         export_run(run_dir, resolution=export_resolution or (96 if preset == "tiny" else 256), device=device)
         metrics = evaluate_run(run_dir, seq, device=device, sequence_path=sequence_path)
+        prior = json.loads((run_dir / "fit_config.json").read_text()).get("prior")
         rows.append({"variant": name, "metrics": headline(metrics), "seconds": time.perf_counter() - t0,
-                     "iterations": metrics["iteration"]})
+                     "iterations": metrics["iteration"], "prior": prior})
     table = format_ablation_table(rows)
     result = {"format": "warpavatar.fit_ablation", "sequence": str(sequence_path), "preset": preset,
               "iterations": rows[0]["iterations"] if rows else None, "params": "ground_truth" if gt_params else "tracked",
-              "device": device, "load_average_start": load0, "load_average_end": _loadavg(),
+              "device": device, "prior_kind": prior_kind, "prior_path": None if prior_path is None else str(prior_path),
+              "load_average_start": load0, "load_average_end": _loadavg(),
               "seconds": time.perf_counter() - t_start, "rows": rows}
     write_json(out / "ablation.json", result)
     with atomic_path(out / "ablation.md") as tmp:
         tmp.write_text(f"# Fit ablation on `{sequence_path}`\n\npreset {preset}, {result['iterations']} iterations, "
-                       f"parameters: {result['params']}, device {device}\n\n{table}\n\nPer-variant reports: "
+                       f"parameters: {result['params']}, device {device}, prior {_prior_note(rows)}\n\n{table}\n\nPer-variant reports: "
                        + ", ".join(f"[{r['variant']}]({r['variant']}/report.md)" for r in rows) + "\n")
     result["table"] = table
     return result

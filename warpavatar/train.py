@@ -50,9 +50,19 @@ __all__ = [
     "ProgressBar",
     "cpu_threads",
     "PARAM_SOURCES",
+    "PRIOR_KINDS",
+    "CONTACT_GAP",
+    "contact_site_mask",
+    "contact_centre",
+    "fit_prior",
+    "build_avatar",
 ]
 
 PARAM_SOURCES = ("tracked", "estimate", "ground_truth")
+PRIOR_KINDS = ("chart", "localized", "global")
+# a hand whose deepest point stays farther than this [m] outside the head in every frame does
+# not touch it: the chart prior has no contact vertex to sit at and the fit uses the global prior
+CONTACT_GAP = 0.01
 
 
 @dataclass
@@ -75,10 +85,27 @@ class FitConfig:
     contact_net: bool = True  # the contact deformer B_N (ablation: off, B_N = 0 and frozen)
     anchor_weight: float = 1.0  # weight of the template anchor mean|f_d| (normalised) at posed head-model vertices (0: off; see docs/fit.md)
     anchor_samples: int = 256  # head-model vertices per frame and step for the anchor
-    # the PCA prior localised to the contact site: head-model vertices within this distance [m]
-    # of the tracked hand in some frame (posed meshes, matched by vertex id); None: the global
-    # prior. Why: the global prior's components mix dents at many sites (docs/fit.md)
+    # which prior supervises N (docs/fit.md, "The prior"): "chart" (the contact-centred chart
+    # prior placed at the contact vertex found from the fit's own inputs), "localized" (the
+    # per-vertex PCA prior cut to the contact site, prior_radius) or "global" (the per-vertex
+    # PCA prior as shipped). Why: the per-vertex prior cannot represent one fingertip dent
+    prior_kind: str = "chart"
+    prior_path: str | None = None  # the prior file of that kind; None: the shipped asset
+    # "localized": head-model vertices within this distance [m] of the tracked hand in some
+    # frame (posed meshes, matched by vertex id); None: the global prior
     prior_radius: float | None = 0.03
+    # "chart": components placed at the contact vertex (None: all of the file's); the avatar
+    # uses its contact_components leading ones
+    prior_components: int | None = None
+    # steps of a warm start fitting the contact blend shapes N to the prior's basis before the fit
+    # (0: off). Why: the prior's basis is sharp at the contact (a fingertip dent) and N, an MLP,
+    # approached it there only slowly from the L_lbs samples; see docs/fit.md
+    prior_warmup: int = 0
+    prior_warmup_samples: int = 256  # head-model vertices per warm-start step (half on the basis's support)
+    # the contact deformer (latents, φ, N) is frozen for this fraction of the iterations (0: off).
+    # Why: L_contact fires from step 1 against the initial sphere-like geometry, so B_N dug a
+    # 13 mm dent in the first 250 steps that only the slow L_reg pull undid later (docs/fit.md)
+    contact_delay: float = 0.0
     params_source: str = "estimate"  # where the per-frame parameters came from: tracked / estimate / ground_truth
     progress: bool = True  # draw a progress bar on stderr
     avatar_overrides: dict = field(default_factory=dict)  # AvatarConfig fields to override (e.g. rays_per_frame)
@@ -86,7 +113,7 @@ class FitConfig:
     @classmethod
     def tiny(cls, **overrides) -> "FitConfig":
         """CPU preset: the tiny avatar, 1000 steps of one frame (~2-4 min on a 2-core CPU at 64 px)."""
-        return dataclasses.replace(cls(preset="tiny", iterations=1000, checkpoint_every=250, image_every=250), **overrides)
+        return dataclasses.replace(cls(preset="tiny", iterations=1000, checkpoint_every=250, image_every=250, prior_warmup=1000), **overrides)
 
     @classmethod
     def full(cls, **overrides) -> "FitConfig":
@@ -351,32 +378,127 @@ def contact_site_mask(head, data: "FrameData", radius: float) -> torch.Tensor:
     return near
 
 
+def contact_centre(head, data: "FrameData", *, max_gap: float = CONTACT_GAP) -> dict | None:
+    """Where the tracked hand presses the head, from the fit's own inputs (never ground truth).
+
+    Per frame: the signed distance (:func:`warpavatar.ops.mesh_sdf.mesh_sdf`, negative inside)
+    of every tracked hand vertex to the posed head-model mesh; the frame whose deepest hand
+    point is deepest wins, and :func:`warpavatar.chart_prior.contact_vertex` of that frame gives
+    the contact vertex. Vertex ids are shared by the posed and the canonical head (one topology),
+    so the id indexes the canonical template.
+
+    Returns {"vertex": id, "frame": index, "depth_m": depth of the deepest hand point (> 0
+    inside the head, < 0 a gap), "frame_depths_m": per frame}, or None without a hand or when
+    every frame's deepest hand point is more than ``max_gap`` [m] outside the head."""
+    from .chart_prior import contact_vertex
+    from .ops.mesh_sdf import mesh_sdf
+
+    if data.hand_vertices is None:
+        return None
+    with torch.no_grad():
+        out = head(shape=data.shape[:, : head.shape_count], expression=data.expression[:, : head.expression_count],
+                   pose=data.pose, translation=data.translation, scale=data.scale, skinning="torch")
+        posed = out.vertices.float().contiguous()
+        hand = data.hand_vertices.float().contiguous()
+        res = mesh_sdf(hand, posed, head.faces.long(), max_distance=1.0)
+        depth = -res.sdf.min(dim=1).values  # [T] m
+    t = int(torch.argmax(depth))
+    if not float(depth[t]) > -float(max_gap):
+        return None
+    vertex = contact_vertex(posed[t].double().numpy(), head.faces.cpu().numpy(), hand[t].numpy())
+    return {"vertex": int(vertex), "frame": t, "depth_m": float(depth[t]), "frame_depths_m": [float(d) for d in depth]}
+
+
+def _prior_file(kind: str, path) -> pathlib.Path:
+    """The prior file of a fit: ``path``, or the shipped asset of ``kind``; one-line UserError
+    when it is missing."""
+    from . import chart_prior, prior
+
+    if path is not None:
+        f = pathlib.Path(path)
+        if not f.exists():
+            raise UserError(f"--prior-path: {f} does not exist")
+        return f
+    f = pathlib.Path(chart_prior.DEFAULT_CHART_PRIOR_PATH if kind == "chart" else prior.DEFAULT_PRIOR_PATH)
+    if not f.exists():
+        raise UserError(f"prior: the shipped {kind} prior {f} is missing (pass --prior-path FILE, or --prior-kind localized/global)")
+    return f
+
+
+def _load_pca_prior(path):
+    from .prior import PcaPrior
+
+    try:
+        return PcaPrior.load(path)
+    except (ValueError, KeyError) as exc:
+        raise UserError(f"{path}: not a per-vertex PCA prior ({exc})") from None
+
+
 def fit_prior(config: FitConfig, head, data: "FrameData | None"):
-    """(prior or None, info dict) of a fit: the default PCA prior, localised to the contact site
-    (:func:`contact_site_mask`, ``config.prior_radius``) when the fit's frames are given.
+    """(prior or None, info dict) of a fit, per ``config.prior_kind`` (docs/fit.md):
 
-    info: {"localized": bool, "radius_m", "vertex_count" (site vertices), "components"}. With no
-    site vertex (the hand never comes within the radius) the global prior is kept."""
+    * "global": the per-vertex PCA prior (``config.prior_path`` or the shipped asset);
+    * "localized": that prior cut to the contact site (:func:`contact_site_mask`,
+      ``config.prior_radius``); no site vertex, no frames, or radius None: the global prior;
+    * "chart": the chart prior (``config.prior_path`` or the shipped chart asset) placed at
+      the contact vertex of :func:`contact_centre` on the head model's template
+      (:meth:`~warpavatar.chart_prior.ChartPrior.at_vertex`); no contact (hand > 1 cm off the
+      head in every frame) or no frames: the shipped global per-vertex prior (``fallback``).
+
+    info (fit_config.json "prior"): kind (asked), used ("chart" / "localized" / "global": what
+    supervises N), source (file), components, and per kind: localized, radius_m, vertex_count
+    (localised); centre_vertex, centre_frame, depth_mm, chart_vertex_count (chart); fallback (a
+    reason, or None)."""
     if not config.use_prior:
-        return None, {"localized": False, "radius_m": None, "vertex_count": None, "components": None}
-    from .prior import load_default_prior
+        return None, {"kind": None, "used": None, "localized": False, "radius_m": None, "vertex_count": None, "components": None}
+    kind = config.prior_kind
+    if kind not in PRIOR_KINDS:
+        raise UserError(f"--prior-kind: expected one of {', '.join(PRIOR_KINDS)}, got {kind!r}")
+    if kind == "chart":
+        from .chart_prior import ChartPrior, ChartSurface
 
-    prior = load_default_prior()
-    info = {"localized": False, "radius_m": config.prior_radius, "vertex_count": None, "components": prior.n_components}
-    if config.prior_radius is not None and data is not None:
-        mask = contact_site_mask(head, data, config.prior_radius)
-        info["vertex_count"] = int(mask.sum())
-        if int(mask.sum()) > 0:
-            prior = prior.localized(mask.numpy())
-            info.update(localized=True, components=prior.n_components)
+        path = _prior_file("chart", config.prior_path)
+        try:
+            chart = ChartPrior.load(path)
+        except (ValueError, KeyError) as exc:
+            raise UserError(f"{path}: not a chart prior ({exc})") from None
+        info = {"kind": "chart", "used": "chart", "source": str(path), "components": None, "centre_vertex": None,
+                "centre_frame": None, "depth_mm": None, "chart_vertex_count": None, "chart_radius_m": chart.radius,
+                "fallback": None}
+        centre = None if data is None else contact_centre(head, data)
+        if centre is None:
+            from .prior import DEFAULT_PRIOR_PATH
+
+            prior = _load_pca_prior(_prior_file("global", None))
+            reason = "no fit frames" if data is None else f"no frame has the hand within {CONTACT_GAP * 100:.0f} cm of the head"
+            info.update(used="global", source=str(DEFAULT_PRIOR_PATH), components=prior.n_components, fallback=reason)
+            return prior, info
+        surface = ChartSurface(head.v_template.detach().cpu().numpy(), head.faces.cpu().numpy())
+        prior = chart.at_vertex(surface, centre["vertex"], config.prior_components)
+        info.update(components=prior.n_components, centre_vertex=centre["vertex"], centre_frame=centre["frame"],
+                    depth_mm=1000.0 * centre["depth_m"],
+                    chart_vertex_count=int(len(surface.chart(centre["vertex"], chart.radius, chart.resolution).vertex_ids)))
+        return prior, info
+    path = _prior_file("global", config.prior_path)
+    prior = _load_pca_prior(path)
+    info = {"kind": kind, "used": "global", "source": str(path), "localized": False, "radius_m": None, "vertex_count": None,
+            "components": prior.n_components}
+    if kind == "localized":
+        info["radius_m"] = config.prior_radius
+        if config.prior_radius is not None and data is not None:
+            mask = contact_site_mask(head, data, config.prior_radius)
+            info["vertex_count"] = int(mask.sum())
+            if int(mask.sum()) > 0:
+                prior = prior.localized(mask.numpy())
+                info.update(localized=True, used="localized", components=prior.n_components)
     return prior, info
 
 
 def build_avatar(config: FitConfig, frame_count: int, head, hand_faces, hand_canonical, *, data: "FrameData | None" = None):
     """The HeadAvatar of a fit (seeded; prior / contact network per the ablation switches).
 
-    ``data``: the fit's frames, to localise the prior to the contact site (:func:`fit_prior`);
-    None: the global prior. The avatar's ``prior_info`` records the localisation."""
+    ``data``: the fit's frames, to place the prior at the contact site (:func:`fit_prior`);
+    None: the global prior. The avatar's ``prior_info`` records which prior supervises N."""
     from .avatar.model import HandAvatar, HeadAvatar
 
     cfg = config.avatar_config(frame_count)
@@ -396,12 +518,63 @@ def build_avatar(config: FitConfig, frame_count: int, head, hand_faces, hand_can
     return avatar.to(config.device)
 
 
+def warm_start_blendshapes(avatar, data: "FrameData", *, steps: int, samples: int = 256, seed: int = 0) -> dict:
+    """Fit the contact blend-shape network N to the avatar's prior basis (the λ_n target of
+    L_lbs) before the fit: ``steps`` Adam steps (the avatar's learning rate) of mean squared
+    N − basis at the canonical head vertices (template + the fit's shape blend), ``samples``
+    vertices per step, half drawn from the basis's support (the chart / site vertices), half
+    from all vertices, each step with one random frame's latent. Only N's network moves (latents and
+    φ stay at their initialisation). Seeded by ``seed`` with its own generator, so the fit's
+    random draws are unchanged.
+
+    Returns {"steps", "relative_error" (RMS of N − basis over all vertices / RMS of the basis),
+    "relative_error_peak" (the same on the vertices where |basis| exceeds half its maximum),
+    "seconds"}."""
+    head = avatar.head_model
+    dev = avatar.prior_basis.device
+    T = data.frame_count
+    with torch.no_grad():
+        shape = data.shape[0, : head.shape_count].to(dev)
+        canon = (head.v_template.to(dev) + torch.einsum("vkc,c->vk", head.shapedirs[:, :, : shape.shape[0]].to(dev), shape)).float()
+        u = avatar.normalise(canon)
+    target = avatar.prior_basis.permute(1, 0, 2)  # [V, k, 3]
+    norm = target.norm(dim=-1).amax(-1)  # [V]
+    support = torch.nonzero(norm > 0).reshape(-1).cpu()
+    V = u.shape[0]
+    net = avatar.contact.blendshape_net
+    opt = torch.optim.Adam(net.parameters(), lr=avatar.config.learning_rate)
+    gen = torch.Generator(device="cpu")
+    gen.manual_seed(int(seed) + 7919)
+    frames = torch.arange(T, device=dev)
+    t0 = time.perf_counter()
+    half = samples // 2 if len(support) else 0
+    for _ in range(int(steps)):
+        ids = torch.cat([support[torch.randint(len(support), (half,), generator=gen)] if half else torch.zeros(0, dtype=torch.long),
+                         torch.randint(V, (samples - half,), generator=gen)]).to(dev)
+        f = torch.randint(T, (1,), generator=gen).to(dev)
+        pred = avatar.contact.blendshapes(u[ids][None], f)
+        loss = ((pred - target[ids][None]) ** 2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        err = torch.zeros(V, device=dev)
+        for t in range(T):
+            err += ((avatar.contact.blendshapes(u[None], frames[t : t + 1])[0] - target) ** 2).sum((-1, -2)) / T
+        ref = (target**2).sum((-1, -2))
+        peak = norm > 0.5 * norm.max()
+        rel = float(err.mean().sqrt() / ref.mean().sqrt().clamp_min(1e-20))
+        rel_peak = float(err[peak].mean().sqrt() / ref[peak].mean().sqrt().clamp_min(1e-20))
+    return {"steps": int(steps), "relative_error": rel, "relative_error_peak": rel_peak, "seconds": time.perf_counter() - t0}
+
+
 def make_optimizers(avatar, config: FitConfig):
     groups = avatar.parameter_groups()
     lr = avatar.config.learning_rate
     opts = [torch.optim.Adam(groups["main"], lr=lr)]
     if config.contact_net:
-        opts.append(torch.optim.Adam(groups["contact"], lr=lr))
+        c_lr = avatar.config.contact_learning_rate
+        opts.append(torch.optim.Adam(groups["contact"], lr=lr if c_lr is None else c_lr))
     return opts
 
 
@@ -496,6 +669,9 @@ class Trainer:
         self.sequence_path = None if sequence_path is None else str(sequence_path)
         self.head = head if head is not None else build_models(data.hand_side)[0]
         self.avatar = build_avatar(config, data.frame_count, self.head, data.hand_faces, data.hand_canonical, data=data)
+        if config.prior_warmup > 0 and config.contact_net and self.avatar.prior_basis is not None:
+            self.avatar.prior_info["warmup"] = warm_start_blendshapes(self.avatar, data, steps=config.prior_warmup,
+                                                                     samples=config.prior_warmup_samples, seed=config.seed)
         self.optimizers = make_optimizers(self.avatar, config)
         self.generator = torch.Generator(device="cpu")
         self.generator.manual_seed(int(config.seed) + 1)
@@ -603,16 +779,25 @@ class Trainer:
     def step(self) -> dict:
         idx = torch.randint(self.data.frame_count, (self.config.frames_per_step,), generator=self.generator)
         frame = self.data.batch(idx, self.config.device)
+        # while the contact deformer is held (contact_delay) its optimiser does not step: the
+        # contact terms reach only it, so they are computed (and logged) but move nothing
+        optimizers = self.optimizers[:1] if self.contact_held() else self.optimizers
+        for opt in self.optimizers:  # a held optimiser's gradients must not pile up
+            opt.zero_grad(set_to_none=True)
         if self.config.anchor_weight > 0:
-            logs = self._anchored_step(frame)
+            logs = self._anchored_step(frame, optimizers)
         else:
-            logs = self.avatar.training_step(frame, self.optimizers, generator=self.generator)
+            logs = self.avatar.training_step(frame, optimizers, generator=self.generator)
         self.iteration += 1
         logs = {"iteration": self.iteration, **logs}
         self.history.append(logs)
         return logs
 
-    def _anchored_step(self, frame) -> dict:
+    def contact_held(self) -> bool:
+        """Whether the next step keeps the contact deformer frozen (``config.contact_delay``)."""
+        return self.iteration < int(round(float(self.config.contact_delay) * self.config.iterations))
+
+    def _anchored_step(self, frame, optimizers=None) -> dict:
         """HeadAvatar.training_step plus the template anchor: mean |f_d| (units of the
         normalisation radius) at random vertices of the posed head-model mesh of the frame.
 
@@ -622,6 +807,7 @@ class Trainer:
         never returns. The tracked head model pins the surface to the right depth; its weight is
         small against the photometric terms, which shape the details."""
         av, cfg = self.avatar, self.config
+        optimizers = self.optimizers if optimizers is None else optimizers
         for opt in self.optimizers:
             opt.zero_grad(set_to_none=True)
         terms = av.losses(frame, generator=self.generator)
@@ -636,7 +822,7 @@ class Trainer:
         anchor = f.abs().mean()
         total = terms["total"] + cfg.anchor_weight * anchor
         total.backward()
-        for opt in self.optimizers:
+        for opt in optimizers:
             opt.step()
         logs = {k: float(v.detach()) for k, v in terms.items() if k != "total"}
         logs["anchor"] = float(anchor.detach()) * cfg.anchor_weight
@@ -742,8 +928,9 @@ def load_run(run, *, device: str = "cpu", checkpoint=None):
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise UserError("--device: cuda requested but no CUDA device is available")
     config = dataclasses.replace(config, device=device)
-    if "prior_radius" not in info["fit"]:  # a run from before the localised prior
-        config = dataclasses.replace(config, prior_radius=None)
+    if "prior_kind" not in info["fit"]:  # a run from before the prior choice
+        old = "localized" if "prior_radius" in info["fit"] else "global"  # ... or before the localised prior
+        config = dataclasses.replace(config, prior_kind=old, prior_radius=config.prior_radius if old == "localized" else None)
     saved = info.get("avatar")
     if isinstance(saved, dict):
         # the AvatarConfig the run was trained with, not the preset's current sizes

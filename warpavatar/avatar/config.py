@@ -83,6 +83,7 @@ class AvatarConfig:
 
     # ---- optimisation
     learning_rate: float = 1e-4  # Adam, all groups
+    contact_learning_rate: float | None = None  # Adam of the contact group (latents, φ, N); None: learning_rate
     latent_count: int = 1  # frames of the sequence (rows of the contact latent table)
 
     extra: dict = field(default_factory=dict)  # free-form notes kept with checkpoints
@@ -123,5 +124,9 @@ class AvatarConfig:
             contact_samples=128,
             eikonal_samples=128,
             learning_rate=5e-3,
+            # the contact group at 5e-3 overshot: phi moves ~lr per step while the contact loss
+            # fires (its ideal size on the demo is ~0.02-0.06 rho), and the sparse L_reg pull
+            # never undid it (dent 15 mm vs the gt's 8 mm; docs/fit.md)
+            contact_learning_rate=1e-3,
         )
         return replace(base, **overrides)

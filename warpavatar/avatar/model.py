@@ -232,9 +232,12 @@ class HeadAvatar(nn.Module):
         return {"main": main, "contact": contact}
 
     def make_optimizers(self, lr: float | None = None) -> list[torch.optim.Optimizer]:
-        """One Adam per parameter group (``config.learning_rate`` unless ``lr``)."""
-        lr = self.config.learning_rate if lr is None else lr
-        return [torch.optim.Adam(group, lr=lr) for group in self.parameter_groups().values()]
+        """One Adam per parameter group: main at ``config.learning_rate``, contact at
+        ``config.contact_learning_rate`` (None: the same); ``lr`` sets both."""
+        groups = self.parameter_groups()
+        main_lr = self.config.learning_rate if lr is None else lr
+        contact_lr = main_lr if lr is not None or self.config.contact_learning_rate is None else self.config.contact_learning_rate
+        return [torch.optim.Adam(groups["main"], lr=main_lr), torch.optim.Adam(groups["contact"], lr=contact_lr)]
 
     # ---- coordinates -------------------------------------------------------------------------
     def normalise(self, x: torch.Tensor) -> torch.Tensor:

@@ -23,6 +23,7 @@ def register(subparsers) -> None:
     p.add_argument("--image-every", type=int, default=None, help="validation picture every K iterations")
     p.add_argument("--seed", type=int, default=0, help="seed of the initialisation and random draws (default 0)")
     p.add_argument("--anchor-weight", type=float, default=None, help="template anchor weight (default 1; 0: off, the paper's losses only)")
+    _prior_args(p)
     p.set_defaults(func=_cmd_fit)
 
     p = subparsers.add_parser("export", help="export a fit run: per-frame meshes (marching cubes), renders, normals, contact heat maps, video")
@@ -64,9 +65,17 @@ def register(subparsers) -> None:
     p.add_argument("--tracked", default=None, help="tracked parameters (default: track once into OUT/track)")
     p.add_argument("--gt-params", action="store_true", help="UPPER BOUND ONLY: fit with the ground-truth parameters")
     p.add_argument("--variants", nargs="*", default=None, help="subset of: full no_prior no_contact_loss no_contact_net")
+    _prior_args(p)
     p.add_argument("--export-resolution", type=int, default=None, help="marching-cubes resolution")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch/Warp device")
     p.set_defaults(func=_cmd_ablation)
+
+
+def _prior_args(p) -> None:
+    p.add_argument("--prior-kind", default=None, choices=["chart", "localized", "global"],
+                   help="prior of the contact blend shapes: chart (default; placed at the contact vertex), "
+                        "localized (per-vertex PCA cut to 3 cm of the hand) or global (per-vertex PCA)")
+    p.add_argument("--prior-path", default=None, help="the prior file of that kind (default: the shipped asset)")
 
 
 def _check_positive(value, name):
@@ -84,6 +93,12 @@ def _cmd_fit(args: argparse.Namespace) -> None:
         _check_positive(v, n)
     overrides = {"device": args.device, "seed": args.seed, "use_prior": not args.no_prior, "contact_loss": not args.no_contact_loss,
                  "contact_net": not args.no_contact_net}
+    if args.prior_kind is not None:
+        overrides["prior_kind"] = args.prior_kind
+    if args.prior_path is not None:
+        import pathlib
+
+        overrides["prior_path"] = str(pathlib.Path(args.prior_path).resolve())
     if args.anchor_weight is not None:
         if args.anchor_weight < 0:
             from ..errors import UserError
@@ -159,7 +174,11 @@ def _cmd_ablation(args: argparse.Namespace) -> None:
 
     _check_positive(args.iterations, "--iterations")
     r = run_fit_ablation(args.sequence, args.out, preset=args.preset, iterations=args.iterations, device=args.device, tracked=args.tracked,
-                         gt_params=args.gt_params, export_resolution=args.export_resolution, variants=args.variants)
-    print(f"preset {r['preset']}, {r['iterations']} iterations, parameters {r['params']}, {r['seconds']:.0f} s")
+                         gt_params=args.gt_params, export_resolution=args.export_resolution, variants=args.variants,
+                         prior_kind=args.prior_kind, prior_path=args.prior_path)
+    from ..pipeline import _prior_note
+
+    print(f"preset {r['preset']}, {r['iterations']} iterations, parameters {r['params']}, {r['seconds']:.0f} s, "
+          f"prior {_prior_note(r['rows'])}")
     print(r["table"])
     print(f"wrote {args.out}/ablation.md, ablation.json")
