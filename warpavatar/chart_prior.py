@@ -269,24 +269,17 @@ class ChartPrior:
         :class:`~warpavatar.prior.PcaPrior` (mean and basis decoded from the chart, basis
         re-orthonormalised over the head's vertices with the chart variances carried over, as in
         :meth:`~warpavatar.prior.PcaPrior.localized`)."""
-        from .prior import PcaPrior
+        from .prior import PcaPrior, pca_of_linear_image
 
         k = self.n_components if n_components is None else min(int(n_components), self.n_components)
         chart = surface.chart(centre, self.radius, self.resolution)
         V = len(surface.vertices)
-        mean = chart.decode(self.mean, V)
-        B = chart.decode(self.basis[:k], V).reshape(k, -1)  # [k, 3V], not orthonormal on vertices
-        sq = np.sqrt(np.maximum(self.explained_variance[:k].astype(np.float64), 0.0))
-        w, u = np.linalg.eigh(sq[:, None] * (B @ B.T) * sq[None, :])
-        w, u = w[::-1], u[:, ::-1]
-        keep = int((w > max(w[0], 0.0) * 1e-10).sum())
-        if keep < 1:
+        decoded = chart.decode(self.basis[:k], V).reshape(k, -1)  # [k, 3V], not orthonormal on vertices
+        basis, var = pca_of_linear_image(decoded, self.explained_variance[:k], k)
+        if len(var) < 1:
             raise UserError(f"centre: the chart at vertex {centre} covers no head vertex")
-        basis = ((B.T * sq) @ u[:, :keep]) / np.sqrt(w[:keep])
-        var = w[:keep]
-        return PcaPrior(mean.astype(np.float32), basis.T.reshape(keep, V, 3).astype(np.float32), var.astype(np.float32),
-                        (var / self.total_variance if self.total_variance > 0 else np.zeros(keep)).astype(np.float32),
-                        self.total_variance, self.n_samples, f"{self.source} (chart prior at vertex {centre})")
+        return PcaPrior.from_directions(chart.decode(self.mean, V), basis.reshape(-1, V, 3), var, self.total_variance,
+                                        self.n_samples, f"{self.source} (chart prior at vertex {centre})")
 
     def save(self, path) -> None:
         """.npz: mean, basis, explained_variance, explained_variance_ratio (float32),

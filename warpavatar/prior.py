@@ -37,6 +37,7 @@ __all__ = [
     "load_dataset",
     "build_pca",
     "reconstruction_curve",
+    "pca_of_linear_image",
     "event_sites",
     "site_reconstruction_curve",
     "import_decaf_deforms",
@@ -435,20 +436,23 @@ class PcaPrior:
         if m.shape != (self.vertex_count,):
             raise ValueError(f"mask: expected shape [{self.vertex_count}], got {list(m.shape)}")
         K = self.n_components
-        B = self.basis[:, m].reshape(K, -1).astype(np.float64)  # [K, 3|S|]
-        sq = np.sqrt(np.maximum(self.explained_variance.astype(np.float64), 0.0))
-        w, u = np.linalg.eigh(sq[:, None] * (B @ B.T) * sq[None, :])
-        w, u = w[::-1], u[:, ::-1]
-        keep = int(min(n_components or K, int((w > max(w[0], 0.0) * 1e-10).sum())))
-        if keep < 1:
+        local, var = pca_of_linear_image(self.basis[:, m].reshape(K, -1), self.explained_variance, n_components or K)
+        if len(var) < 1:
             raise UserError("mask: the prior has no variance on these vertices")
-        local = ((B.T * sq) @ u[:, :keep]) / np.sqrt(w[:keep])  # [3|S|, keep], orthonormal columns
-        basis = np.zeros((keep, self.vertex_count, 3), dtype=np.float32)
-        basis[:, m] = local.T.reshape(keep, -1, 3)
+        basis = np.zeros((len(var), self.vertex_count, 3), dtype=np.float32)
+        basis[:, m] = local.reshape(len(var), -1, 3)
         mean = np.where(m[:, None], self.mean, 0.0).astype(np.float32)
-        var = w[:keep]
-        return PcaPrior(mean, basis, var.astype(np.float32), (var / self.total_variance if self.total_variance > 0 else np.zeros(keep)).astype(np.float32),
-                        self.total_variance, self.n_samples, f"{self.source} (localised to {int(m.sum())} vertices)")
+        return PcaPrior.from_directions(mean, basis, var, self.total_variance, self.n_samples,
+                                        f"{self.source} (localised to {int(m.sum())} vertices)")
+
+    @classmethod
+    def from_directions(cls, mean, basis, variance, total_variance: float, n_samples: int, source: str) -> "PcaPrior":
+        """A float32 prior from orthonormal ``basis`` [k, V, 3] and its ``variance`` [k] m²
+        (the ratios taken against ``total_variance``)."""
+        var = np.asarray(variance, dtype=np.float64)
+        ratio = var / total_variance if total_variance > 0 else np.zeros(len(var))
+        return cls(np.asarray(mean, dtype=np.float32), np.asarray(basis, dtype=np.float32), var.astype(np.float32),
+                   ratio.astype(np.float32), float(total_variance), int(n_samples), source)
 
     def save(self, path) -> None:
         """.npz, float32 arrays: mean, basis, explained_variance, explained_variance_ratio,
@@ -475,6 +479,23 @@ class PcaPrior:
                 raise UserError(f"{path}: expected mean [V, 3] and basis [K, V, 3], got {list(mean.shape)} and {list(basis.shape)}")
             return cls(mean, basis, z["explained_variance"], z["explained_variance_ratio"], float(z["total_variance"]),
                        int(z["n_samples"]), str(z["source"]) if "source" in z.files else "")
+
+
+def pca_of_linear_image(directions, variances, max_components: int) -> tuple[np.ndarray, np.ndarray]:
+    """Principal directions of data x = Bᵀ c with independent coefficients of ``variances``
+    [k] (m²) along the rows of ``directions`` B [k, D] (not necessarily orthonormal): the
+    eigen-decomposition of the covariance Bᵀ diag(λ) B, from the k × k matrix
+    diag(√λ) B Bᵀ diag(√λ). Returns (orthonormal rows [keep, D], variances [keep]) in
+    decreasing order, keep ≤ ``max_components``; directions of no variance (relative 1e-10)
+    are dropped. Used to restrict a prior to a vertex subset and to map a chart prior onto a
+    head, both linear images of a PCA."""
+    B = np.asarray(directions, dtype=np.float64)
+    sq = np.sqrt(np.maximum(np.asarray(variances, dtype=np.float64), 0.0))
+    w, u = np.linalg.eigh(sq[:, None] * (B @ B.T) * sq[None, :])
+    w, u = w[::-1], u[:, ::-1]
+    keep = int(min(max_components, int((w > max(w[0], 0.0) * 1e-10).sum())))
+    rows = ((B.T * sq) @ u[:, :keep]) / np.sqrt(w[:keep])  # [D, keep], orthonormal columns
+    return rows.T, w[:keep]
 
 
 def build_pca(displacements, n_components: int, *, source: str = "") -> PcaPrior:
