@@ -261,6 +261,17 @@ def copy_offset(copy: int, grid: int, spacing: float):
     return wp.vec3(float(copy % grid), float((copy // grid) % grid), float(copy // (grid * grid))) * spacing
 
 
+@wp.func
+def hand_sample_thread(tid: int, samples: int, colliders: int):
+    """(sample s, collider k, copy c) of the flat hand-sample thread id (c·K + k)·S + s."""
+    return wp.vec3i(tid % samples, (tid // samples) % colliders, tid // (samples * colliders))
+
+
+@wp.func
+def inside_box(p: wp.vec3, lo: wp.vec3, hi: wp.vec3):
+    return p[0] >= lo[0] and p[1] >= lo[1] and p[2] >= lo[2] and p[0] <= hi[0] and p[1] <= hi[1] and p[2] <= hi[2]
+
+
 @wp.kernel
 def gather_skin_surface(
     q: wp.array(dtype=wp.vec3),
@@ -345,8 +356,8 @@ def push_skin_from_hand_samples(
 
     Thread = (copy c, collider k, sample s), sample point p = the collider's surface point
     (face, u, v), shifted to copy c's place in the shared skin BVH to find the closest skin
-    triangle. If p is below that triangle's plane (inside the skin), the point-triangle constraint C = signed distance − margin >= 0, with the
-    hand point kinematic, moves vertex j of the closest triangle by w_j b_j C n / Σ w_i b_i²
+    triangle. If p is below that triangle's plane (inside the skin), the point-triangle
+    constraint C = signed distance − margin >= 0, with the hand point kinematic, moves vertex j of the closest triangle by w_j b_j C n / Σ w_i b_i²
     (b: barycentric weights of the closest point, n: outward), and takes out the triangle point's
     tangential slip against the hand surface up to ``friction`` × |C| (Coulomb). The moves go into
     ``accumulator[skin vertex] = (Σ ω Δx, Σ ω)`` with ω = b |Δx|, in fixed point (m², see
@@ -354,22 +365,20 @@ def push_skin_from_hand_samples(
     Why weight by |Δx|: samples on the flank of a finger want less than the one under its tip;
     a plain b-weighted mean then leaves the tip inside where it balances the tissue's restoring
     force (measured on the 4 mm procedural skin, 8 mm index press: 0.7 mm left inside; with ω,
-    0.24 mm; taking the largest push instead overshoots the press depth by 2 mm). ``box_lo``/``box_hi``: the copy's
-    skin box grown by the query distance and room for deformation (unshifted)."""
-    tid = active[wp.tid()]
-    S = sample_face.shape[0]
-    K = collider_ids.shape[1]
-    s = tid % S
-    k = (tid // S) % K
-    c = tid // (S * K)
-    mesh = collider_ids[c, k]
+    0.24 mm; taking the largest push instead overshoots the press depth by 2 mm).
+    ``box_lo``/``box_hi``: the copy's skin box grown by the query distance and room for
+    deformation (unshifted)."""
+    skc = hand_sample_thread(active[wp.tid()], sample_face.shape[0], collider_ids.shape[1])
+    s = skc[0]
+    c = skc[2]
+    mesh = collider_ids[c, skc[1]]
     if mesh == wp.uint64(0):
         return
     uv = sample_uv[s]
     p0 = wp.mesh_eval_position(mesh, sample_face[s], uv[0], uv[1])
     # outside the skin's box (grown by the query distance): no skin within reach, and keeping the
     # query inside the box is what stops it finding a neighbouring copy's skin
-    if p0[0] < box_lo[0] or p0[1] < box_lo[1] or p0[2] < box_lo[2] or p0[0] > box_hi[0] or p0[1] > box_hi[1] or p0[2] > box_hi[2]:
+    if not inside_box(p0, box_lo, box_hi):
         return
     p = p0 + copy_offset(c, grid, spacing)
     res = wp.mesh_query_point_no_sign(skin_mesh, p, query_distance)
@@ -458,17 +467,15 @@ def flag_hand_samples_near_skin(
     """flags[(c·K + k)·S + s] = 1 where sample s of collider k of copy c is within ``radius`` of
     the copy's skin (set only, never cleared: several hand poses can be flagged in turn)."""
     tid = wp.tid()
-    S = sample_face.shape[0]
-    K = collider_ids.shape[1]
-    s = tid % S
-    k = (tid // S) % K
-    c = tid // (S * K)
-    mesh = collider_ids[c, k]
+    skc = hand_sample_thread(tid, sample_face.shape[0], collider_ids.shape[1])
+    s = skc[0]
+    c = skc[2]
+    mesh = collider_ids[c, skc[1]]
     if mesh == wp.uint64(0):
         return
     uv = sample_uv[s]
     p0 = wp.mesh_eval_position(mesh, sample_face[s], uv[0], uv[1])
-    if p0[0] < box_lo[0] or p0[1] < box_lo[1] or p0[2] < box_lo[2] or p0[0] > box_hi[0] or p0[1] > box_hi[1] or p0[2] > box_hi[2]:
+    if not inside_box(p0, box_lo, box_hi):
         return
     res = wp.mesh_query_point_no_sign(skin_mesh, p0 + copy_offset(c, grid, spacing), radius)
     if res.result:
