@@ -119,18 +119,20 @@ class SolverXPBD:
             sample_uv=wp.array(samples.uv, dtype=wp.vec2, device=dev),
             samples=samples.count,
         )
-        wp.launch(pbd.gather_skin_surface, dim=C * V, inputs=[m.particle_q, skin["particle"], skin["copy"], grid, spacing],
-                  outputs=[skin["points"]], device=dev)
+        self._gather_skin_points(m.particle_q, skin)
         skin["mesh"] = wp.Mesh(points=skin["points"], indices=skin["indices"])
         skin["active"] = None  # every (copy, collider, sample) until select_hand_samples narrows it
         skin["active_total"] = 0
         return skin
 
+    def _gather_skin_points(self, q: wp.array, skin: dict) -> None:
+        m = self.model
+        wp.launch(pbd.gather_skin_surface, dim=m.copies * m.skin_vertex_count,
+                  inputs=[q, skin["particle"], skin["copy"], skin["grid"], skin["spacing"]], outputs=[skin["points"]], device=m.device)
+
     def _refresh_skin_surface(self, q: wp.array) -> None:
-        m, sk = self.model, self._skin
-        wp.launch(pbd.gather_skin_surface, dim=m.copies * m.skin_vertex_count, inputs=[q, sk["particle"], sk["copy"], sk["grid"], sk["spacing"]],
-                  outputs=[sk["points"]], device=m.device)
-        sk["mesh"].refit()
+        self._gather_skin_points(q, self._skin)
+        self._skin["mesh"].refit()
 
     def select_hand_samples(self, state: TissueState, control: TissueControl, *, reset: bool = True) -> int:
         """Restrict the hand-sample contact to samples within ``query_distance`` of the skin
