@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from warpavatar.chart_prior import ChartPrior, ChartSurface, build_chart_prior, chart_reconstruction_curve, contact_frame, contact_vertex
+from warpavatar.chart_prior import ChartPrior, ChartSurface, build_chart_prior, chart_reconstruction_curve, contact_frame, contact_points, contact_vertex
 from warpavatar.errors import UserError
 from warpavatar.prior import build_pca, reconstruction_curve
 
@@ -117,6 +117,11 @@ def test_contact_vertex_of_a_pressing_sphere(sphere):
     assert contact_vertex(mesh.vertices, mesh.faces, pressed) == c
     hovering = finger.vertices + mesh.vertices[c] + n * (0.008 + 0.003)  # 3 mm outside
     assert contact_vertex(mesh.vertices, mesh.faces, hovering) == c
+    # both poses in one query: the same vertex, and the finger's depth (4 mm in, 3 mm out; the
+    # 2.2 mm facets of the sphere put its surface up to ~0.02 mm inside the true radius)
+    ids, depth = contact_points(mesh.vertices, mesh.faces, np.stack([pressed, hovering]))
+    assert list(ids) == [c, c]
+    np.testing.assert_allclose(depth, [0.004, -0.003], atol=1e-4)
 
 
 def test_bad_inputs(sphere, tmp_path):

@@ -38,6 +38,7 @@ __all__ = [
     "ContactChart",
     "ChartPrior",
     "contact_frame",
+    "contact_points",
     "contact_vertex",
     "build_chart_prior",
     "chart_reconstruction_curve",
@@ -66,26 +67,40 @@ def contact_frame(normal) -> np.ndarray:
     return np.stack([t1, np.cross(n, t1), n])
 
 
-def contact_vertex(head_vertices, head_faces, hand_vertices) -> int:
-    """The contact point of a hand on a head as a head vertex id: the vertex nearest to the
-    surface point closest to the hand's deepest vertex (most inside, or least outside, the head;
-    signed distance by :func:`warpavatar.ops.mesh_sdf.mesh_sdf`). head_vertices [V, 3] m,
-    head_faces [F, 3], hand_vertices [Vh, 3] m in the head's frame."""
+def contact_points(head_vertices, head_faces, hand_vertices) -> tuple[np.ndarray, np.ndarray]:
+    """Where a hand presses a head, per frame, in one signed-distance query
+    (:func:`warpavatar.ops.mesh_sdf.mesh_sdf`): the head vertex nearest to the surface point
+    closest to the hand's deepest vertex (most inside, or least outside, the head), and that
+    vertex's depth [m] (> 0 inside, < 0 a gap).
+
+    head_vertices [V, 3] (one head for every frame) or [T, V, 3] m; head_faces [F, 3];
+    hand_vertices [T, Vh, 3] m in the head's frame. Returns (vertex ids int64 [T], depth [T])."""
     import torch
 
     from .ops.mesh_sdf import mesh_sdf
 
     hv = np.asarray(head_vertices, dtype=np.float64)
     faces = np.asarray(head_faces, dtype=np.int64)
-    res = mesh_sdf(torch.as_tensor(np.asarray(hand_vertices), dtype=torch.float32), torch.as_tensor(hv, dtype=torch.float32),
-                   torch.as_tensor(faces), max_distance=1.0)
-    deepest = int(torch.argmin(res.sdf))
-    face = int(res.face_id[deepest])
-    if face < 0:
+    hand = torch.as_tensor(np.asarray(hand_vertices), dtype=torch.float32)
+    res = mesh_sdf(hand, torch.as_tensor(hv, dtype=torch.float32), torch.as_tensor(faces), max_distance=1.0)
+    deepest = torch.argmin(res.sdf, dim=1)  # [T]
+    rows = torch.arange(len(deepest))
+    face = res.face_id[rows, deepest].numpy()
+    if np.any(face < 0):
         raise ValueError("hand_vertices: no head surface within 1 m of the hand")
-    corners = faces[face]
-    closest = res.closest[deepest].double().numpy()
-    return int(corners[np.argmin(np.linalg.norm(hv[corners] - closest, axis=1))])
+    closest = res.closest[rows, deepest].double().numpy()  # [T, 3]
+    corners = faces[face]  # [T, 3]
+    head = hv if hv.ndim == 3 else np.broadcast_to(hv, (len(face),) + hv.shape)
+    corner_points = head[np.arange(len(face))[:, None], corners]  # [T, 3, 3]
+    pick = np.argmin(np.linalg.norm(corner_points - closest[:, None], axis=2), axis=1)
+    depth = -res.sdf[rows, deepest].double().numpy()
+    return corners[np.arange(len(face)), pick], depth
+
+
+def contact_vertex(head_vertices, head_faces, hand_vertices) -> int:
+    """The contact point of one hand pose (hand_vertices [Vh, 3] m) on a head (head_vertices
+    [V, 3] m, head_faces [F, 3]) as a head vertex id; see :func:`contact_points`."""
+    return int(contact_points(head_vertices, head_faces, np.asarray(hand_vertices)[None])[0][0])
 
 
 class ChartSurface:

@@ -214,7 +214,7 @@ class PriorDataset:
     hand holding at depth, after the slide for jaw_slide), canonical head frame.
     ``meta``: per-event arrays [N]: kind (str), region (str), target_vertex (int),
     contact_vertex (int: the head vertex under the hand's deepest vertex in the last frame, see
-    :func:`warpavatar.chart_prior.contact_vertex`; −1 in files of older versions), depth [m],
+    :func:`warpavatar.chart_prior.contact_points`; −1 in files of older versions), depth [m],
     gap [m], slide_length [m], seed (the event's draw seed); and hand_pose [N, 48].
     ``config``: the generation settings (dict; resuming requires the same)."""
 
@@ -294,7 +294,7 @@ def generate_prior_dataset(
             completed events; ``config["complete"]`` is False).
         progress: callback(done_events, total_events, seconds) after each batch.
     """
-    from .chart_prior import contact_vertex
+    from .chart_prior import contact_points
     from .scenarios import SCENARIO_KINDS, HeadSurface, scenario_hand_frames_many
 
     if events < 1:
@@ -346,8 +346,7 @@ def generate_prior_dataset(
         trajectories = [np.concatenate([t, np.repeat(t[-1:], T - len(t), 0)]) for t in trajectories]  # pad: hold
         out = _simulate_copies(surf.vertices, surf.faces, fields, trajectories, hand_faces, settings, device=device)
         disp[members] = out[-1]
-        for i, t in zip(members, trajectories):
-            contact[i] = contact_vertex(surf.vertices, surf.faces, t[-1])
+        contact[members] = contact_points(surf.vertices, surf.faces, np.stack([t[-1] for t in trajectories]))[0]
         done[b] = True
         new += 1
         if ckpt is not None:

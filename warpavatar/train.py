@@ -381,32 +381,26 @@ def contact_site_mask(head, data: "FrameData", radius: float) -> torch.Tensor:
 def contact_centre(head, data: "FrameData", *, max_gap: float = CONTACT_GAP) -> dict | None:
     """Where the tracked hand presses the head, from the fit's own inputs (never ground truth).
 
-    Per frame: the signed distance (:func:`warpavatar.ops.mesh_sdf.mesh_sdf`, negative inside)
-    of every tracked hand vertex to the posed head-model mesh; the frame whose deepest hand
-    point is deepest wins, and :func:`warpavatar.chart_prior.contact_vertex` of that frame gives
-    the contact vertex. Vertex ids are shared by the posed and the canonical head (one topology),
+    Per frame, :func:`warpavatar.chart_prior.contact_points` of the tracked hand on the posed
+    head-model mesh (one signed-distance query for all frames); the frame whose deepest hand
+    point is deepest wins, with its contact vertex. Vertex ids are shared by the posed and the canonical head (one topology),
     so the id indexes the canonical template.
 
     Returns {"vertex": id, "frame": index, "depth_m": depth of the deepest hand point (> 0
     inside the head, < 0 a gap), "frame_depths_m": per frame}, or None without a hand or when
     every frame's deepest hand point is more than ``max_gap`` [m] outside the head."""
-    from .chart_prior import contact_vertex
-    from .ops.mesh_sdf import mesh_sdf
+    from .chart_prior import contact_points
 
     if data.hand_vertices is None:
         return None
     with torch.no_grad():
         out = head(shape=data.shape[:, : head.shape_count], expression=data.expression[:, : head.expression_count],
                    pose=data.pose, translation=data.translation, scale=data.scale, skinning="torch")
-        posed = out.vertices.float().contiguous()
-        hand = data.hand_vertices.float().contiguous()
-        res = mesh_sdf(hand, posed, head.faces.long(), max_distance=1.0)
-        depth = -res.sdf.min(dim=1).values  # [T] m
-    t = int(torch.argmax(depth))
+    vertices, depth = contact_points(out.vertices.float().numpy(), head.faces.cpu().numpy(), data.hand_vertices.float().numpy())
+    t = int(np.argmax(depth))
     if not float(depth[t]) > -float(max_gap):
         return None
-    vertex = contact_vertex(posed[t].double().numpy(), head.faces.cpu().numpy(), hand[t].numpy())
-    return {"vertex": int(vertex), "frame": t, "depth_m": float(depth[t]), "frame_depths_m": [float(d) for d in depth]}
+    return {"vertex": int(vertices[t]), "frame": t, "depth_m": float(depth[t]), "frame_depths_m": [float(d) for d in depth]}
 
 
 def _prior_file(kind: str, path) -> pathlib.Path:
