@@ -22,25 +22,15 @@ from warpavatar.prior import (
 from warpavatar.scenarios import SCENARIO_KINDS, HeadSurface, sample_scenario, scenario_hand_frames
 from warpavatar.sims.head_tissue import _edges, head_tissue_thickness
 
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from sphere_heads import R, sphere_head  # noqa: E402
+
 wp.config.quiet = True
-R = 0.09
 
 
 @pytest.fixture(scope="module")
 def sphere():
-    m = trimesh.creation.icosphere(subdivisions=4, radius=R)
-    v = np.asarray(m.vertices)
-    x, y, z = v.T
-    front = z > 0.03
-    regions = {
-        "cheek_left": np.nonzero(front & (x > 0.03) & (np.abs(y + 0.02) < 0.03))[0],
-        "cheek_right": np.nonzero(front & (x < -0.03) & (np.abs(y + 0.02) < 0.03))[0],
-        "chin": np.nonzero((z > 0.02) & (y < -0.06) & (np.abs(x) < 0.03))[0],
-        "forehead": np.nonzero(front & (y > 0.04) & (np.abs(x) < 0.04))[0],
-        "nose": np.nonzero((z > 0.08) & (np.abs(x) < 0.012) & (np.abs(y) < 0.02))[0],
-        "jaw": np.nonzero((y < -0.03) & (y > -0.08) & (np.abs(x) > 0.04) & (z > -0.02))[0],
-    }
-    return HeadSurface(v, np.asarray(m.faces, dtype=np.int64), regions)
+    return sphere_head(4, half_width=0.03, nose=True)
 
 
 @pytest.fixture(scope="module")

@@ -5,6 +5,8 @@ entry point, and the depth search's dense path (every scan sample at the full se
 plain scan-then-bisect algorithm) against the closed-surface path with its Lipschitz shortcuts.
 """
 
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -19,25 +21,17 @@ from warpavatar.scenarios import (
     scenario_hand_frames_many,
 )
 
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from sphere_heads import R, sphere_head  # noqa: E402
+
 wp.config.quiet = True
-R = 0.09
 
 
 @pytest.fixture(scope="module")
 def sphere():
-    m = trimesh.creation.icosphere(subdivisions=3, radius=R)
-    v = np.asarray(m.vertices)
-    x, y, z = v.T
-    front = z > 0.03
-    regions = {
-        "cheek_left": np.nonzero(front & (x > 0.03) & (np.abs(y + 0.02) < 0.035))[0],
-        "cheek_right": np.nonzero(front & (x < -0.03) & (np.abs(y + 0.02) < 0.035))[0],
-        "chin": np.nonzero((z > 0.02) & (y < -0.06) & (np.abs(x) < 0.035))[0],
-        "forehead": np.nonzero(front & (y > 0.04) & (np.abs(x) < 0.04))[0],
-        "jaw": np.nonzero((y < -0.03) & (y > -0.08) & (np.abs(x) > 0.04) & (z > -0.02))[0],
-    }
-    assert all(len(r) for r in regions.values())
-    return HeadSurface(v, np.asarray(m.faces, dtype=np.int64), regions)
+    head = sphere_head(3, half_width=0.035, nose=False)
+    assert all(len(r) for r in head.regions.values())
+    return head
 
 
 @pytest.fixture(scope="module")
