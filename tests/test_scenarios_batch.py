@@ -17,7 +17,7 @@ from warpavatar import scenarios
 from warpavatar.models.procedural_hand import build_procedural_hand
 from warpavatar.ops.mesh_sdf import MeshSequence
 from warpavatar.scenarios import (
-    SCENARIO_KINDS, HeadSurface, offset_for_depth, offsets_for_depth, sample_scenario, scenario_hand_frames,
+    SCENARIO_KINDS, offset_for_depth, offsets_for_depth, sample_scenario, scenario_hand_frames,
     scenario_hand_frames_many,
 )
 
