@@ -307,3 +307,32 @@ def test_color_launches_match_single_launch(small_head, finger):
     assert len(SolverXPBD(m, color_launches=True).tet_ranges) == len(m.tet_color_ranges) > 1
     assert np.abs(results[0] - m.particle_q_np).max() > 1e-3
     assert np.array_equal(results[0], results[1])
+
+
+def test_two_way_press_on_each_device(device, small_head, finger):
+    # the hand-sample contact on `device` (the int64 fixed-point atomics and the shared shifted
+    # skin BVH are what differ between the CPU and CUDA paths): the finger stays out of the
+    # deformed skin, a rerun is bitwise identical, and the result equals the CPU's up to the
+    # float rounding the batched-copies test allows
+    presses = [(0, 0.008), (50, 0.006)]
+    frames = []
+    for vertex, depth in presses:
+        hover, _ = finger_at(small_head, finger, vertex, -0.002)
+        pressed, _ = finger_at(small_head, finger, vertex, depth)
+        frames.append([hover, pressed])
+    frames = np.asarray(frames).transpose(1, 0, 2, 3)  # [frames, copies, Vh, 3]
+    kw = dict(substeps=5, iterations=5, dt=0.01, settle_steps=10, settle_tolerance=0.0)
+
+    def run(dev):
+        m = build_tissue_model(small_head.vertices, small_head.faces, thickness=THICK, layers=2, copies=2, device=dev)
+        return simulate_press(m, frames, finger.faces, **kw)
+
+    result = run(device)
+    assert np.array_equal(run(device), result)
+    V = len(small_head.vertices)
+    for c in range(2):
+        assert np.linalg.norm(result[-1, c], axis=1).max() > 0.003
+        skin = small_head.vertices + result[-1, c]
+        assert _finger_cut_depth(skin, small_head.faces, frames[-1, c], finger.faces) <= 5e-4
+    np.testing.assert_allclose(result, run("cpu"), atol=1e-5)
+    assert result.shape == (2, 2, V, 3)
