@@ -136,3 +136,137 @@ def test_bad_inputs(sphere, tmp_path):
     build_pca(np.random.default_rng(0).normal(size=(4, 10, 3)), 2).save(other)
     with pytest.raises(UserError, match="not a chart prior"):
         ChartPrior.load(other)
+
+
+# --- discrete exponential map charts --------------------------------------------------------
+
+R_SMALL = 0.035  # a head-sized radius of curvature at the chin or jaw
+
+
+def great_circle_uv(points, centre_point, frame, radius):
+    """Analytic exponential map of a sphere (centre at the origin) at ``centre_point``: the
+    great-circle distance [m] along the direction of each point's projection on the tangent
+    plane, in the (t1, t2) axes of ``frame``. Returns (uv [N, 2], distance [N])."""
+    n0 = centre_point / np.linalg.norm(centre_point)
+    dist = radius * np.arccos(np.clip(points @ n0 / np.linalg.norm(points, axis=1), -1.0, 1.0))
+    tangent = points @ frame[:2].T
+    direction = tangent / np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-15)
+    return dist[:, None] * direction, dist
+
+
+def geodesic_dent(vertices, radius, dent_centre, depth, sigma):
+    """Gaussian dent [V, 3] m of a sphere along its inward normals, in great-circle distance
+    from the unit direction ``dent_centre``."""
+    n = vertices / np.linalg.norm(vertices, axis=1, keepdims=True)
+    dist = radius * np.arccos(np.clip(n @ dent_centre, -1.0, 1.0))
+    return -n * (depth * np.exp(-0.5 * (dist / sigma) ** 2))[:, None]
+
+
+@pytest.fixture(scope="module")
+def small_sphere():
+    mesh = trimesh.creation.icosphere(subdivisions=5, radius=R_SMALL)  # ~0.9 mm edges
+    return mesh, ChartSurface(mesh.vertices, mesh.faces)
+
+
+def test_dem_coordinates_match_the_sphere_exponential_map(sphere):
+    mesh, _ = sphere
+    surf = ChartSurface(mesh.vertices, mesh.faces)
+    # the exact normals: the smoothed facet normals of the icosphere tilt by up to 0.006 rad,
+    # which moves the whole chart by R_HEAD × tilt (~0.4 mm) against the analytic map
+    surf.normals = mesh.vertices / np.linalg.norm(mesh.vertices, axis=1, keepdims=True)
+    R = 0.04
+    for c in (int(np.argmax(mesh.vertices[:, 2])), 123, 5000):
+        chart = surf.chart(c, R, 41)
+        np.testing.assert_allclose(chart.frame, contact_frame(surf.normals[c]), atol=1e-12)
+        ref, dist = great_circle_uv(mesh.vertices[chart.vertex_ids], mesh.vertices[c], chart.frame, R_HEAD)
+        near = dist <= R
+        assert near.sum() > 400
+        err = np.linalg.norm(chart.vertex_uv - ref, axis=1)
+        # within 3 % of the distance (1e-6 m: rounding at the centre itself)
+        assert np.all(err[near] <= 0.03 * dist[near] + 1e-6), np.max(err[near] / np.maximum(dist[near], 1e-9))
+        radial = np.abs(np.linalg.norm(chart.vertex_uv, axis=1) - dist)
+        assert np.all(radial[near] <= 0.01 * dist[near] + 1e-6)
+        # the chart holds the vertices inside the square by the analytic map (up to its 3 %),
+        # and no other (the antipode, where the analytic direction is undefined, left out)
+        all_uv, all_dist = great_circle_uv(mesh.vertices, mesh.vertices[c], chart.frame, R_HEAD)
+        inside = np.nonzero(np.all(np.abs(all_uv) <= R * 0.97, 1) & (all_dist < 2 * R))[0]
+        assert set(inside) <= set(chart.vertex_ids)
+        assert np.all(np.abs(ref) <= 1.03 * R)
+        # frames: orthonormal, right-handed, n = the smoothed normal
+        F = chart.vertex_frames
+        np.testing.assert_allclose(np.einsum("mij,mkj->mik", F, F), np.broadcast_to(np.eye(3), F.shape), atol=1e-9)
+        assert np.all(np.linalg.det(F) > 0)
+        np.testing.assert_allclose(F[:, 2], surf.normals[chart.vertex_ids], atol=1e-9)
+
+
+def test_dent_wrapping_past_the_silhouette_round_trips(small_sphere):
+    # a dent 4.5 cm (74°) from the contact along the chart's diagonal on a 3.5 cm sphere: it
+    # reaches past 90°, where the skin faces away from the contact (a ray along −n never sees it)
+    mesh, surf = small_sphere
+    c = int(np.argmax(mesh.vertices[:, 2]))
+    R, G = 0.06, 121  # 1 mm grid
+    chart = surf.chart(c, R, G)
+    f = chart.frame
+    angle = 0.045 / R_SMALL
+    dent_dir = np.cos(angle) * f[2] + np.sin(angle) * (f[0] + f[1]) / np.sqrt(2.0)
+    d = geodesic_dent(mesh.vertices, R_SMALL, dent_dir, 0.005, 0.01)
+    n0 = mesh.vertices[c] / R_SMALL
+    behind = mesh.vertices @ n0 < 0.0
+    assert np.sum(d[behind] ** 2) > 0.05 * np.sum(d**2)  # the test means something (7 % of it)
+    g = chart.encode(d)
+    # the chart sees the dent along each vertex's own normal: (0, 0, −depth) at its centre
+    i = int(np.rint((0.045 / np.sqrt(2.0) + R) / (2 * R) * (G - 1)))
+    np.testing.assert_allclose(g[i, i], [0.0, 0.0, -0.005], atol=2e-4)
+    back = chart.decode(g, len(mesh.vertices))
+    err = np.linalg.norm(back - d, axis=1)
+    assert np.linalg.norm(back - d) < 0.05 * np.linalg.norm(d)  # a height-field chart: 35 %
+    assert err[chart.vertex_ids].max() < 2.5e-4  # of a 5 mm dent
+    # the skin behind the silhouette is in the chart (but for the dent's tail past |u|, |v| = R)
+    # and round-trips as well as the rest
+    in_chart = np.zeros(len(d), dtype=bool)
+    in_chart[chart.vertex_ids] = True
+    assert np.linalg.norm(d[behind & in_chart]) > 0.9 * np.linalg.norm(d[behind])
+    assert np.linalg.norm((back - d)[behind & in_chart]) < 0.03 * np.linalg.norm(d[behind])
+
+
+def test_dem_chart_is_equivariant_under_rotation_about_up(small_sphere):
+    # jittered so no two Dijkstra distances tie (ties could settle in a different order)
+    mesh, _ = small_sphere
+    rng = np.random.default_rng(3)
+    v = mesh.vertices * (1.0 + 0.003 * rng.uniform(-1, 1, (len(mesh.vertices), 1)))
+    a = 0.7
+    rot = np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
+    c = int(np.argmax(v[:, 2] - 0.3 * v[:, 1]))  # normal off the up axis: contact_frame follows up
+    dent_dir = v[c] / np.linalg.norm(v[c]) + np.array([0.3, 0.2, 0.0])
+    d = geodesic_dent(v, R_SMALL, dent_dir / np.linalg.norm(dent_dir), 0.004, 0.008)
+    charts = []
+    for verts, disp in ((v, d), (v @ rot.T, d @ rot.T)):
+        chart = ChartSurface(verts, mesh.faces).chart(c, 0.04, 41)
+        charts.append((chart, chart.encode(disp)))
+    (c0, g0), (c1, g1) = charts
+    np.testing.assert_allclose(c1.frame, c0.frame @ rot.T, atol=1e-9)
+    np.testing.assert_array_equal(c0.vertex_ids, c1.vertex_ids)
+    np.testing.assert_allclose(c0.vertex_uv, c1.vertex_uv, atol=1e-9)
+    assert np.abs(g0).max() > 1e-3
+    np.testing.assert_allclose(g0, g1, atol=1e-9)
+
+
+def test_load_refuses_a_prior_of_another_parametrisation(sphere, tmp_path):
+    mesh, surf = sphere
+    rng = np.random.default_rng(2)
+    centres = front_vertices(mesh, 6, rng)
+    events = np.stack([dent(mesh.vertices, c, 0.005) for c in centres])
+    prior = build_chart_prior(events, centres, surf, n_components=2, radius=0.03, resolution=21)
+    path = tmp_path / "chart.npz"
+    prior.save(path)
+    with np.load(path) as z:
+        fields = {k: z[k] for k in z.files}
+    assert str(fields.pop("parametrisation")) == "dem"
+    untagged = tmp_path / "old_chart.npz"
+    np.savez(untagged, **fields)
+    with pytest.raises(UserError, match=r"old_chart\.npz.*rebuild it with `warpavatar prior-build`"):
+        ChartPrior.load(untagged)
+    other = tmp_path / "height_field_chart.npz"
+    np.savez(other, parametrisation=np.str_("height_field"), **fields)
+    with pytest.raises(UserError, match=r"height_field_chart\.npz.*'height_field'.*prior-build"):
+        ChartPrior.load(other)

@@ -6,21 +6,29 @@ vertex space (measured with the simulator: 100 index pokes on one cheek, 30 comp
 the held-out RMS displacement left). The dent itself varies far less once it is seen from the
 contact. So each event's displacement is resampled into a chart around its contact vertex:
 
-* frame: the smoothed normal n at the contact vertex, t1 = the head's up axis (blended toward
-  its forward axis where the normal points up or down, so the frame turns continuously) made
-  tangent, t2 = n × t1;
-* chart: a G × G grid over [−R, R]² in (t1, t2); each grid point is lifted along n onto the rest
-  skin (first hit of a ray cast along −n from above), so the grid samples the per-vertex field
-  by linear interpolation on the hit triangle;
-* value: the displacement at that surface point in the local frame (t1, t2, n components).
+* chart: a discrete exponential map (DEM, after Schmidt, Grimm & Wyvill 2006) around the
+  contact vertex. Vertices are settled in Dijkstra order over the mesh edges; each gets chart
+  coordinates uv (≈ geodesic polar coordinates: |uv| ≈ geodesic distance) by stepping from its
+  already-settled neighbours in their tangent planes, and an orthonormal frame (t1, t2, n)
+  carried from its best parent by the minimal rotation onto its own smoothed normal. The
+  centre's frame: n its smoothed normal, t1 = the head's up axis (blended toward its forward
+  axis where the normal points up or down, so the frame turns continuously) made tangent,
+  t2 = n × t1. Skin that curves away from the contact (under the jaw, the sides of the nose)
+  stays in the chart, at its distance along the skin;
+* grid: G × G points over [−R, R]² in uv, each located on a face of the uv triangulation
+  (barycentrics in uv; where faces fold over, the one nearest the centre);
+* value: each vertex's displacement in ITS OWN frame (t1, t2, n components), interpolated, so
+  a push along the local normal reads the same wherever the skin faces.
 
 The PCA of the charts (:class:`ChartPrior`) is placed back on a head at any contact vertex by
-:meth:`ChartPrior.at_vertex`: every chart vertex of the head (a vertex the ray at its own chart
-coordinates hits first) takes the bilinear grid value, rotated back to the head frame; the
-result is a per-vertex :class:`~warpavatar.prior.PcaPrior` for that contact site (what the
-avatar's contact blend shapes are supervised with). Vertices outside the chart get zero.
+:meth:`ChartPrior.at_vertex`: every chart vertex of the head (|u|, |v| ≤ R) takes the bilinear
+grid value at its uv, rotated back from its frame to the head frame; the result is a
+per-vertex :class:`~warpavatar.prior.PcaPrior` for that contact site (what the avatar's
+contact blend shapes are supervised with). Vertices outside the chart get zero. Saved priors
+carry ``parametrisation = "dem"``; one without it (the earlier ray-cast height-field charts)
+is refused with a message to rebuild it.
 
-Units: metres; grids [G, G, 3] in the chart frame.
+Units: metres; grids [G, G, 3] in the (transported) vertex frames, uv in metres along the skin.
 """
 
 from __future__ import annotations
@@ -44,9 +52,14 @@ __all__ = [
     "chart_reconstruction_curve",
     "load_default_chart_prior",
     "DEFAULT_CHART_PRIOR_PATH",
+    "PARAMETRISATION",
+    "discrete_exponential_map",
 ]
 
 DEFAULT_CHART_PRIOR_PATH = pathlib.Path(__file__).parent / "assets" / "contact_chart_prior_procedural.npz"
+
+# how charts are built; a saved prior of any other parametrisation decodes wrongly and is refused
+PARAMETRISATION = "dem"
 
 _UP = np.array([0.0, 1.0, 0.0])
 _FORWARD = np.array([0.0, 0.0, 1.0])
@@ -104,16 +117,14 @@ def contact_vertex(head_vertices, head_faces, hand_vertices) -> int:
 
 
 class ChartSurface:
-    """A rest head prepared for charts: vertices [V, 3] m, faces [F, 3], smoothed vertex normals,
-    and a Warp BVH for the ray casts. ``device``: Warp device of the casts."""
+    """A rest head prepared for charts: vertices [V, 3] m, faces [F, 3], smoothed vertex normals
+    [V, 3] and the mesh's edge graph (for the charts' Dijkstra propagation).
+
+    ``device`` is accepted for callers that pass one: charts are built with numpy on the host."""
 
     def __init__(self, vertices, faces, *, device="cpu"):
-        import warp as wp
-
-        from .interop import init_warp
         from .sims.head_tissue import smoothed_vertex_normals
 
-        init_warp()
         self.vertices = np.asarray(vertices, dtype=np.float64)
         self.faces = np.asarray(faces, dtype=np.int64)
         if self.vertices.ndim != 2 or self.vertices.shape[1] != 3:
@@ -121,35 +132,19 @@ class ChartSurface:
         if self.faces.ndim != 2 or self.faces.shape[1] != 3:
             raise ValueError(f"faces: expected shape [F, 3], got {list(self.faces.shape)}")
         self.normals = smoothed_vertex_normals(self.vertices, self.faces)
-        self.device = wp.get_device(device)
-        self._points = wp.array(self.vertices.astype(np.float32), dtype=wp.vec3, device=self.device)
-        self._indices = wp.array(self.faces.reshape(-1).astype(np.int32), dtype=wp.int32, device=self.device)
-        self._mesh = wp.Mesh(points=self._points, indices=self._indices)
+        self.device = device
+        e = np.concatenate([self.faces[:, [0, 1]], self.faces[:, [1, 2]], self.faces[:, [2, 0]]])
+        e = np.unique(np.sort(e, axis=1), axis=0)
+        e = np.concatenate([e, e[:, ::-1]])
+        e = e[np.lexsort((e[:, 1], e[:, 0]))]
+        length = np.linalg.norm(self.vertices[e[:, 1]] - self.vertices[e[:, 0]], axis=1)
+        split = np.searchsorted(e[:, 0], np.arange(1, len(self.vertices)))
+        # Python lists: the Dijkstra loop reads them one vertex at a time, far faster than numpy
+        self._neighbours = [a.tolist() for a in np.split(e[:, 1], split)]
+        self._lengths = [a.tolist() for a in np.split(length, split)]
+        self._edges = e  # [2E, 2] both directions, sorted by the first vertex
+        self.max_edge = float(length.max()) if len(length) else 0.0
         self._charts: dict = {}
-
-    def cast(self, origins, direction) -> tuple[np.ndarray, np.ndarray]:
-        """First hits of rays from ``origins`` [M, 3] along one unit ``direction`` [3]:
-        (face [M] int, −1 for a miss; barycentrics [M, 3] of the hit on that face)."""
-        import warp as wp
-
-        from .kernels.raycast import raycast_rays
-
-        o = np.asarray(origins, dtype=np.float64)
-        d = np.broadcast_to(np.asarray(direction, dtype=np.float64), o.shape)
-        M = len(o)
-        t = wp.zeros(M, dtype=float, device=self.device)
-        face = wp.zeros(M, dtype=wp.int32, device=self.device)
-        wp.launch(raycast_rays, dim=M, inputs=[self._mesh.id, wp.array(o.astype(np.float32), dtype=wp.vec3, device=self.device),
-                                               wp.array(np.ascontiguousarray(d, dtype=np.float32), dtype=wp.vec3, device=self.device), 1.0],
-                  outputs=[t, face], device=self.device)
-        face = face.numpy().astype(np.int64)
-        bary = np.zeros((M, 3))
-        hit = face >= 0
-        if hit.any():
-            tri = self.vertices[self.faces[face[hit]]]
-            p = o[hit] + t.numpy()[hit, None].astype(np.float64) * d[hit]
-            bary[hit] = _barycentric(p, tri)
-        return face, bary
 
     def chart(self, centre: int, radius: float, resolution: int) -> "ContactChart":
         """The chart of half-width ``radius`` [m] and ``resolution``² grid points at vertex
@@ -160,26 +155,139 @@ class ChartSurface:
         return self._charts[key]
 
 
-def _barycentric(points, triangles) -> np.ndarray:
-    """Barycentric weights [M, 3] of points [M, 3] in the planes of triangles [M, 3, 3]."""
-    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
-    e0, e1, d = b - a, c - a, points - a
-    d00, d01, d11 = (e0 * e0).sum(1), (e0 * e1).sum(1), (e1 * e1).sum(1)
-    d20, d21 = (d * e0).sum(1), (d * e1).sum(1)
-    den = np.where(np.abs(d00 * d11 - d01 * d01) > 0, d00 * d11 - d01 * d01, 1.0)
-    v = (d11 * d20 - d01 * d21) / den
-    w = (d00 * d21 - d01 * d20) / den
-    return np.stack([1.0 - v - w, v, w], 1)
+# graph (edge-path) distances overestimate geodesic ones by up to 2/√3 on a regular triangulation
+_GRAPH_OVER_GEODESIC = 2.0 / np.sqrt(3.0)
+
+
+def _dijkstra(surface: ChartSurface, centre: int, limit: float):
+    """Vertices within graph distance ``limit`` [m] of ``centre``, in settling order.
+
+    Returns (ids [S], parent [S] position of each one's best parent (−1 for the centre),
+    level [S] (1 + the largest level among the neighbours settled before it; the centre 0),
+    upwind edges [E, 2] (position of a vertex, position of a neighbour settled before it))."""
+    import heapq
+
+    nbr, lng = surface._neighbours, surface._lengths
+    V = len(surface.vertices)
+    pos = [-1] * V
+    best = [np.inf] * V
+    best[centre] = 0.0
+    heap = [(0.0, centre, -1)]
+    ids, parent, level = [], [], []
+    while heap:
+        d, q, p = heapq.heappop(heap)
+        if pos[q] >= 0:
+            continue
+        k = len(ids)
+        pos[q] = k
+        ids.append(q)
+        parent.append(pos[p] if p >= 0 else -1)
+        lev = 0
+        for r, l in zip(nbr[q], lng[q]):
+            pr = pos[r]
+            if pr >= 0:
+                if level[pr] >= lev:
+                    lev = level[pr] + 1
+            else:
+                nd = d + l
+                if nd <= limit and nd < best[r]:
+                    best[r] = nd
+                    heapq.heappush(heap, (nd, r, q))
+        level.append(lev)
+    at = np.asarray(pos, dtype=np.int64)
+    e = at[surface._edges]  # [2E, 2] positions, −1 where not reached
+    up = e[(e[:, 1] >= 0) & (e[:, 1] < e[:, 0])]
+    return np.asarray(ids, dtype=np.int64), np.asarray(parent, dtype=np.int64), np.asarray(level, dtype=np.int64), up
+
+
+def _cross(a, b) -> np.ndarray:
+    """Row-wise a × b of [K, 3] arrays (np.cross costs more than the work at these sizes)."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], 1)
+
+
+def _transport(frames, n_to) -> np.ndarray:
+    """Frames [K, 3, 3] (rows t1, t2, n) turned by the minimal rotation taking each n onto the
+    unit normal ``n_to`` [K, 3] (Rodrigues: R v = v + c×v + c×(c×v)/(1 + n·n_to), c = n × n_to),
+    then re-orthonormalised so rounding does not accumulate along the propagation."""
+    n0 = frames[:, 2]
+    c = _cross(n0, n_to)
+    s = 1.0 / np.maximum(1.0 + np.einsum("kc,kc->k", n0, n_to), 1e-12)
+    t = frames[:, 0]
+    cxt = _cross(c, t)
+    t = t + cxt + _cross(c, cxt) * s[:, None]
+    t = t - np.einsum("kc,kc->k", t, n_to)[:, None] * n_to
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    return np.stack([t, _cross(n_to, t), n_to], 1)
+
+
+def discrete_exponential_map(surface: ChartSurface, centre: int, reach: float):
+    """Discrete exponential map (after Schmidt, Grimm & Wyvill 2006) of the skin around vertex
+    ``centre``, over the vertices within graph distance ``reach`` [m].
+
+    Vertices are settled in Dijkstra order. Each carries a frame (rows t1, t2, n): the centre's
+    is :func:`contact_frame` of its smoothed normal, every other one its best parent's frame
+    turned by the minimal rotation onto its own smoothed normal (parallel transport along the
+    shortest edge path). Its coordinates are the upwind average, weighted by 1/|q − p|, of
+    uv(p) + the step q − p written in p's tangent axes (rescaled to the edge's length), over the
+    neighbours p settled before it whose value lies within half that edge of the best parent's
+    (the others reached it around the other side of a cut locus). Vertices of equal level depend only on lower levels, so each
+    level is one vectorised step.
+
+    Returns (ids [S] in settling order, uv [S, 2] m, frames [S, 3, 3])."""
+    x, nrm = surface.vertices, surface.normals
+    ids, parent, level, up = _dijkstra(surface, int(centre), float(reach))
+    S = len(ids)
+    frames = np.empty((S, 3, 3))
+    frames[0] = contact_frame(nrm[ids[0]])
+    uv = np.zeros((S, 2))
+    if S > 1:
+        Lmax = int(level.max())
+        by_level = np.argsort(level, kind="stable")
+        bounds = np.searchsorted(level[by_level], np.arange(Lmax + 2))
+        up = up[np.argsort(level[up[:, 0]], kind="stable")]
+        edge_bounds = np.searchsorted(level[up[:, 0]], np.arange(Lmax + 2))
+        step = x[ids[up[:, 0]]] - x[ids[up[:, 1]]]  # [E, 3] from the upwind neighbour
+        length = np.linalg.norm(step, axis=1)
+        weight = 1.0 / np.maximum(length, 1e-12)
+        for L in range(1, Lmax + 1):
+            q = by_level[bounds[L]:bounds[L + 1]]
+            frames[q] = _transport(frames[parent[q]], nrm[ids[q]])
+            e = slice(edge_bounds[L], edge_bounds[L + 1])
+            child, src = up[e, 0], up[e, 1]
+            tangent = np.einsum("eac,ec->ea", frames[src, :2], step[e])  # [E, 2]
+            tangent *= (length[e] / np.maximum(np.linalg.norm(tangent, axis=1), 1e-12))[:, None]
+            cand = uv[src] + tangent  # [E, 2] what each upwind neighbour says
+            # children of this level are the positions in q (sorted): index them by rank in q
+            slot = np.searchsorted(q, child)
+            by_parent = np.zeros((len(q), 2))
+            from_parent = src == parent[child]
+            by_parent[slot[from_parent]] = cand[from_parent]
+            # near the cut locus (the back of the neck seen from the chin) neighbours settled
+            # around opposite sides disagree by far more than an edge; averaging them would put
+            # the vertex near the centre, so only those agreeing with the best parent count
+            tol = 0.5 * length[e] + 0.2 * np.linalg.norm(by_parent[slot], axis=1)
+            w = weight[e] * (np.linalg.norm(cand - by_parent[slot], axis=1) <= tol)
+            wsum = np.bincount(slot, w, minlength=len(q))
+            val = cand * w[:, None]
+            uv[q, 0] = np.bincount(slot, val[:, 0], minlength=len(q)) / wsum
+            uv[q, 1] = np.bincount(slot, val[:, 1], minlength=len(q)) / wsum
+    return ids, uv, frames
 
 
 @dataclass
 class ContactChart:
     """Sampling maps between a head's per-vertex fields and one chart.
 
-    ``centre`` vertex id, ``frame`` rows (t1, t2, n) [3, 3], ``radius`` [m], ``resolution`` G.
-    Grid → surface: ``grid_face`` [G·G] (−1: the ray missed), ``grid_bary`` [G·G, 3].
-    Surface → grid: ``vertex_ids`` [M] of the chart's vertices (seen first from above at their
-    own chart coordinates), ``vertex_uv`` [M, 2] their chart coordinates [m]."""
+    ``centre`` vertex id, ``frame`` rows (t1, t2, n) [3, 3] at the centre, ``radius`` [m],
+    ``resolution`` G, ``faces`` [F, 3] of the head.
+    Surface → grid (decode): ``vertex_ids`` [M] of the chart's vertices (|u|, |v| ≤ radius),
+    ``vertex_uv`` [M, 2] their chart coordinates [m], ``vertex_frames`` [M, 3, 3] their own
+    frames (rows t1, t2, n).
+    Grid → surface (encode): ``grid_face`` [G·G] the head face under each grid point (−1: on no
+    face of the chart), ``grid_bary`` [G·G, 3] its barycentrics in uv, ``grid_corners``
+    [G·G, 3] its corners as rows of ``support_ids`` [S] (vertex ids) and ``support_frames``
+    [S, 3, 3] (their frames)."""
 
     centre: int
     frame: np.ndarray
@@ -190,9 +298,14 @@ class ContactChart:
     vertex_ids: np.ndarray
     vertex_uv: np.ndarray
     faces: np.ndarray
+    vertex_frames: np.ndarray
+    grid_corners: np.ndarray
+    support_ids: np.ndarray
+    support_frames: np.ndarray
 
-    # rays start this far above the tangent plane: above any skin within the chart
-    LIFT = 0.1
+    # a uv triangle with an edge this many times longer than on the skin bridges the cut locus
+    # (the two sides of a nose reached around both ways), not a piece of the chart
+    MAX_STRETCH = 3.0
 
     @classmethod
     def build(cls, surface: ChartSurface, centre: int, radius: float, resolution: int) -> "ContactChart":
@@ -200,37 +313,75 @@ class ContactChart:
             raise ValueError(f"centre: expected a vertex id in [0, {len(surface.vertices)}), got {centre}")
         if radius <= 0 or resolution < 2:
             raise ValueError(f"radius, resolution: expected > 0 and >= 2, got {radius}, {resolution}")
-        fr = contact_frame(surface.normals[centre])
-        c = surface.vertices[centre]
-        axis = np.linspace(-radius, radius, resolution)
-        gu, gv = np.meshgrid(axis, axis, indexing="ij")
-        uv = np.stack([gu.ravel(), gv.ravel()], 1)
-        grid_face, grid_bary = surface.cast(c + uv @ fr[:2] + cls.LIFT * fr[2], -fr[2])
-        rel = (surface.vertices - c) @ fr.T
-        inside = np.nonzero((np.abs(rel[:, 0]) <= radius) & (np.abs(rel[:, 1]) <= radius))[0]
-        face, bary = surface.cast(c + rel[inside, :2] @ fr[:2] + cls.LIFT * fr[2], -fr[2])
-        hit = np.zeros(len(inside), dtype=bool)
-        ok = face >= 0
-        hit_point = np.einsum("mk,mkc->mc", bary[ok], surface.vertices[surface.faces[face[ok]]])
-        # a vertex belongs to the chart when the ray at its chart coordinates lands on it (not
-        # on skin above it, e.g. the nose in front of a cheek vertex)
-        hit[ok] = np.linalg.norm(hit_point - surface.vertices[inside[ok]], axis=1) < 1e-4
-        return cls(int(centre), fr, float(radius), int(resolution), grid_face, grid_bary, inside[hit], rel[inside[hit], :2],
-                   surface.faces)
+        R, G = float(radius), int(resolution)
+        # the square's corners are R·√2 away along the surface; graph distances run longer
+        ids, uv, frames = discrete_exponential_map(surface, centre, _GRAPH_OVER_GEODESIC * R * np.sqrt(2.0) + 2.0 * surface.max_edge)
+        V = len(surface.vertices)
+        pos = np.full(V, -1, dtype=np.int64)
+        pos[ids] = np.arange(len(ids))
+        inside = np.nonzero(np.all(np.abs(uv) <= R, axis=1))[0]
+
+        # grid → surface: locate every grid point in the uv triangulation of the reached faces
+        corners = pos[surface.faces]  # [F, 3]
+        tri = np.nonzero(np.all(corners >= 0, axis=1))[0]
+        c = corners[tri]
+        t_uv = uv[c]  # [T, 3, 2]
+        e_uv = np.linalg.norm(t_uv[:, [1, 2, 0]] - t_uv, axis=2)
+        xyz = surface.vertices[ids[c]]
+        e_3d = np.linalg.norm(xyz[:, [1, 2, 0]] - xyz, axis=2)
+        area = 0.5 * ((t_uv[:, 1, 0] - t_uv[:, 0, 0]) * (t_uv[:, 2, 1] - t_uv[:, 0, 1])
+                      - (t_uv[:, 1, 1] - t_uv[:, 0, 1]) * (t_uv[:, 2, 0] - t_uv[:, 0, 0]))
+        keep = (np.all(e_uv <= cls.MAX_STRETCH * e_3d + 1e-9, axis=1)) & (np.abs(area) > 1e-14)
+        tri, c, t_uv, area = tri[keep], c[keep], t_uv[keep], area[keep]
+        # where faces overlap in uv (folds), the one settled first (nearest the centre) wins,
+        # unfolded faces before folded ones
+        rank = c.max(axis=1) + len(ids) * (area < 0)
+        f = (t_uv + R) / (2.0 * R) * (G - 1)  # grid index coordinates [T, 3, 2]
+        lo = np.clip(np.ceil(f.min(axis=1) - 1e-9), 0, G - 1).astype(np.int64)  # [T, 2]
+        hi = np.clip(np.floor(f.max(axis=1) + 1e-9), 0, G - 1).astype(np.int64)
+        span = np.where((f.max(axis=1) >= -1e-9) & (f.min(axis=1) <= G - 1 + 1e-9), hi - lo + 1, 0)
+        span = np.maximum(span, 0)
+        count = span[:, 0] * span[:, 1]
+        which = np.repeat(np.arange(len(tri)), count)
+        local = np.arange(len(which)) - np.repeat(np.cumsum(count) - count, count)
+        gi = lo[which, 0] + local // np.maximum(span[which, 1], 1)
+        gj = lo[which, 1] + local % np.maximum(span[which, 1], 1)
+        p = np.stack([gi, gj], 1) * (2.0 * R / (G - 1)) - R
+        a, b, d = t_uv[which, 0], t_uv[which, 1], t_uv[which, 2]
+        det = 2.0 * area[which]
+        wb = ((p[:, 0] - a[:, 0]) * (d[:, 1] - a[:, 1]) - (p[:, 1] - a[:, 1]) * (d[:, 0] - a[:, 0])) / det
+        wc = ((b[:, 0] - a[:, 0]) * (p[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (p[:, 0] - a[:, 0])) / det
+        bary = np.stack([1.0 - wb - wc, wb, wc], 1)
+        hit = np.all(bary >= -1e-9, axis=1)
+        which, bary, g = which[hit], bary[hit], gi[hit] * G + gj[hit]
+        first = np.lexsort((rank[which], g))
+        g_sorted = g[first]
+        take = first[np.r_[True, g_sorted[1:] != g_sorted[:-1]]] if len(first) else first
+        grid_face = np.full(G * G, -1, dtype=np.int64)
+        grid_bary = np.zeros((G * G, 3))
+        grid_pos = np.zeros((G * G, 3), dtype=np.int64)
+        g = g[take]
+        grid_face[g] = tri[which[take]]
+        grid_bary[g] = np.clip(bary[take], 0.0, 1.0)
+        grid_bary[g] /= grid_bary[g].sum(axis=1, keepdims=True)
+        grid_pos[g] = c[which[take]]
+        support, grid_corners = np.unique(grid_pos, return_inverse=True)
+        return cls(int(centre), frames[0].copy(), R, G, grid_face, grid_bary, ids[inside], uv[inside], surface.faces,
+                   frames[inside], grid_corners.reshape(G * G, 3), ids[support], frames[support])
 
     def encode(self, displacement) -> np.ndarray:
-        """Per-vertex displacement [..., V, 3] (head frame) → chart [..., G, G, 3] (chart frame).
-        Grid points whose ray missed the head are 0."""
+        """Per-vertex displacement [..., V, 3] (head frame) → chart [..., G, G, 3]: each vertex's
+        displacement in its own frame (t1, t2, n components), interpolated in uv. Grid points on
+        no face of the chart are 0."""
         d = np.asarray(displacement, dtype=np.float64)
         G = self.resolution
-        out = np.zeros(d.shape[:-2] + (G * G, 3))
-        hit = self.grid_face >= 0
-        corners = d[..., self.faces[self.grid_face[hit]], :]  # [..., H, 3, 3]
-        out[..., hit, :] = np.einsum("hk,...hkc->...hc", self.grid_bary[hit], corners) @ self.frame.T
+        local = np.einsum("sij,...sj->...si", self.support_frames, d[..., self.support_ids, :])  # [..., S, 3]
+        out = np.einsum("gk,...gkc->...gc", self.grid_bary, local[..., self.grid_corners, :])
         return out.reshape(d.shape[:-2] + (G, G, 3))
 
     def decode(self, chart, vertex_count: int) -> np.ndarray:
-        """Chart [..., G, G, 3] → per-vertex displacement [..., V, 3] (bilinear; 0 off the chart)."""
+        """Chart [..., G, G, 3] → per-vertex displacement [..., V, 3]: the bilinear grid value at
+        each chart vertex's uv, turned back from its own frame to the head frame; 0 off the chart."""
         g = np.asarray(chart, dtype=np.float64)
         G, R = self.resolution, self.radius
         f = (self.vertex_uv + R) / (2 * R) * (G - 1)
@@ -243,7 +394,7 @@ class ContactChart:
             for dj in (0, 1):
                 val = val + g[..., i0[:, 0] + di, i0[:, 1] + dj, :] * (wu[di] * wv[dj])
         out = np.zeros(g.shape[:-3] + (vertex_count, 3))
-        out[..., self.vertex_ids, :] = val @ self.frame
+        out[..., self.vertex_ids, :] = np.einsum("mji,...mj->...mi", self.vertex_frames, val)
         return out
 
 
@@ -298,10 +449,11 @@ class ChartPrior:
 
     def save(self, path) -> None:
         """.npz: mean, basis, explained_variance, explained_variance_ratio (float32),
-        total_variance, n_samples, radius, resolution (scalars), source (str), kind = "chart"."""
+        total_variance, n_samples, radius, resolution (scalars), source (str), kind = "chart",
+        parametrisation = "dem" (how the charts were built: :data:`PARAMETRISATION`)."""
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
-                np.savez(fh, kind=np.str_("chart"), mean=self.mean.astype(np.float32), basis=self.basis.astype(np.float32),
+                np.savez(fh, kind=np.str_("chart"), parametrisation=np.str_(PARAMETRISATION), mean=self.mean.astype(np.float32), basis=self.basis.astype(np.float32),
                          explained_variance=self.explained_variance.astype(np.float32),
                          explained_variance_ratio=self.explained_variance_ratio.astype(np.float32),
                          total_variance=np.float64(self.total_variance), n_samples=np.int64(self.n_samples),
@@ -315,6 +467,11 @@ class ChartPrior:
         with np.load(path, allow_pickle=False) as z:
             if "kind" not in z.files or str(z["kind"]) != "chart":
                 raise UserError(f"{path}: not a chart prior (no kind = 'chart')")
+            tag = str(z["parametrisation"]) if "parametrisation" in z.files else None
+            if tag != PARAMETRISATION:
+                made = "ray-cast height-field charts (no parametrisation tag)" if tag is None else f"{tag!r} charts"
+                raise UserError(f"{path}: chart prior made of {made}; this version decodes {PARAMETRISATION!r} "
+                                f"(discrete exponential map) charts: rebuild it with `warpavatar prior-build`")
             mean, basis = z["mean"], z["basis"]
             G = int(z["resolution"])
             if mean.shape != (G, G, 3) or basis.ndim != 4 or basis.shape[1:] != mean.shape:
