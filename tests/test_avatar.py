@@ -363,6 +363,53 @@ def test_contact_samples_find_a_small_penetration(head):
     assert float(av.contact_offsets(tip_canonical, state).detach().norm()) > 3 * bn0
 
 
+def test_contact_attachment_is_the_depth_of_the_pressed_patch(head):
+    """L_attach = mean |f_d| at hand samples inside the untouched face. With B_N = 0 that is the
+    mean depth of the hand's penetrating surface (a dense-sample estimate is the reference); 0
+    for a hand off the face; only the contact deformer gets gradients, and a few contact steps
+    on L_contact + L_attach lower both."""
+    torch.manual_seed(0)
+    cfg = AvatarConfig.tiny(contact_samples=64, attach_weight=100.0)
+    av = HeadAvatar(head, cfg)
+    torch.nn.init.zeros_(av.contact.coefficient_net[-1].weight)  # B_N = 0
+    torch.nn.init.zeros_(av.contact.coefficient_net[-1].bias)
+    verts, faces = _fingertip_hand(av, _frame(head, _camera(), image=False))
+    av.hand = HandAvatar(faces, verts, cfg)
+    frame = _frame(head, _camera(), hand_vertices=verts, image=False)
+    state = av.prepare(frame)
+    world = float(state.scale[0] * av.norm_radius)
+    with torch.no_grad():
+        dense = av.hand.sample_surface(verts[None], 40000, torch.Generator().manual_seed(1))
+        f = av.deformed_sdf(dense, state)
+        reference = float(-f[f < 0].mean()) / world  # normalised units, as the loss
+        estimates = [float(av.contact_attachment(state, generator=torch.Generator().manual_seed(s))) for s in range(12)]
+        away = _frame(head, _camera(), hand_vertices=verts + verts.new_tensor([0.0, 0.0, 0.2]), image=False)
+        assert float(av.contact_attachment(away, generator=torch.Generator().manual_seed(0))) == 0.0
+    assert reference > 0
+    assert abs(sum(estimates) / len(estimates) / reference - 1.0) < 0.25
+
+    torch.nn.init.normal_(av.contact.coefficient_net[-1].weight, std=1e-3)  # let φ move
+    loss = av.contact_attachment(state, generator=torch.Generator().manual_seed(0))
+    loss.backward()
+    groups = av.parameter_groups()
+    for p in groups["main"]:
+        assert p.grad is None or float(p.grad.abs().max()) == 0.0
+    assert any(p.grad is not None and float(p.grad.abs().max()) > 0 for p in av.contact.coefficient_net.parameters())
+    opt = torch.optim.Adam(groups["contact"], lr=5e-3)
+    first = None
+    for step in range(8):
+        opt.zero_grad()
+        contact, _ = av.contact_terms(state, generator=torch.Generator().manual_seed(step))
+        attach = av.contact_attachment(state, generator=torch.Generator().manual_seed(step))
+        (cfg.contact_weight * contact + cfg.attach_weight * attach).backward()
+        first = first or (float(contact.detach()), float(attach.detach()))
+        opt.step()
+    with torch.no_grad():
+        contact, _ = av.contact_terms(state, generator=torch.Generator().manual_seed(0))
+        attach = av.contact_attachment(state, generator=torch.Generator().manual_seed(0))
+    assert float(contact) < 0.5 * first[0] and float(attach) < first[1]
+
+
 def test_deformed_sdf_without_contact_ignores_the_contact_deformer(head):
     """The fit's template anchor uses with_contact=False: it must neither see B_N nor push on it
     (on the full surface it pulled the face back into the hand and drove B_N to ~0)."""

@@ -78,6 +78,7 @@ class AvatarConfig:
     contact_candidates: int = 8
     reg_weight: float = 10.0  # L_reg = mean |B_N| on face samples outside the hand
     reg_margin: float = 0.0  # [m] face samples with hand SDF > margin count as "outside"
+    attach_weight: float = 0.0  # L_attach = mean |sdf| at hand samples inside the untouched face
     eikonal_weight: float = 0.1  # |grad sdf| = 1 on canonical samples (released code's SDF variant)
     eikonal_samples: int = 1024  # uniform canonical samples per step for the eikonal term
 

@@ -435,6 +435,8 @@ class HeadAvatar(nn.Module):
 
         # contact terms: gradients reach the contact deformer only
         terms["contact"], terms["reg"] = self.contact_terms(state, face_points=pts, generator=generator)
+        if cfg.attach_weight > 0:
+            terms["attach"] = self.contact_attachment(state, generator=generator)
 
         # eikonal on uniform canonical samples and the canonical face points
         u = torch.rand(1, cfg.eikonal_samples, 3, generator=generator).to(pts) * 2.0 - 1.0
@@ -446,6 +448,7 @@ class HeadAvatar(nn.Module):
         terms["total"] = (
             cfg.rgb_weight * terms["rgb"] + cfg.mask_weight * terms["mask"] + cfg.lbs_weight * terms["lbs"]
             + cfg.contact_weight * terms["contact"] + cfg.reg_weight * terms["reg"] + cfg.eikonal_weight * terms["eikonal"]
+            + cfg.attach_weight * terms.get("attach", 0.0)
         )  # fmt: skip
         return terms
 
@@ -473,6 +476,29 @@ class HeadAvatar(nn.Module):
             contact = L.contact_loss(f_hand)
         reg = L.contact_regulariser(c["B_N"], outside)
         return contact, reg
+
+    def contact_attachment(self, frame: FrameBatch | FrameState, *, generator=None) -> torch.Tensor:
+        """L_attach = mean |f_d| (normalised units) at hand-surface samples that lie inside the
+        face WITHOUT its contact deformation (the patch the hand presses in), through the contact
+        deformer only. 0 without a hand or without such samples."""
+        cfg = self.config
+        state = self.prepare(frame)
+        hand_verts = state.frame.hand_vertices
+        if self.hand is None or hand_verts is None:
+            return state.scale.new_zeros(())
+        pts = self.hand.sample_surface(hand_verts.float().detach(), cfg.contact_samples * max(1, int(cfg.contact_candidates)), generator)
+        with torch.no_grad():
+            f0 = self._chunked(lambda p: self._deformed_sdf_normalised(p, state, contact_only=True, with_contact=False)[0], pts)
+        patch = f0 < 0
+        if not patch.any():
+            return state.scale.new_zeros(())
+        # at most contact_samples patch points per frame: the deepest in the untouched face
+        k = min(int(cfg.contact_samples), int(patch.sum(1).max()))
+        keep = torch.where(patch, f0, torch.full_like(f0, float("inf"))).topk(k, dim=1, largest=False).indices
+        sel = torch.gather(pts, 1, keep[..., None].expand(-1, -1, 3))
+        valid = torch.gather(patch, 1, keep)
+        f, _, _ = self._deformed_sdf_normalised(sel, state, contact_only=True)
+        return (f.abs() * valid).sum() / valid.sum()
 
     def contact_samples(self, frame: FrameBatch | FrameState, *, generator=None) -> torch.Tensor:
         """Hand-surface points [B, contact_samples, 3] m for L_contact, biased to the contact.
