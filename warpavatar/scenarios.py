@@ -20,6 +20,7 @@ layout): fingers along +x, palm facing −y.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -100,6 +101,14 @@ class HeadSurface:
     vertices: np.ndarray
     faces: np.ndarray
     regions: dict
+
+    @functools.cached_property
+    def normals(self) -> np.ndarray:
+        """Smoothed vertex normals [V, 3] (computed once: sampling thousands of events read them
+        per event, and recomputing them was most of the time of planning a prior run)."""
+        from .sims.head_tissue import smoothed_vertex_normals
+
+        return smoothed_vertex_normals(self.vertices, self.faces)
 
     @classmethod
     def from_model(cls, head, vertices=None):
@@ -245,10 +254,7 @@ def sample_scenario(
         region = options[int(g.integers(len(options)))]
     elif region not in surf.regions:
         raise UserError(f"region: the head has no region {region!r}; known: {sorted(surf.regions)}")
-    from .sims.head_tissue import smoothed_vertex_normals
-
-    normals = smoothed_vertex_normals(surf.vertices, surf.faces)
-    cand = _candidates(kind, surf, region, normals)
+    cand = _candidates(kind, surf, region, surf.normals)
     target = int(cand[g.integers(len(cand))])
     pose = _base_pose(kind, hand)
     lo, hi = hand.pose_lower.double().numpy(), hand.pose_upper.double().numpy()
@@ -583,13 +589,12 @@ def scenario_hand_frames_many(params_list, head, hand, head_vertices=None, *, de
     bisection step). Returns a list (and with ``return_info`` a list of info dicts as well).
     Raises ValueError naming the event and the depth when an event cannot be placed."""
     from .ops.mesh_sdf import MeshSequence
-    from .sims.head_tissue import smoothed_vertex_normals
 
     params_list = list(params_list)
     if not params_list:
         return ([], []) if return_info else []
     surf = _surface(head, head_vertices)
-    normals = smoothed_vertex_normals(surf.vertices, surf.faces)
+    normals = surf.normals
     verts, joints = _hand_vertices(hand, np.stack([np.asarray(p.pose, dtype=np.float64) for p in params_list]))
     placements = [_place_event(p, surf, normals, hand, v, j) for p, v, j in zip(params_list, verts, joints)]
     # point sets: each event's placed hand (hover and press search it), then its slid copies
