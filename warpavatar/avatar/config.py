@@ -78,7 +78,10 @@ class AvatarConfig:
     contact_candidates: int = 8
     reg_weight: float = 10.0  # L_reg = mean |B_N| on face samples outside the hand
     reg_margin: float = 0.0  # [m] face samples with hand SDF > margin count as "outside"
-    attach_weight: float = 0.0  # L_attach = mean |sdf| at hand samples inside the untouched face
+    # L_attach = mean |sdf| at hand samples inside the untouched face (not the paper's): L_contact is
+    # one-sided, so a dent deeper than the hand costs nothing where the finger hides it. Off: its
+    # penetration cost was not stable across priors (docs/fit.md, "attach_weight")
+    attach_weight: float = 0.0
     eikonal_weight: float = 0.1  # |grad sdf| = 1 on canonical samples (released code's SDF variant)
     eikonal_samples: int = 1024  # uniform canonical samples per step for the eikonal term
 
