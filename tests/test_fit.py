@@ -6,6 +6,7 @@ the exported meshes; mesh_metrics called directly for the evaluation's numbers.
 
 from __future__ import annotations
 
+import math
 import dataclasses
 import json
 import pathlib
@@ -272,8 +273,11 @@ def test_chart_prior_is_placed_at_the_contact_vertex(seq_dir, tmp_path, monkeypa
     moved = tr.avatar.prior_basis.norm(dim=-1).amax(0) > 0
     v = head.v_template.double()
     assert moved[vertex] and 0 < int(moved.sum()) < head.vertex_count // 4
-    tangent = torch.as_tensor(chart_prior.contact_frame(surface.normals[vertex])[:2])  # the chart's (t1, t2)
-    assert float(((v[moved] - v[vertex]) @ tangent.T).abs().max()) <= 0.03 + 1e-6  # inside the 3 cm half-width square
+    # the chart is a square of half-width 3 cm in geodesic coordinates: its corners are 3·√2 cm
+    # along the skin, and the straight-line distance is never longer than that
+    dist = (v[moved] - v[vertex]).norm(dim=1)
+    assert float(dist.max()) <= 0.03 * math.sqrt(2.0) + 1e-6
+    assert float(dist.max()) > 0.03  # the support reaches toward the corners, not just a disc of radius R
     tr.write_setup()
     info = json.loads((tmp_path / "run" / "fit_config.json").read_text())
     p = info["prior"]
