@@ -34,7 +34,7 @@ class Example:
         self.surf = surf
         self.device = device
         self.centre = contact_vertex(surf.vertices, surf.faces, self.frames[-1])
-        self.chart = load_default_chart_prior().at_vertex(ChartSurface(surf.vertices, surf.faces, device=device), self.centre, components)
+        self.chart = load_default_chart_prior().at_vertex(ChartSurface(surf.vertices, surf.faces), self.centre, components)
         self.flat = load_default_prior().truncated(components)
         self.fields = {}
 

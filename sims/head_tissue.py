@@ -28,6 +28,7 @@ __all__ = [
     "head_tissue_thickness",
     "head_tissue_stiffness",
     "build_head_tissue",
+    "mesh_edges",
     "mesh_patch",
     "pin_skin_vertices",
     "smooth_vertex_field",
@@ -72,7 +73,8 @@ DEFAULT_YOUNGS = {
 }
 
 
-def _edges(faces: np.ndarray) -> np.ndarray:
+def mesh_edges(faces: np.ndarray) -> np.ndarray:
+    """Edges [2E, 2] int64 of a triangle mesh, each undirected edge once per direction."""
     f = np.asarray(faces, dtype=np.int64)
     e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
     e = np.unique(np.sort(e, axis=1), axis=0)
@@ -84,7 +86,7 @@ def smooth_vertex_field(values: np.ndarray, faces: np.ndarray, iterations: int, 
 
     ``values`` [V] or [V, C]; ``faces`` [F, 3]. Vertices in no edge keep their value."""
     v = np.asarray(values, dtype=np.float64).copy()
-    e = _edges(faces)
+    e = mesh_edges(faces)
     deg = np.bincount(e[:, 0], minlength=len(v)).astype(np.float64)
     has = deg > 0
     shape = (-1,) + (1,) * (v.ndim - 1)
@@ -110,7 +112,7 @@ def convex_curvature(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarra
     κ_ij = 2 n_i·(x_i − x_j) / |x_i − x_j|² (positive where the surface bends away from n_i)."""
     x = np.asarray(vertices, dtype=np.float64)
     n = vertex_normals(x, faces) if normals is None else np.asarray(normals, dtype=np.float64)
-    e = _edges(faces)
+    e = mesh_edges(faces)
     d = x[e[:, 0]] - x[e[:, 1]]
     k = 2.0 * np.einsum("ij,ij->i", n[e[:, 0]], d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-18)
     out = np.zeros(len(x))

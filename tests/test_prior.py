@@ -20,7 +20,7 @@ from warpavatar.prior import (
     reconstruction_curve, simulate_deformation, site_reconstruction_curve,
 )
 from warpavatar.scenarios import SCENARIO_KINDS, HeadSurface, sample_scenario, scenario_hand_frames
-from warpavatar.sims.head_tissue import _edges, head_tissue_thickness
+from warpavatar.sims.head_tissue import head_tissue_thickness, mesh_edges
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from sphere_heads import R, sphere_head  # noqa: E402
@@ -61,7 +61,7 @@ def test_thickness_by_region_and_smooth():
     assert abs(med["forehead"] - 4) < 1 and abs(med["nose"] - 3) < 1.5 and abs(med["scalp"] - 5) < 1
     assert abs(med["cheek_left"] - 15) < 2 and abs(med["cheek_right"] - 15) < 2
     assert abs(med["chin"] - 8) < 1.5 and abs(med["jaw"] - 10) < 2
-    e = _edges(f)
+    e = mesh_edges(f)
     raw = head_tissue_thickness(v, reg)  # no faces: no blending
     assert np.abs(raw[e[:, 0]] - raw[e[:, 1]]).max() > 0.008  # region steps exist before blending
     face = np.zeros(len(v), bool)

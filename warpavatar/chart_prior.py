@@ -118,12 +118,11 @@ def contact_vertex(head_vertices, head_faces, hand_vertices) -> int:
 
 class ChartSurface:
     """A rest head prepared for charts: vertices [V, 3] m, faces [F, 3], smoothed vertex normals
-    [V, 3] and the mesh's edge graph (for the charts' Dijkstra propagation).
+    [V, 3] and the mesh's edge graph (for the charts' Dijkstra propagation). Charts are built
+    with numpy on the host."""
 
-    ``device`` is accepted for callers that pass one: charts are built with numpy on the host."""
-
-    def __init__(self, vertices, faces, *, device="cpu"):
-        from .sims.head_tissue import smoothed_vertex_normals
+    def __init__(self, vertices, faces):
+        from .sims.head_tissue import mesh_edges, smoothed_vertex_normals
 
         self.vertices = np.asarray(vertices, dtype=np.float64)
         self.faces = np.asarray(faces, dtype=np.int64)
@@ -132,10 +131,7 @@ class ChartSurface:
         if self.faces.ndim != 2 or self.faces.shape[1] != 3:
             raise ValueError(f"faces: expected shape [F, 3], got {list(self.faces.shape)}")
         self.normals = smoothed_vertex_normals(self.vertices, self.faces)
-        self.device = device
-        e = np.concatenate([self.faces[:, [0, 1]], self.faces[:, [1, 2]], self.faces[:, [2, 0]]])
-        e = np.unique(np.sort(e, axis=1), axis=0)
-        e = np.concatenate([e, e[:, ::-1]])
+        e = mesh_edges(self.faces)
         e = e[np.lexsort((e[:, 1], e[:, 0]))]
         length = np.linalg.norm(self.vertices[e[:, 1]] - self.vertices[e[:, 0]], axis=1)
         split = np.searchsorted(e[:, 0], np.arange(1, len(self.vertices)))

@@ -195,9 +195,9 @@ def _despike(displacement, faces, *, threshold=0.004, passes=2):
     """Replace isolated spikes of a displacement field [T, V, 3]: vertices whose displacement
     differs from their neighbours' mean by more than ``threshold`` [m] take that mean. (The
     simulator can trap a lone skin vertex between two fingers and drag it a centimetre.)"""
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    e = np.unique(np.sort(e, axis=1), axis=0)
-    e = np.concatenate([e, e[:, ::-1]])
+    from .sims.head_tissue import mesh_edges
+
+    e = mesh_edges(faces)
     deg = np.bincount(e[:, 0], minlength=displacement.shape[1]).astype(np.float64)
     out = np.array(displacement, dtype=np.float64)
     for t in range(len(out)):

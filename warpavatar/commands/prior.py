@@ -98,7 +98,7 @@ def _cmd_sim_prior(args) -> None:
                                 device=args.device, checkpoint=ckpt, progress=_progress_printer())
     seconds = time.perf_counter() - t0
     ds.save_dataset(out)
-    written = _write_priors(ds, head, stem, pca_out, args, device=args.device,
+    written = _write_priors(ds, head, stem, pca_out, args,
                             header=[f"- events: {ds.event_count} (seed {args.seed}, batch {args.batch}, device {args.device})",
                                     f"- simulation time this run: {seconds:.0f} s"])
     if ckpt.exists():
@@ -127,11 +127,11 @@ def _cmd_prior_build(args) -> None:
     cfg = ds.config or {}
     header = [f"- events: {ds.event_count} (seed {cfg.get('seed')}, batch {cfg.get('batch')}; priors rebuilt by prior-build)",
               f"- generation settings: {json.dumps(cfg.get('settings', {}))}"]
-    for path in _write_priors(ds, head, stem, pca_out, args, device="cpu", header=header, seed=int(cfg.get("seed", 0))):
+    for path in _write_priors(ds, head, stem, pca_out, args, header=header, seed=int(cfg.get("seed", 0))):
         print(f"wrote {path}")
 
 
-def _write_priors(ds, head, stem, pca_out, args, *, device: str, header: list, seed: int | None = None) -> list:
+def _write_priors(ds, head, stem, pca_out, args, *, header: list, seed: int | None = None) -> list:
     """Per-vertex PCA, chart prior, plots and the report (three held-out curves) of a dataset."""
     import pathlib
 
@@ -147,7 +147,7 @@ def _write_priors(ds, head, stem, pca_out, args, *, device: str, header: list, s
     prior = build_pca(ds.displacements, args.components, source=source)
     prior.save(pca_out)
     chart_out = pathlib.Path(f"{stem}_chart.npz")
-    surface = ChartSurface(head.v_template.numpy(), head.faces.numpy(), device=device)
+    surface = ChartSurface(head.v_template.numpy(), head.faces.numpy())
     chart_kw = dict(radius=args.chart_radius, resolution=args.chart_resolution)
     centres = ds.meta["contact_vertex"]
     build_chart_prior(ds.displacements, centres, surface, n_components=args.components, source=source, **chart_kw).save(chart_out)
