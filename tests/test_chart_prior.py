@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from warpavatar.chart_prior import ChartPrior, ChartSurface, build_chart_prior, chart_reconstruction_curve, contact_frame, contact_points, contact_vertex
+from warpavatar.chart_prior import (ChartPrior, ChartSurface, build_chart_prior, chart_reconstruction_by_kind, chart_reconstruction_curve,
+                                    contact_frame, contact_points, contact_vertex)
 from warpavatar.errors import UserError
 from warpavatar.prior import build_pca, reconstruction_curve
 
@@ -81,6 +82,36 @@ def test_chart_prior_generalises_to_new_contact_sites(sphere):
     assert rows[0]["chart_only"] < 0.05
     assert rows[0]["relative"] < 0.12
     assert flat[1]["relative"] > 0.5  # vertex-space PCA with 10 components: most of it lost
+
+
+def test_prior_per_kind_spans_what_one_prior_cannot(sphere):
+    # two kinds of event, each a one-parameter family (depth) of a fixed dent shape: a narrow
+    # dent and a wide one. One component per kind reconstructs each kind up to the chart's
+    # sampling; one component for the mixture cannot hold both shapes
+    mesh, surf = sphere
+    rng = np.random.default_rng(3)
+    centres = front_vertices(mesh, 60, rng)
+    kinds = np.array(["narrow", "wide"] * 30)
+    depths = rng.uniform(0.003, 0.01, len(centres))
+    # the wide dents shallower by the width ratio: both kinds carry about the same energy, so the
+    # mixture's one component cannot serve one kind at the other's expense unnoticed
+    shape = {"narrow": (1.0, 0.005), "wide": (0.005 / 0.012, 0.012)}
+    events = np.stack([dent(mesh.vertices, c, d * shape[k][0], shape[k][1]) for c, d, k in zip(centres, depths, kinds)])
+    train, test = slice(0, 44), slice(44, None)
+    kw = dict(components=(1,), radius=0.05, resolution=51)
+    by_kind = chart_reconstruction_by_kind(events[train], centres[train], kinds[train], events[test], centres[test], kinds[test],
+                                           surf, **kw)
+    mixed = chart_reconstruction_curve(events[train], centres[train], events[test], centres[test], surf, **kw)
+    assert sorted(by_kind["kinds"]) == ["narrow", "wide"] and by_kind["skipped"] == []
+    per = [rows[0]["relative"] for rows in by_kind["kinds"].values()]
+    pooled = by_kind["pooled"][0]["relative"]
+    assert max(per) < 0.08 and min(per) <= pooled <= max(per)
+    assert mixed[0]["relative"] > 0.15 and mixed[0]["relative"] > 3 * pooled
+    # a kind without training events is skipped, not a crash
+    lone = kinds[test].copy()
+    lone[0] = "palm"
+    assert chart_reconstruction_by_kind(events[train], centres[train], kinds[train], events[test], centres[test], lone, surf,
+                                        **kw)["skipped"] == ["palm"]
 
 
 def test_at_vertex_places_the_prior(sphere, tmp_path):

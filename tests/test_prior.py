@@ -5,6 +5,7 @@ is used only for cheap field checks. References: analytic sphere penetration (R 
 low-rank data with known variances, subprocess runs of the CLI.
 """
 
+import re
 import subprocess
 import sys
 
@@ -315,3 +316,42 @@ def test_shipped_chart_prior_loads_and_places():
     mag = np.linalg.norm(placed.basis[0], axis=1)
     dist = np.linalg.norm(head.v_template.numpy() - head.v_template.numpy()[cheek], axis=1)
     assert (mag[dist < 0.03] ** 2).sum() > 0.5 * (mag**2).sum()
+
+
+def test_prior_build_reports_a_prior_per_kind(tmp_path):
+    # a dataset of two kinds of analytic dents on the procedural head (no simulation): the report
+    # gives the per-kind chart-prior table, each kind better served by its own prior than the
+    # mixture by one
+    from warpavatar.models.procedural_head import build_procedural_head
+    from warpavatar.prior import PriorDataset
+
+    head = build_procedural_head()
+    v = head.v_template.numpy().astype(np.float64)
+    cheek = head.regions["cheek_left"].numpy()
+    rng = np.random.default_rng(0)
+    N = 24
+    centres = rng.choice(cheek, N, replace=False)
+    kinds = np.array(["index_poke", "palm_cheek"] * (N // 2))
+    normals = v - v.mean(0)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    disp = np.zeros((N, len(v), 3), dtype=np.float32)
+    for i, (c, k) in enumerate(zip(centres, kinds)):
+        sigma, depth = (0.006, 0.006) if k == "index_poke" else (0.02, 0.006 * 0.006 / 0.02)
+        r = np.linalg.norm(v - v[c], axis=1)
+        disp[i] = -normals * (depth * rng.uniform(0.5, 1.5) * np.exp(-0.5 * (r / sigma) ** 2))[:, None]
+    meta = {"kind": kinds, "region": np.array(["cheek_left"] * N), "target_vertex": centres.astype(np.int32),
+            "contact_vertex": centres.astype(np.int32)}
+    PriorDataset(disp, meta, {"seed": 0}).save_dataset(tmp_path / "d.npz")
+    r = subprocess.run([sys.executable, "-m", "warpavatar.cli", "prior-build", str(tmp_path / "d.npz"), "--components", "3",
+                        "--holdout", "0.25", "--chart-radius", "0.06", "--chart-resolution", "31"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    report = (tmp_path / "d_report.md").read_text()
+    table = report[report.index("each kind reconstructed by a chart prior of its own kind"):]
+    assert "| components | index_poke | palm_cheek | pooled |" in table
+    one = [line for line in table.splitlines() if line.startswith("| 1 |") or line.startswith("| 5 |")]
+    assert one, table
+    chart = report[report.index("contact-centred chart prior"):report.index("each kind reconstructed")]
+    mixed = float(re.search(r"\| \d+ \| [\d.]+ \| ([\d.]+) % \|", chart).group(1))
+    pooled = float(one[0].split("|")[-2].strip().split()[0])
+    assert pooled < mixed

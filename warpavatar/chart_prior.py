@@ -50,6 +50,7 @@ __all__ = [
     "contact_vertex",
     "build_chart_prior",
     "chart_reconstruction_curve",
+    "chart_reconstruction_by_kind",
     "load_default_chart_prior",
     "DEFAULT_CHART_PRIOR_PATH",
     "PARAMETRISATION",
@@ -519,6 +520,38 @@ def chart_reconstruction_curve(train, train_centres, test, test_centres, surface
                      "relative": float(np.sqrt(err2 / ref2)) if ref2 > 0 else 0.0, "test_rms_mm": 1000.0 * np.sqrt(ref2 / n_vec),
                      "chart_only": chart_only})
     return rows
+
+
+def chart_reconstruction_by_kind(train, train_centres, train_kinds, test, test_centres, test_kinds, surface: ChartSurface, *,
+                                 components=(5, 10, 20, 30, 50, 100), radius: float = 0.06, resolution: int = 61,
+                                 min_train: int = 2) -> dict:
+    """Held-out error of one chart prior PER CONTACT KIND (each built from its kind's training
+    events and tested on its kind's test events; :func:`chart_reconstruction_curve` rows), and
+    the error pooled over all tested kinds: relative = sqrt(Σ_k n_k·rms_k² / Σ_k n_k·test_rms_k²)
+    (every event has the same vertex count, so this is the RMS error over all their vertices).
+    Kinds with fewer than ``min_train`` training events or no test event are skipped.
+
+    Returns {"kinds": {kind: rows}, "pooled": rows ({"components", "relative", "rms_mm"}),
+    "skipped": [kind, ...]}."""
+    train_kinds, test_kinds = np.asarray(train_kinds), np.asarray(test_kinds)
+    rows_by_kind, skipped = {}, []
+    for kind in sorted(set(train_kinds.tolist()) | set(test_kinds.tolist())):
+        tr, te = train_kinds == kind, test_kinds == kind
+        if tr.sum() < max(2, int(min_train)) or te.sum() == 0:
+            skipped.append(kind)
+            continue
+        rows_by_kind[kind] = chart_reconstruction_curve(np.asarray(train)[tr], np.asarray(train_centres)[tr], np.asarray(test)[te],
+                                                        np.asarray(test_centres)[te], surface, components=components,
+                                                        radius=radius, resolution=resolution)
+    pooled = []
+    counts = {k: int((test_kinds == k).sum()) for k in rows_by_kind}
+    for i, k in enumerate(components):
+        err = sum(counts[kind] * rows[i]["rms_mm"] ** 2 for kind, rows in rows_by_kind.items())
+        ref = sum(counts[kind] * rows[i]["test_rms_mm"] ** 2 for kind, rows in rows_by_kind.items())
+        n = sum(counts.values())
+        pooled.append({"components": int(k), "relative": float(np.sqrt(err / ref)) if ref > 0 else 0.0,
+                       "rms_mm": float(np.sqrt(err / n)) if n else 0.0})
+    return {"kinds": rows_by_kind, "pooled": pooled if rows_by_kind else [], "skipped": skipped}
 
 
 def load_default_chart_prior() -> ChartPrior:

@@ -137,7 +137,7 @@ def _write_priors(ds, head, stem, pca_out, args, *, header: list, seed: int | No
 
     import numpy as np
 
-    from ..chart_prior import ChartSurface, build_chart_prior, chart_reconstruction_curve
+    from ..chart_prior import ChartSurface, build_chart_prior, chart_reconstruction_by_kind, chart_reconstruction_curve
     from ..fileio import atomic_path
     from ..prior import (build_pca, event_sites, plot_components, plot_explained_variance, reconstruction_curve,
                          site_reconstruction_curve)
@@ -154,7 +154,7 @@ def _write_priors(ds, head, stem, pca_out, args, *, header: list, seed: int | No
 
     # held-out reconstruction: priors of the other events reconstruct a random share of them
     n_test = int(round(args.holdout * ds.event_count))
-    curve, site_curve, chart_curve = [], [], []
+    curve, site_curve, chart_curve, by_kind = [], [], [], None
     sites = event_sites(ds.meta["region"], ds.meta["target_vertex"], head.v_template.numpy())
     if n_test >= 1 and ds.event_count - n_test >= 2:
         rng = np.random.default_rng(seed)
@@ -165,6 +165,10 @@ def _write_priors(ds, head, stem, pca_out, args, *, header: list, seed: int | No
         site_curve = site_reconstruction_curve(ds.displacements[~test], sites[~test], ds.displacements[test], sites[test], ks)
         chart_curve = chart_reconstruction_curve(ds.displacements[~test], centres[~test], ds.displacements[test], centres[test],
                                                  surface, components=ks, **chart_kw)
+        kinds = ds.meta["kind"]
+        if len(set(kinds.tolist())) > 1:
+            by_kind = chart_reconstruction_by_kind(ds.displacements[~test], centres[~test], kinds[~test], ds.displacements[test],
+                                                   centres[test], kinds[test], surface, components=ks, **chart_kw)
     ev_png = pathlib.Path(f"{stem}_variance.png")
     comp_png = pathlib.Path(f"{stem}_components.png")
     plot_explained_variance(prior, ev_png, curve=curve)
@@ -193,6 +197,17 @@ def _write_priors(ds, head, stem, pca_out, args, *, header: list, seed: int | No
                   f"after decoding; the chart round trip alone leaves {100 * chart_curve[0]['chart_only']:.1f} %):", "",
                   "| components | RMS error [mm] | relative to RMS displacement |", "| --- | --- | --- |"]
         lines += [f"| {r['used']} | {r['rms_mm']:.4f} | {100 * r['relative']:.1f} % |" for r in chart_curve]
+        if by_kind and by_kind["kinds"]:
+            names = list(by_kind["kinds"])
+            lines += ["", "The same held-out events, each kind reconstructed by a chart prior of its own kind's training events "
+                      "(relative RMS error; pooled: over all these events' vertices"
+                      + (f"; skipped for too few events: {', '.join(by_kind['skipped'])}" if by_kind["skipped"] else "") + "):", "",
+                      "| components | " + " | ".join(names) + " | pooled |", "|" + " --- |" * (len(names) + 2)]
+            for i, k in enumerate(ks):
+                # (n): the kind's prior has only n components (fewer training events than k)
+                cells = [f"{100 * r['relative']:.1f} %" + (f" ({r['used']})" if r["used"] < k else "")
+                         for r in (by_kind["kinds"][n][i] for n in names)]
+                lines.append(f"| {k} | " + " | ".join(cells) + f" | {100 * by_kind['pooled'][i]['relative']:.1f} % |")
     report = pathlib.Path(f"{stem}_report.md")
     with atomic_path(report) as tmp:
         tmp.write_text("\n".join(lines) + "\n")
