@@ -8,7 +8,7 @@ out; the differentiable quantities are recomputed from the hit triangle by the c
 
 import warp as wp
 
-__all__ = ["raycast_first_hit", "raycast_rays"]
+__all__ = ["raycast_first_hit"]
 
 
 @wp.kernel
@@ -64,25 +64,3 @@ def raycast_first_hit(
         out_depth[tid] = 0.0
     out_face[tid] = best_face
     out_label[tid] = best_label
-
-
-@wp.kernel
-def raycast_rays(
-    mesh: wp.uint64,
-    origins: wp.array(dtype=wp.vec3),
-    directions: wp.array(dtype=wp.vec3),
-    max_t: float,
-    # outputs
-    out_t: wp.array(dtype=float),
-    out_face: wp.array(dtype=wp.int32),
-):
-    """First hit of arbitrary rays (unit ``directions``) with one mesh: ray parameter [m] and
-    triangle (−1 and t = 0 for a miss within ``max_t``)."""
-    tid = wp.tid()
-    hit = wp.mesh_query_ray(mesh, origins[tid], directions[tid], max_t)
-    if hit.result:
-        out_t[tid] = hit.t
-        out_face[tid] = hit.face
-    else:
-        out_t[tid] = 0.0
-        out_face[tid] = -1

@@ -48,6 +48,13 @@ def finger_at(head_mesh, finger_mesh, vertex, depth):
     return finger_mesh.vertices + p + n * (R_FINGER - depth), p
 
 
+def press_frames(head_mesh, finger_mesh, presses):
+    """Hand frames [2, copies, Vh, 3] of one press per copy: hovering 2 mm above skin vertex v,
+    then ``depth`` m in, for each (v, depth) of ``presses``."""
+    frames = [[finger_at(head_mesh, finger_mesh, v, -0.002)[0], finger_at(head_mesh, finger_mesh, v, depth)[0]] for v, depth in presses]
+    return np.asarray(frames).transpose(1, 0, 2, 3)
+
+
 def convex_depth(points, mesh):
     """How deep [m] each point lies inside a convex mesh (0 outside): min over face planes."""
     n = mesh.face_normals
@@ -268,12 +275,7 @@ def test_kinematic_targets_override(small_head):
 
 def test_batched_copies_match_single_runs(small_head, finger):
     presses = [(0, 0.008), (10, 0.004), (50, 0.006)]
-    frames = []
-    for vertex, depth in presses:
-        hover, _ = finger_at(small_head, finger, vertex, -0.002)
-        pressed, _ = finger_at(small_head, finger, vertex, depth)
-        frames.append([hover, pressed])
-    frames = np.asarray(frames).transpose(1, 0, 2, 3)  # [frames, copies, Vh, 3]
+    frames = press_frames(small_head, finger, presses)
     kw = dict(substeps=5, iterations=5, dt=0.01, settle_steps=10, settle_tolerance=0.0)
     mb = build_tissue_model(small_head.vertices, small_head.faces, thickness=THICK, layers=2, copies=3)
     batched = simulate_press(mb, frames, finger.faces, **kw)
@@ -315,12 +317,7 @@ def test_two_way_press_on_each_device(device, small_head, finger):
     # deformed skin, a rerun is bitwise identical, and the result equals the CPU's up to the
     # float rounding the batched-copies test allows
     presses = [(0, 0.008), (50, 0.006)]
-    frames = []
-    for vertex, depth in presses:
-        hover, _ = finger_at(small_head, finger, vertex, -0.002)
-        pressed, _ = finger_at(small_head, finger, vertex, depth)
-        frames.append([hover, pressed])
-    frames = np.asarray(frames).transpose(1, 0, 2, 3)  # [frames, copies, Vh, 3]
+    frames = press_frames(small_head, finger, presses)
     kw = dict(substeps=5, iterations=5, dt=0.01, settle_steps=10, settle_tolerance=0.0)
 
     def run(dev):
