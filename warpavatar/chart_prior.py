@@ -35,11 +35,15 @@ from __future__ import annotations
 
 import pathlib
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .errors import UserError
 from .fileio import atomic_path
+
+if TYPE_CHECKING:  # prior imports this module lazily; at run time the PCA class is imported where used
+    from .prior import PcaPrior
 
 __all__ = [
     "ChartSurface",
@@ -397,35 +401,36 @@ class ContactChart:
 
 @dataclass
 class ChartPrior:
-    """PCA of contact charts: ``mean`` [G, G, 3] m, ``basis`` [K, G, G, 3] orthonormal as K
-    vectors of length 3G², ``explained_variance`` [K] m², ``explained_variance_ratio`` [K],
-    ``total_variance`` m², ``n_samples``, chart ``radius`` [m] and ``resolution`` G, ``source``."""
+    """PCA of contact charts: ``pca`` a :class:`~warpavatar.prior.PcaPrior` whose "vertices" are
+    the G·G grid points (mean [G², 3] m, basis [K, G², 3] orthonormal as K vectors of length
+    3G²), with the chart ``radius`` [m] and ``resolution`` G. ``mean`` / ``basis`` read it as grids
+    ([G, G, 3], [K, G, G, 3])."""
 
-    mean: np.ndarray
-    basis: np.ndarray
-    explained_variance: np.ndarray
-    explained_variance_ratio: np.ndarray
-    total_variance: float
-    n_samples: int
+    pca: PcaPrior
     radius: float
     resolution: int
-    source: str = ""
 
     @property
     def n_components(self) -> int:
-        return int(self.basis.shape[0])
+        return self.pca.n_components
+
+    @property
+    def mean(self) -> np.ndarray:
+        return self.pca.mean.reshape(self.resolution, self.resolution, 3)
+
+    @property
+    def basis(self) -> np.ndarray:
+        return self.pca.basis.reshape(-1, self.resolution, self.resolution, 3)
 
     def project(self, charts) -> np.ndarray:
         """Coefficients [..., K] of charts [..., G, G, 3]."""
-        x = np.asarray(charts, dtype=np.float64) - self.mean
-        return x.reshape(*x.shape[:-3], -1) @ self.basis.reshape(self.n_components, -1).astype(np.float64).T
+        x = np.asarray(charts)
+        return self.pca.project(x.reshape(*x.shape[:-3], -1, 3))
 
     def reconstruct(self, coeffs) -> np.ndarray:
         """Charts [..., G, G, 3] from coefficients [..., k] (k ≤ K: the leading ones)."""
-        c = np.asarray(coeffs, dtype=np.float64)
-        k = c.shape[-1]
-        flat = c @ self.basis[:k].reshape(k, -1).astype(np.float64)
-        return flat.reshape(*c.shape[:-1], *self.mean.shape) + self.mean
+        c = np.asarray(coeffs)
+        return self.pca.reconstruct(c).reshape(*c.shape[:-1], self.resolution, self.resolution, 3)
 
     def at_vertex(self, surface: ChartSurface, centre: int, n_components: int | None = None):
         """The prior placed at contact vertex ``centre`` of ``surface``: a per-vertex
@@ -438,26 +443,26 @@ class ChartPrior:
         chart = surface.chart(centre, self.radius, self.resolution)
         V = len(surface.vertices)
         decoded = chart.decode(self.basis[:k], V).reshape(k, -1)  # [k, 3V], not orthonormal on vertices
-        basis, var = pca_of_linear_image(decoded, self.explained_variance[:k], k)
+        basis, var = pca_of_linear_image(decoded, self.pca.explained_variance[:k], k)
         if len(var) < 1:
             raise UserError(f"centre: the chart at vertex {centre} covers no head vertex")
-        return PcaPrior.from_directions(chart.decode(self.mean, V), basis.reshape(-1, V, 3), var, self.total_variance,
-                                        self.n_samples, f"{self.source} (chart prior at vertex {centre})")
+        return PcaPrior.from_directions(chart.decode(self.mean, V), basis.reshape(-1, V, 3), var, self.pca.total_variance,
+                                        self.pca.n_samples, f"{self.pca.source} (chart prior at vertex {centre})")
 
     def save(self, path) -> None:
-        """.npz: mean, basis, explained_variance, explained_variance_ratio (float32),
-        total_variance, n_samples, radius, resolution (scalars), source (str), kind = "chart",
+        """.npz: the PCA's fields (:meth:`~warpavatar.prior.PcaPrior.npz_fields`) with mean
+        [G, G, 3] and basis [K, G, G, 3], radius and resolution (scalars), kind = "chart",
         parametrisation = "dem" (how the charts were built: :data:`PARAMETRISATION`)."""
+        fields = dict(self.pca.npz_fields(), mean=self.mean.astype(np.float32), basis=self.basis.astype(np.float32))
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
-                np.savez(fh, kind=np.str_("chart"), parametrisation=np.str_(PARAMETRISATION), mean=self.mean.astype(np.float32), basis=self.basis.astype(np.float32),
-                         explained_variance=self.explained_variance.astype(np.float32),
-                         explained_variance_ratio=self.explained_variance_ratio.astype(np.float32),
-                         total_variance=np.float64(self.total_variance), n_samples=np.int64(self.n_samples),
-                         radius=np.float64(self.radius), resolution=np.int64(self.resolution), source=np.str_(self.source))
+                np.savez(fh, kind=np.str_("chart"), parametrisation=np.str_(PARAMETRISATION), radius=np.float64(self.radius),
+                         resolution=np.int64(self.resolution), **fields)
 
     @classmethod
     def load(cls, path) -> "ChartPrior":
+        from .prior import PcaPrior
+
         path = pathlib.Path(path)
         if not path.exists():
             raise FileNotFoundError(f"{path}: no such file")
@@ -473,8 +478,8 @@ class ChartPrior:
             G = int(z["resolution"])
             if mean.shape != (G, G, 3) or basis.ndim != 4 or basis.shape[1:] != mean.shape:
                 raise UserError(f"{path}: expected mean [{G}, {G}, 3] and basis [K, {G}, {G}, 3], got {list(mean.shape)} and {list(basis.shape)}")
-            return cls(mean, basis, z["explained_variance"], z["explained_variance_ratio"], float(z["total_variance"]),
-                       int(z["n_samples"]), float(z["radius"]), G, str(z["source"]))
+            pca = PcaPrior.from_npz(z, mean.reshape(G * G, 3), basis.reshape(len(basis), G * G, 3))
+            return cls(pca, float(z["radius"]), G)
 
 
 def build_chart_prior(displacements, centres, surface: ChartSurface, *, n_components: int, radius: float = 0.06,
@@ -489,10 +494,8 @@ def build_chart_prior(displacements, centres, surface: ChartSurface, *, n_compon
     if centres.shape != (len(d),):
         raise UserError(f"centres: expected shape [{len(d)}], got {list(centres.shape)}")
     charts = np.stack([surface.chart(int(c), radius, resolution).encode(e) for c, e in zip(centres, d)])
-    G = resolution
-    p = build_pca(charts.reshape(len(d), G * G, 3), n_components, source=source)
-    return ChartPrior(p.mean.reshape(G, G, 3), p.basis.reshape(-1, G, G, 3), p.explained_variance, p.explained_variance_ratio,
-                      p.total_variance, p.n_samples, float(radius), int(resolution), source)
+    return ChartPrior(build_pca(charts.reshape(len(d), resolution * resolution, 3), n_components, source=source), float(radius),
+                      int(resolution))
 
 
 def chart_reconstruction_curve(train, train_centres, test, test_centres, surface: ChartSurface, *,

@@ -453,16 +453,26 @@ class PcaPrior:
         return cls(np.asarray(mean, dtype=np.float32), np.asarray(basis, dtype=np.float32), var.astype(np.float32),
                    ratio.astype(np.float32), float(total_variance), int(n_samples), source)
 
+    def npz_fields(self) -> dict:
+        """What :meth:`save` writes: float32 arrays mean, basis, explained_variance,
+        explained_variance_ratio; total_variance and n_samples (scalars); source (str)."""
+        return dict(mean=self.mean.astype(np.float32), basis=self.basis.astype(np.float32),
+                    explained_variance=self.explained_variance.astype(np.float32),
+                    explained_variance_ratio=self.explained_variance_ratio.astype(np.float32),
+                    total_variance=np.float64(self.total_variance), n_samples=np.int64(self.n_samples), source=np.str_(self.source))
+
+    @classmethod
+    def from_npz(cls, z, mean, basis) -> "PcaPrior":
+        """The prior of an opened .npz ``z`` written from :meth:`npz_fields`, with ``mean`` and
+        ``basis`` as given (the caller reads and checks their shapes)."""
+        return cls(mean, basis, z["explained_variance"], z["explained_variance_ratio"], float(z["total_variance"]),
+                   int(z["n_samples"]), str(z["source"]) if "source" in z.files else "")
+
     def save(self, path) -> None:
-        """.npz, float32 arrays: mean, basis, explained_variance, explained_variance_ratio,
-        total_variance (scalar), n_samples (scalar), source (str)."""
+        """.npz of :meth:`npz_fields` (written atomically)."""
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
-                np.savez(fh, mean=self.mean.astype(np.float32), basis=self.basis.astype(np.float32),
-                         explained_variance=self.explained_variance.astype(np.float32),
-                         explained_variance_ratio=self.explained_variance_ratio.astype(np.float32),
-                         total_variance=np.float32(self.total_variance), n_samples=np.int64(self.n_samples),
-                         source=np.str_(self.source))
+                np.savez(fh, **self.npz_fields())
 
     @classmethod
     def load(cls, path) -> "PcaPrior":
@@ -476,8 +486,7 @@ class PcaPrior:
             mean, basis = z["mean"], z["basis"]
             if mean.ndim != 2 or mean.shape[1] != 3 or basis.ndim != 3 or basis.shape[1:] != mean.shape:
                 raise UserError(f"{path}: expected mean [V, 3] and basis [K, V, 3], got {list(mean.shape)} and {list(basis.shape)}")
-            return cls(mean, basis, z["explained_variance"], z["explained_variance_ratio"], float(z["total_variance"]),
-                       int(z["n_samples"]), str(z["source"]) if "source" in z.files else "")
+            return cls.from_npz(z, mean, basis)
 
 
 def pca_of_linear_image(directions, variances, max_components: int) -> tuple[np.ndarray, np.ndarray]:
