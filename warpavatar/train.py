@@ -368,14 +368,19 @@ def contact_site_mask(head, data: "FrameData", radius: float) -> torch.Tensor:
     V = head.vertex_count
     if data.hand_vertices is None:
         return torch.zeros(V, dtype=torch.bool)
-    with torch.no_grad():
-        out = head(shape=data.shape[:, : head.shape_count], expression=data.expression[:, : head.expression_count],
-                   pose=data.pose, translation=data.translation, scale=data.scale, skinning="torch")
-        near = torch.zeros(V, dtype=torch.bool)
-        for t in range(data.frame_count):
-            d = torch.cdist(out.vertices[t].float(), data.hand_vertices[t].float()).min(dim=1).values
-            near |= d < float(radius)
+    posed = _posed_head_vertices(head, data)
+    near = torch.zeros(V, dtype=torch.bool)
+    for t in range(data.frame_count):
+        d = torch.cdist(posed[t].float(), data.hand_vertices[t].float()).min(dim=1).values
+        near |= d < float(radius)
     return near
+
+
+def _posed_head_vertices(head, data: "FrameData") -> torch.Tensor:
+    """The head model posed with the fit's parameters of every frame, vertices [T, V, 3] m (no grad)."""
+    with torch.no_grad():
+        return head(shape=data.shape[:, : head.shape_count], expression=data.expression[:, : head.expression_count],
+                    pose=data.pose, translation=data.translation, scale=data.scale, skinning="torch").vertices
 
 
 def contact_centre(head, data: "FrameData", *, max_gap: float = CONTACT_GAP) -> dict | None:
@@ -393,10 +398,7 @@ def contact_centre(head, data: "FrameData", *, max_gap: float = CONTACT_GAP) -> 
 
     if data.hand_vertices is None:
         return None
-    with torch.no_grad():
-        out = head(shape=data.shape[:, : head.shape_count], expression=data.expression[:, : head.expression_count],
-                   pose=data.pose, translation=data.translation, scale=data.scale, skinning="torch")
-    vertices, depth = contact_points(out.vertices.float().numpy(), head.faces.cpu().numpy(), data.hand_vertices.float().numpy())
+    vertices, depth = contact_points(_posed_head_vertices(head, data).float().numpy(), head.faces.cpu().numpy(), data.hand_vertices.float().numpy())
     t = int(np.argmax(depth))
     if not float(depth[t]) > -float(max_gap):
         return None
@@ -461,11 +463,10 @@ def fit_prior(config: FitConfig, head, data: "FrameData | None"):
                 "fallback": None}
         centre = None if data is None else contact_centre(head, data)
         if centre is None:
-            from .prior import DEFAULT_PRIOR_PATH
-
-            prior = _load_pca_prior(_prior_file("global", None))
+            shipped = _prior_file("global", None)
+            prior = _load_pca_prior(shipped)
             reason = "no fit frames" if data is None else f"no frame has the hand within {CONTACT_GAP * 100:.0f} cm of the head"
-            info.update(used="global", source=str(DEFAULT_PRIOR_PATH), components=prior.n_components, fallback=reason)
+            info.update(used="global", source=str(shipped), components=prior.n_components, fallback=reason)
             return prior, info
         surface = ChartSurface(head.v_template.detach().cpu().numpy(), head.faces.cpu().numpy())
         prior = chart.at_vertex(surface, centre["vertex"], config.prior_components)
