@@ -475,3 +475,60 @@ def test_contact_delay_holds_the_contact_deformer(seq_dir, tmp_path):
     tr.fit()  # iterations 3-4: the contact deformer trains
     end = tr.avatar.state_dict()
     assert any(not torch.equal(mid[k], end[k]) for k in contact)
+
+
+def test_contact_gate_and_the_prior_of_the_contact_kind(seq_dir, tmp_path):
+    import shutil
+
+    import trimesh
+
+    from warpavatar.chart_prior import ChartPrior, ChartSurface, build_chart_prior
+    from warpavatar.errors import UserError
+    from warpavatar.train import Trainer, build_models, contact_gate, frame_data_from_params, resolve_params
+
+    seq = load_sequence(seq_dir)
+    head, hand = build_models("right")
+    data = frame_data_from_params(seq, resolve_params(seq, "ground_truth"), head, hand)
+    # reference: trimesh's signed distance (positive inside) of the hand to each posed head
+    with torch.no_grad():
+        posed = head(shape=data.shape, expression=data.expression[:, : head.expression_count], pose=data.pose,
+                     translation=data.translation, scale=data.scale, skinning="torch").vertices
+    depth = np.array([trimesh.proximity.signed_distance(trimesh.Trimesh(posed[t].double().numpy(), head.faces.numpy(), process=False),
+                                                        data.hand_vertices[t].double().numpy()).max() for t in range(data.frame_count)])
+    expected = (depth > -0.002).astype(np.float32)
+    assert expected.min() == 0 and expected.max() == 1  # the sequence hovers, then presses
+    assert np.array_equal(contact_gate(head, data, 0.002).numpy(), expected)
+    assert np.array_equal(contact_gate(head, data, None).numpy(), np.ones(data.frame_count))
+    tr = Trainer(data, _config(), tmp_path / "gated", head=head)
+    assert np.array_equal(tr.avatar.contact.frame_gate.numpy(), expected)
+    # a gated frame carries no contact deformation whatever its latent; a pressing one does
+    canon = head.v_template[None].expand(data.frame_count, -1, -1).contiguous()
+    with torch.no_grad():
+        tr.avatar.contact.latents.weight.normal_(0.0, 1.0)
+        offsets = tr.avatar.contact_offsets(canon, data.batch(list(range(data.frame_count)), "cpu", images=False))
+    norm = offsets.norm(dim=-1).amax(dim=1).numpy()
+    assert np.all(norm[expected == 0] == 0.0) and np.all(norm[expected == 1] > 0.0)
+    tr.write_setup()
+    assert json.loads((tmp_path / "gated" / "fit_config.json").read_text())["contact_gate"] == expected.astype(int).tolist()
+
+    # the prior of the contact's kind: a companion FILE_<kind>.npz beside the chart file
+    pooled = tmp_path / "c.npz"
+    shutil.copy(_CHART["path"], pooled)
+    surface = ChartSurface(head.v_template.numpy(), head.faces.numpy())
+    events, centres = _dent_events(head, 8, seed=5)
+    build_chart_prior(events, centres, surface, n_components=6, radius=0.03, resolution=15, source="index dents").save(tmp_path / "c_index_poke.npz")
+    tr = Trainer(data, _config(prior_path=str(pooled)), tmp_path / "auto", head=head)
+    info = tr.avatar.prior_info
+    assert info["contact_kind_used"] == "index_poke" and info["source"] == str(tmp_path / "c_index_poke.npz")
+    assert info["contact_kind_evidence"]["extended"] == ["index"]  # the synthetic sequence pokes the cheek with the index
+    k = tr.avatar.config.contact_components
+    vertex = info["centre_vertex"]
+    companion = ChartPrior.load(tmp_path / "c_index_poke.npz").at_vertex(surface, vertex)
+    assert np.allclose(tr.avatar.prior_basis.numpy(), companion.basis[:k], atol=1e-6)
+    tr = Trainer(data, _config(prior_path=str(pooled), prior_contact_kind="pooled"), tmp_path / "pooled", head=head)
+    assert tr.avatar.prior_info["source"] == str(pooled) and tr.avatar.prior_info["contact_kind_used"] == "pooled"
+    assert np.allclose(tr.avatar.prior_basis.numpy(), ChartPrior.load(pooled).at_vertex(surface, vertex).basis[:k], atol=1e-6)
+    with pytest.raises(UserError, match=r"--prior-contact-kind palm_cheek: .*c_palm_cheek\.npz"):
+        Trainer(data, _config(prior_path=str(pooled), prior_contact_kind="palm_cheek"), tmp_path / "x", head=head)
+    with pytest.raises(UserError, match="--prior-contact-kind: expected auto, pooled or one of"):
+        Trainer(data, _config(prior_path=str(pooled), prior_contact_kind="elbow"), tmp_path / "y", head=head)

@@ -318,6 +318,31 @@ def test_shipped_chart_prior_loads_and_places():
     assert (mag[dist < 0.03] ** 2).sum() > 0.5 * (mag**2).sum()
 
 
+def test_shipped_chart_priors_per_kind():
+    # a companion per scenario kind beside the pooled asset (what the fit picks from the tracked
+    # contact); the fingertip kind's leading components sit closer to the contact than the pooled
+    # prior's, which the wide palm and jaw fields dominate
+    from warpavatar.chart_prior import DEFAULT_CHART_PRIOR_PATH, ChartPrior, load_default_chart_prior
+    from warpavatar.scenarios import SCENARIO_KINDS
+
+    def spread(p, k=4):
+        G = p.resolution
+        uv = (np.stack(np.meshgrid(np.arange(G), np.arange(G), indexing="ij"), -1) / (G - 1) * 2 - 1) * p.radius
+        w = (p.basis[:k] ** 2).sum(-1).sum(0)
+        return float(np.sqrt((w * (uv**2).sum(-1)).sum() / w.sum()))
+
+    pooled = load_default_chart_prior()
+    for kind in SCENARIO_KINDS:
+        path = DEFAULT_CHART_PRIOR_PATH.with_name(f"{DEFAULT_CHART_PRIOR_PATH.stem}_{kind}.npz")
+        p = ChartPrior.load(path)
+        assert p.n_components >= 20 and p.basis.dtype == np.float32 and path.stat().st_size <= 2 * 2**20
+        assert (p.radius, p.resolution) == (pooled.radius, pooled.resolution) and f"kind {kind}" in p.pca.source
+        b = p.basis.reshape(p.n_components, -1).astype(np.float64)
+        np.testing.assert_allclose(b @ b.T, np.eye(p.n_components), atol=1e-4)
+        if kind == "index_poke":
+            assert spread(p) < 0.5 * spread(pooled), (spread(p), spread(pooled))
+
+
 def test_prior_build_reports_a_prior_per_kind(tmp_path):
     # a dataset of two kinds of analytic dents on the procedural head (no simulation): the report
     # gives the per-kind chart-prior table, each kind better served by its own prior than the
@@ -355,3 +380,16 @@ def test_prior_build_reports_a_prior_per_kind(tmp_path):
     mixed = float(re.search(r"\| \d+ \| [\d.]+ \| ([\d.]+) % \|", chart).group(1))
     pooled = float(one[0].split("|")[-2].strip().split()[0])
     assert pooled < mixed
+    # one chart prior per kind beside the pooled one, from that kind's events: the fingertip
+    # kind's leading component is as narrow as its dents (σ 6 mm), the palm's as wide (σ 20 mm)
+    from warpavatar.chart_prior import ChartPrior
+
+    width = {}
+    for kind in ("index_poke", "palm_cheek"):
+        p = ChartPrior.load(tmp_path / f"d_chart_{kind}.npz")
+        assert 1 <= p.n_components <= 12 and f"kind {kind}: 12 events" in p.pca.source
+        G = p.resolution
+        uv = (np.stack(np.meshgrid(np.arange(G), np.arange(G), indexing="ij"), -1) / (G - 1) * 2 - 1) * p.radius
+        w = (p.basis[0] ** 2).sum(-1)
+        width[kind] = float(np.sqrt((w * (uv**2).sum(-1)).sum() / w.sum()))
+    assert width["index_poke"] < 0.6 * width["palm_cheek"], width

@@ -113,17 +113,6 @@ def _load_ply(path):
     return np.asarray(m.vertices, dtype=np.float32), np.asarray(m.faces, dtype=np.int64)
 
 
-def _head_frame_hands(head, data) -> np.ndarray:
-    """The run's world hand vertices [T, Vh, 3] carried into the head frame (neck joint transform)."""
-    with torch.no_grad():
-        out = head(shape=data.shape[:, : head.shape_count], expression=data.expression[:, : head.expression_count],
-                   pose=data.pose, skinning="torch")
-        A = out.transforms[:, 1, :3, :3].double()
-        c = out.transforms[:, 1, :3, 3].double()
-        x = (data.hand_vertices.double() - data.translation.double()[:, None]) / data.scale.double()[:, None, None]
-        return torch.einsum("tji,tvj->tvi", A, x - c[:, None]).numpy()
-
-
 def deformation_comparison(avatar, data, head, gt_contact=None, *, device="cpu", simulate: bool = True) -> dict:
     """Learned B_N at the canonical head vertices vs the PBD simulator (same hand) and the gt field."""
     from .prior import deformation_error, simulate_deformation
@@ -135,7 +124,9 @@ def deformation_comparison(avatar, data, head, gt_contact=None, *, device="cpu",
         learned = avatar.contact_offsets(canon.to(device), frame).cpu().double().numpy()  # [T, V, 3] m
     out = {"learned_rms_mm": float(np.sqrt((np.linalg.norm(learned, axis=-1) ** 2).mean()) * 1000.0),
            "learned_max_mm": float(np.linalg.norm(learned, axis=-1).max() * 1000.0)}
-    hand_head = _head_frame_hands(head, data)
+    from .train import hand_in_head_frame
+
+    hand_head = hand_in_head_frame(head, data)
     from .ops.metrics import nearest_points
 
     _, d = nearest_points(canon, torch.as_tensor(hand_head.reshape(-1, 3), dtype=torch.float32))

@@ -165,6 +165,8 @@ def _prior_note(rows: list[dict]) -> str:
         p = r.get("prior") or {}
         if p.get("kind"):
             extra = f", centre vertex {p['centre_vertex']}" if p.get("centre_vertex") is not None else ""
+            if p.get("contact_kind_used"):
+                extra += f", contact kind {p['contact_kind_used']}"
             fb = f", fallback: {p['fallback']}" if p.get("fallback") else ""
             return f"{p['kind']} (used: {p['used']}, {p.get('components')} components, `{p.get('source')}`{extra}{fb})"
     return "none"
@@ -172,11 +174,12 @@ def _prior_note(rows: list[dict]) -> str:
 
 def run_fit_ablation(sequence_path, out, *, preset: str = "tiny", iterations: int | None = None, device: str = "cpu",
                      tracked=None, gt_params: bool = False, export_resolution: int | None = None, variants=None,
-                     track_iterations: int | None = None, prior_kind: str | None = None, prior_path=None) -> dict:
+                     track_iterations: int | None = None, prior_kind: str | None = None, prior_path=None,
+                     prior_contact_kind: str | None = None) -> dict:
     """Fit, export and evaluate every variant of ``ABLATIONS`` on one sequence (same parameters:
     ``tracked``, else the tracker is run once into OUT/track unless ``gt_params``).
-    ``prior_kind`` / ``prior_path``: the FitConfig prior of every variant that uses one
-    (None: the FitConfig default kind / that kind's shipped asset)."""
+    ``prior_kind`` / ``prior_path`` / ``prior_contact_kind``: the FitConfig prior of every variant
+    that uses one (None: the FitConfig defaults)."""
     from .evaluate import evaluate_run, headline
     from .export import export_run
     from .fileio import atomic_path, write_json
@@ -206,6 +209,8 @@ def run_fit_ablation(sequence_path, out, *, preset: str = "tiny", iterations: in
             overrides["prior_kind"] = prior_kind
         if prior_path is not None:
             overrides["prior_path"] = str(pathlib.Path(prior_path).resolve())
+        if prior_contact_kind is not None:
+            overrides["prior_contact_kind"] = prior_contact_kind
         if iterations is not None:
             overrides["iterations"] = int(iterations)
         config = FitConfig.preset_named(preset, **overrides)

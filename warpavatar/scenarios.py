@@ -643,3 +643,96 @@ def scenario_hand_frames(params: ScenarioParams, head, hand, head_vertices=None,
     Many events: :func:`scenario_hand_frames_many` (same frames, far faster)."""
     frames, infos = scenario_hand_frames_many([params], head, hand, head_vertices, device=device, return_info=True)
     return (frames[0], infos[0]) if return_info else frames[0]
+
+
+# -- which kind a contact resembles ----------------------------------------------------------
+
+# hand part of each MANO-layout joint (MANO_JOINT_NAMES order): the wrist joint carries the palm
+_JOINT_PART = ("palm",) + ("index",) * 3 + ("middle",) * 3 + ("pinky",) * 3 + ("ring",) * 3 + ("thumb",) * 3
+_HAND_PARTS = ("palm", "thumb", "index", "middle", "ring", "pinky")
+# base joint (MCP) of each long finger, for its extension
+_FINGER_BASE = {"index": 1, "middle": 4, "pinky": 7, "ring": 10}
+_TIP_SLOT = {"index": 1, "middle": 2, "ring": 3, "pinky": 4}  # rows of fingertip_vertices (thumb first)
+# a finger counts as extended when its tip-to-knuckle distance keeps this share of the rest
+# hand's (the scenario poses: extended fingers ~0.99, a fist's curl 0.9 ~0.5, a flat hand ~0.98)
+_EXTENDED = 0.8
+
+
+def classify_contact(head, hand, hand_vertices, *, margin: float = 0.003, max_gap: float = 0.01, slide: float = 0.005) -> dict | None:
+    """Which scenario kind (:data:`SCENARIO_KINDS`) a hand contact resembles, from the hand's
+    shape and the part of it that touches: the key to a contact prior built from like events.
+
+    ``head``: a :class:`HeadSurface` (or head model) in the frame the hand is given in; only its
+    template's normals matter for "from below", so a posed head of the same vertex order works
+    when its rotation is small. ``hand``: the hand model (MANO layout: ``lbs_weights``,
+    ``j_regressor``, ``fingertip_vertices``, ``v_template``). ``hand_vertices`` [T, Vh, 3] m.
+
+    In the frame where the hand reaches deepest into the head, hand vertices closer than
+    ``margin`` [m] to the skin (or inside) touch, weighted by margin − signed distance; each
+    belongs to the part (palm, thumb, a finger) of its strongest skinning joint. A long finger
+    is extended when its tip-to-knuckle distance is ≥ 80 % of the rest hand's. Rules, in order:
+    the palm carries ≥ half the touch and the skin there faces down (normal y < −0.3, under the
+    chin) → chin_rest; only the index extended and it carries ≥ half → index_poke; exactly two
+    fingers extended → two_finger_press; the palm carries ≥ half → palm_cheek; the contact point
+    moves more than ``slide`` [m] over the frames pressed at least half as deep as the deepest →
+    jaw_slide; palm and thumb carry ≥ half → palm_cheek; otherwise (the
+    fingers of a flat hand) → jaw_slide.
+
+    Returns None when the hand stays farther than ``max_gap`` [m] outside the head in every
+    frame, else {"kind", "frame", "depth_m", "shares" {part: share of the touch}, "extended"
+    [finger names], "normal_y" (head normal at the contact vertex), "contact_vertex",
+    "slide_m" (how far the contact vertex moves over those frames)}."""
+    from .chart_prior import contact_points
+    from .ops.mesh_sdf import mesh_sdf
+
+    surf = _surface(head)
+    hv = np.asarray(hand_vertices, dtype=np.float64)
+    if hv.ndim != 3 or hv.shape[2] != 3:
+        raise ValueError(f"hand_vertices: expected shape [T, Vh, 3], got {list(hv.shape)}")
+    weights = hand.lbs_weights.detach().cpu().numpy()
+    if weights.shape != (hv.shape[1], len(_JOINT_PART)):
+        raise ValueError(f"hand: expected a MANO-layout hand of {hv.shape[1]} vertices and {len(_JOINT_PART)} joints, "
+                         f"got lbs_weights {list(weights.shape)}")
+    vertices, depth = contact_points(surf.vertices, surf.faces, hv)
+    t = int(np.argmax(depth))
+    if not float(depth[t]) > -float(max_gap):
+        return None
+    with torch.no_grad():
+        sdf = mesh_sdf(torch.as_tensor(hv[t][None], dtype=torch.float32), torch.as_tensor(surf.vertices, dtype=torch.float32),
+                       torch.as_tensor(surf.faces), max_distance=1.0).sdf[0].double().numpy()
+    # the deepest frame may only come within max_gap: then the nearest vertices touch
+    w = np.clip(max(float(margin), float(-depth[t]) + 1e-4) - sdf, 0.0, None)
+    part = np.asarray(_JOINT_PART)[weights.argmax(axis=1)]
+    shares = {p: float(w[part == p].sum() / w.sum()) for p in _HAND_PARTS}
+    regressor = hand.j_regressor.detach().cpu().double().numpy()
+    tips = hand.fingertip_vertices.detach().cpu().numpy()
+    rest = hand.v_template.detach().cpu().double().numpy()
+    joints, joints_rest = regressor @ hv[t], regressor @ rest
+
+    def reach(v, j, finger):
+        return np.linalg.norm(v[tips[_TIP_SLOT[finger]]] - j[_FINGER_BASE[finger]])
+
+    extended = [f for f in _FINGER_BASE if reach(hv[t], joints, f) >= _EXTENDED * reach(rest, joints_rest, f)]
+    contact = int(vertices[t])
+    normal_y = float(surf.normals[contact, 1])
+    # frames pressed at least half as deep as the deepest (the approach frames of a flat palm
+    # reach the skin first at other points, which is no slide)
+    held = depth >= 0.5 * depth[t] if depth[t] > 0 else depth >= depth[t]
+    touching = surf.vertices[vertices[held]]
+    slide_m = float(np.linalg.norm(touching[:, None] - touching[None], axis=2).max())
+    if shares["palm"] >= 0.5 and normal_y < -0.3:
+        kind = "chin_rest"
+    elif extended == ["index"] and shares["index"] >= 0.5:
+        kind = "index_poke"
+    elif len(extended) == 2:
+        kind = "two_finger_press"
+    elif shares["palm"] >= 0.5:
+        kind = "palm_cheek"
+    elif slide_m > float(slide):
+        kind = "jaw_slide"
+    elif shares["palm"] + shares["thumb"] >= 0.5:
+        kind = "palm_cheek"
+    else:
+        kind = "jaw_slide"
+    return {"kind": kind, "frame": t, "depth_m": float(depth[t]), "shares": shares, "extended": extended,
+            "normal_y": normal_y, "contact_vertex": contact, "slide_m": slide_m}

@@ -97,6 +97,17 @@ class FitConfig:
     # "chart": components placed at the contact vertex (None: all of the file's); the avatar
     # uses its contact_components leading ones
     prior_components: int | None = None
+    # "chart": which events' chart prior (docs/fit.md, "Prior per contact kind"): "auto" (the kind
+    # the tracked contact resembles, scenarios.classify_contact, from the chart file's
+    # per-kind companions FILE_<kind>.npz; the file itself where that companion is missing),
+    # "pooled" (the chart file itself: all kinds) or a kind of scenarios.SCENARIO_KINDS. Why: the
+    # pooled prior's leading components are the wide fields of palms and jaw slides (most of the
+    # variance), which cannot form a fingertip dent (a 4-component fit made it 20 mm wide vs 4 mm)
+    prior_contact_kind: str = "auto"
+    # frames whose tracked hand stays farther than this [m] outside the head model get no contact
+    # deformation (ContactDeformer.frame_gate; None: every frame may deform). Why: without it a
+    # hovering frame carried the pressing frames' dent (6-14 mm deep on the demo; docs/fit.md)
+    contact_gate: float | None = 0.002
     # steps of a warm start fitting the contact blend shapes N to the prior's basis before the fit
     # (0: off). Why: the prior's basis is sharp at the contact (a fingertip dent) and N, an MLP,
     # approached it there only slowly from the L_lbs samples; see docs/fit.md
@@ -383,6 +394,31 @@ def _posed_head_vertices(head, data: "FrameData") -> torch.Tensor:
                     pose=data.pose, translation=data.translation, scale=data.scale, skinning="torch").vertices
 
 
+def hand_in_head_frame(head, data: "FrameData") -> np.ndarray:
+    """The fit's world hand vertices [T, Vh, 3] carried into the head model's rest frame (undoing
+    the scale, translation and the neck joint's rigid transform of each frame)."""
+    with torch.no_grad():
+        out = head(shape=data.shape[:, : head.shape_count], expression=data.expression[:, : head.expression_count],
+                   pose=data.pose, skinning="torch")
+        A = out.transforms[:, 1, :3, :3].double()
+        c = out.transforms[:, 1, :3, 3].double()
+        x = (data.hand_vertices.double() - data.translation.double()[:, None]) / data.scale.double()[:, None, None]
+        return torch.einsum("tji,tvj->tvi", A, x - c[:, None]).numpy()
+
+
+def contact_gate(head, data: "FrameData", gap: float | None) -> torch.Tensor:
+    """Per-frame gate [T] of the contact deformation (``ContactDeformer.frame_gate``): 1 where the
+    hand's deepest point comes within ``gap`` [m] of the posed head model (or inside it), else 0.
+    All ones with ``gap`` None or without a hand."""
+    T = data.frame_count
+    if gap is None or data.hand_vertices is None:
+        return torch.ones(T)
+    from .chart_prior import contact_points
+
+    _, depth = contact_points(_posed_head_vertices(head, data).float().numpy(), head.faces.cpu().numpy(), data.hand_vertices.float().numpy())
+    return torch.as_tensor(depth > -float(gap), dtype=torch.float32)
+
+
 def contact_centre(head, data: "FrameData", *, max_gap: float = CONTACT_GAP) -> dict | None:
     """Where the tracked hand presses the head, from the fit's own inputs (never ground truth).
 
@@ -430,21 +466,52 @@ def _load_pca_prior(path):
         raise UserError(f"{path}: not a per-vertex PCA prior ({exc})") from None
 
 
+def _chart_prior_of_kind(path: pathlib.Path, choice: str, head, data: "FrameData | None") -> tuple[pathlib.Path, dict]:
+    """The chart prior file for ``choice`` (FitConfig.prior_contact_kind) beside the pooled chart
+    file ``path``: its companion ``<stem>_<kind>.npz``, or ``path`` itself ("pooled", no contact,
+    or, with "auto", no companion of that kind). Returns (file, info: contact_kind asked / found,
+    contact_kind_used, and the classifier's evidence)."""
+    from .scenarios import SCENARIO_KINDS, classify_contact
+
+    if choice not in ("auto", "pooled", *SCENARIO_KINDS):
+        raise UserError(f"--prior-contact-kind: expected auto, pooled or one of {', '.join(SCENARIO_KINDS)}, got {choice!r}")
+    info = {"contact_kind": choice, "contact_kind_used": "pooled", "contact_kind_evidence": None}
+    if choice == "pooled" or data is None:
+        return path, info
+    kind = choice
+    if choice == "auto":
+        found = classify_contact(head, build_models(data.hand_side)[1], hand_in_head_frame(head, data), max_gap=CONTACT_GAP)
+        if found is None:
+            return path, info
+        kind = found["kind"]
+        info["contact_kind_evidence"] = {"kind": kind, "shares": found["shares"], "extended": found["extended"],
+                                         "normal_y": found["normal_y"], "slide_m": found["slide_m"]}
+    companion = path.with_name(f"{path.stem}_{kind}.npz")
+    if not companion.exists():
+        if choice != "auto":
+            raise UserError(f"--prior-contact-kind {kind}: no chart prior of that kind beside {path} (expected {companion.name})")
+        return path, info
+    info["contact_kind_used"] = kind
+    return companion, info
+
+
 def fit_prior(config: FitConfig, head, data: "FrameData | None"):
     """(prior or None, info dict) of a fit, per ``config.prior_kind`` (docs/fit.md):
 
     * "global": the per-vertex PCA prior (``config.prior_path`` or the shipped asset);
     * "localized": that prior cut to the contact site (:func:`contact_site_mask`,
       ``config.prior_radius``); no site vertex, no frames, or radius None: the global prior;
-    * "chart": the chart prior (``config.prior_path`` or the shipped chart asset) placed at
-      the contact vertex of :func:`contact_centre` on the head model's template
+    * "chart": the chart prior (``config.prior_path`` or the shipped chart asset, or its
+      companion of the contact's kind, ``config.prior_contact_kind``) placed at the contact
+      vertex of :func:`contact_centre` on the head model's template
       (:meth:`~warpavatar.chart_prior.ChartPrior.at_vertex`); no contact (hand > 1 cm off the
       head in every frame) or no frames: the shipped global per-vertex prior (``fallback``).
 
     info (fit_config.json "prior"): kind (asked), used ("chart" / "localized" / "global": what
     supervises N), source (file), components, and per kind: localized, radius_m, vertex_count
-    (localised); centre_vertex, centre_frame, depth_mm, chart_vertex_count (chart); fallback (a
-    reason, or None)."""
+    (localised); centre_vertex, centre_frame, depth_mm, chart_vertex_count, contact_kind (asked),
+    contact_kind_used (the companion's kind, or "pooled"), contact_kind_evidence (chart); fallback
+    (a reason, or None)."""
     if not config.use_prior:
         return None, {"kind": None, "used": None, "localized": False, "radius_m": None, "vertex_count": None, "components": None}
     kind = config.prior_kind
@@ -454,14 +521,15 @@ def fit_prior(config: FitConfig, head, data: "FrameData | None"):
         from .chart_prior import ChartPrior, ChartSurface
 
         path = _prior_file("chart", config.prior_path)
+        centre = None if data is None else contact_centre(head, data)
+        path, kind_info = _chart_prior_of_kind(path, config.prior_contact_kind, head, data if centre is not None else None)
         try:
             chart = ChartPrior.load(path)
         except (ValueError, KeyError) as exc:
             raise UserError(f"{path}: not a chart prior ({exc})") from None
         info = {"kind": "chart", "used": "chart", "source": str(path), "components": None, "centre_vertex": None,
                 "centre_frame": None, "depth_mm": None, "chart_vertex_count": None, "chart_radius_m": chart.radius,
-                "fallback": None}
-        centre = None if data is None else contact_centre(head, data)
+                "fallback": None, **kind_info}
         if centre is None:
             shipped = _prior_file("global", None)
             prior = _load_pca_prior(shipped)
@@ -502,6 +570,9 @@ def build_avatar(config: FitConfig, frame_count: int, head, hand_faces, hand_can
     hand = None if hand_faces is None else HandAvatar(hand_faces, hand_canonical, cfg)
     avatar = HeadAvatar(head, cfg, prior=prior, hand=hand)
     avatar.prior_info = prior_info
+    if data is not None:
+        gate = contact_gate(head, data, config.contact_gate)
+        avatar.contact.frame_gate.copy_(gate)
     if not config.contact_net:
         # φ's output layer at zero and frozen: B_N = Σ φ_k N_k ≡ 0 and nothing in the contact deformer trains
         with torch.no_grad():
@@ -739,6 +810,7 @@ class Trainer:
             "fit": self.config.to_dict(), "avatar": dataclasses.asdict(self.avatar.config),
             "frame_count": self.data.frame_count, "frame_names": list(self.data.names),
             "validation_frame": self.validation_frame, "prior": self.avatar.prior_info,
+            "contact_gate": [int(g) for g in self.avatar.contact.frame_gate.tolist()],
         })  # fmt: skip
 
     def write_validation_image(self) -> pathlib.Path:
@@ -923,6 +995,8 @@ def load_run(run, *, device: str = "cpu", checkpoint=None):
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise UserError("--device: cuda requested but no CUDA device is available")
     config = dataclasses.replace(config, device=device)
+    if "contact_gate" not in info["fit"]:  # a run from before the contact gate: every frame deforms
+        config = dataclasses.replace(config, contact_gate=None)
     if "prior_kind" not in info["fit"]:  # a run from before the prior choice
         old = "localized" if "prior_radius" in info["fit"] else "global"  # ... or before the localised prior
         config = dataclasses.replace(config, prior_kind=old, prior_radius=config.prior_radius if old == "localized" else None)

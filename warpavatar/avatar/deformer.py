@@ -191,8 +191,12 @@ class ContactDeformer(nn.Module):
     """Hand-contact deformation: latent l_f per frame -> φ ∈ R^{n_k}; (x_c, l) -> N (n_k x 3).
 
     ``offsets(u_c [B, N, 3], frame_index [B]) -> B_N [B, N, 3]`` in normalised units,
-    ``B_N = Σ_k φ_k N_k``. Latents start at N(0, 0.01²) and the φ head at small weights so
+    ``B_N = g_f Σ_k φ_k N_k``. Latents start at N(0, 0.01²) and the φ head at small weights so
     B_N starts near (but not exactly at) zero, and every part receives gradients from step one.
+    ``frame_gate`` [frame_count] (buffer, 1 by default, not saved: the fit sets it from its frames)
+    is g_f: 0 for a frame where the hand does not touch, so that frame carries no contact
+    deformation whatever its latent (a per-frame latent alone let a hovering frame share the
+    pressing frames' dent: docs/fit.md, "Contact gate").
     """
 
     def __init__(self, *, frame_count: int, latent_dim: int, components: int, width: int, depth: int,
@@ -206,6 +210,7 @@ class ContactDeformer(nn.Module):
         nn.init.zeros_(self.coefficient_net[-1].bias)
         self.encoding = PositionalEncoding(3, frequencies)
         self.blendshape_net = mlp(self.encoding.out_dim + latent_dim, width, depth, 3 * self.components, beta=100.0)
+        self.register_buffer("frame_gate", torch.ones(int(frame_count)), persistent=False)
 
     def latent(self, frame_index: torch.Tensor) -> torch.Tensor:
         return self.latents(frame_index.long())
@@ -222,5 +227,6 @@ class ContactDeformer(nn.Module):
         return out.reshape(B, N, self.components, 3)
 
     def offsets(self, u_c: torch.Tensor, frame_index: torch.Tensor) -> torch.Tensor:
-        """B_N [B, N, 3] = Σ_k φ_k N_k (normalised units)."""
-        return torch.einsum("bk,bnkc->bnc", self.coefficients(frame_index), self.blendshapes(u_c, frame_index))
+        """B_N [B, N, 3] = g_f Σ_k φ_k N_k (normalised units)."""
+        phi = self.coefficients(frame_index) * self.frame_gate[frame_index.long()][:, None]
+        return torch.einsum("bk,bnkc->bnc", phi, self.blendshapes(u_c, frame_index))

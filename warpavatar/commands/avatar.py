@@ -23,6 +23,8 @@ def register(subparsers) -> None:
     p.add_argument("--image-every", type=int, default=None, help="validation picture every K iterations")
     p.add_argument("--seed", type=int, default=0, help="seed of the initialisation and random draws (default 0)")
     p.add_argument("--anchor-weight", type=float, default=None, help="template anchor weight (default 1; 0: off, the paper's losses only)")
+    p.add_argument("--no-contact-gate", action="store_true",
+                   help="let every frame deform (default: frames whose hand stays over 2 mm off the head get no contact deformation)")
     _prior_args(p)
     p.set_defaults(func=_cmd_fit)
 
@@ -76,6 +78,11 @@ def _prior_args(p) -> None:
                    help="prior of the contact blend shapes: chart (default; placed at the contact vertex), "
                         "localized (per-vertex PCA cut to 3 cm of the hand) or global (per-vertex PCA)")
     p.add_argument("--prior-path", default=None, help="the prior file of that kind (default: the shipped asset)")
+    from ..scenarios import SCENARIO_KINDS
+
+    p.add_argument("--prior-contact-kind", default=None, choices=["auto", "pooled", *SCENARIO_KINDS],
+                   help="chart prior: the events it is built from: auto (default: the kind the tracked contact resembles, "
+                        "from PRIOR_<kind>.npz beside the chart file), pooled (all kinds: the chart file itself) or one kind")
 
 
 def _check_positive(value, name):
@@ -99,6 +106,10 @@ def _cmd_fit(args: argparse.Namespace) -> None:
         import pathlib
 
         overrides["prior_path"] = str(pathlib.Path(args.prior_path).resolve())
+    if args.prior_contact_kind is not None:
+        overrides["prior_contact_kind"] = args.prior_contact_kind
+    if args.no_contact_gate:
+        overrides["contact_gate"] = None
     if args.anchor_weight is not None:
         if args.anchor_weight < 0:
             from ..errors import UserError
@@ -175,7 +186,7 @@ def _cmd_ablation(args: argparse.Namespace) -> None:
     _check_positive(args.iterations, "--iterations")
     r = run_fit_ablation(args.sequence, args.out, preset=args.preset, iterations=args.iterations, device=args.device, tracked=args.tracked,
                          gt_params=args.gt_params, export_resolution=args.export_resolution, variants=args.variants,
-                         prior_kind=args.prior_kind, prior_path=args.prior_path)
+                         prior_kind=args.prior_kind, prior_path=args.prior_path, prior_contact_kind=args.prior_contact_kind)
     from ..pipeline import _prior_note
 
     print(f"preset {r['preset']}, {r['iterations']} iterations, parameters {r['params']}, {r['seconds']:.0f} s, "

@@ -37,6 +37,8 @@ def _chart_and_holdout_options(p) -> None:
     p.add_argument("--chart-radius", type=float, default=0.1, help="half-width [m] of the contact chart of the chart prior (default 0.1: a palm dents more than 7 cm around its centre)")
     p.add_argument("--chart-resolution", type=int, default=81, help="grid points per side of the contact chart (default 81: 2.5 mm)")
     p.add_argument("--holdout", type=float, default=0.2, help="fraction of events held out for the reconstruction report (default 0.2)")
+    p.add_argument("--kind-components", type=int, default=20,
+                   help="components of each per-kind chart prior OUT_chart_<kind>.npz (default 20; the full avatar uses 20)")
 
 
 def _check_prior_options(args) -> None:
@@ -46,6 +48,8 @@ def _check_prior_options(args) -> None:
         raise UserError(f"--components: expected >= 1, got {args.components}")
     if args.chart_radius <= 0 or args.chart_resolution < 2:
         raise UserError(f"--chart-radius, --chart-resolution: expected > 0 and >= 2, got {args.chart_radius}, {args.chart_resolution}")
+    if args.kind_components < 1:
+        raise UserError(f"--kind-components: expected >= 1, got {args.kind_components}")
     if not 0.0 <= args.holdout < 1.0:
         raise UserError(f"--holdout: expected a fraction in [0, 1), got {args.holdout}")
 
@@ -132,7 +136,8 @@ def _cmd_prior_build(args) -> None:
 
 
 def _write_priors(ds, head, stem, pca_out, args, *, header: list, seed: int | None = None) -> list:
-    """Per-vertex PCA, chart prior, plots and the report (three held-out curves) of a dataset."""
+    """Per-vertex PCA, chart prior (pooled, and one per contact kind), plots and the report
+    (held-out curves) of a dataset."""
     import pathlib
 
     import numpy as np
@@ -151,6 +156,17 @@ def _write_priors(ds, head, stem, pca_out, args, *, header: list, seed: int | No
     chart_kw = dict(radius=args.chart_radius, resolution=args.chart_resolution)
     centres = ds.meta["contact_vertex"]
     build_chart_prior(ds.displacements, centres, surface, n_components=args.components, source=source, **chart_kw).save(chart_out)
+    # one chart prior per contact kind, beside the pooled one: the fit picks the kind its tracked
+    # contact resembles (FitConfig.prior_contact_kind)
+    kind_outs = []
+    for kind in sorted(set(ds.meta["kind"].tolist())):
+        sel = ds.meta["kind"] == kind
+        if sel.sum() < 2:
+            continue
+        kind_out = pathlib.Path(f"{stem}_chart_{kind}.npz")
+        build_chart_prior(ds.displacements[sel], centres[sel], surface, n_components=args.kind_components,
+                          source=f"{source} (kind {kind}: {int(sel.sum())} events)", **chart_kw).save(kind_out)
+        kind_outs.append(kind_out)
 
     # held-out reconstruction: priors of the other events reconstruct a random share of them
     n_test = int(round(args.holdout * ds.event_count))
@@ -211,7 +227,7 @@ def _write_priors(ds, head, stem, pca_out, args, *, header: list, seed: int | No
     report = pathlib.Path(f"{stem}_report.md")
     with atomic_path(report) as tmp:
         tmp.write_text("\n".join(lines) + "\n")
-    return [pca_out, chart_out, ev_png, comp_png, report]
+    return [pca_out, chart_out, *kind_outs, ev_png, comp_png, report]
 
 
 def _cmd_from_decaf(args) -> None:

@@ -1,0 +1,51 @@
+"""classify_contact: which scenario kind a hand contact resembles.
+
+Reference: the scenario library itself. Events drawn by sample_scenario (seeds unlike the ones
+the rules were tuned on) and placed by scenario_hand_frames_many carry their true kind."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+
+@pytest.fixture(scope="module")
+def models():
+    from warpavatar.models.procedural_hand import build_procedural_hand
+    from warpavatar.models.procedural_head import build_procedural_head
+    from warpavatar.scenarios import HeadSurface
+
+    head = build_procedural_head()
+    return HeadSurface.from_model(head), build_procedural_hand(side="right")
+
+
+def test_library_events_are_recognised(models):
+    from warpavatar.scenarios import SCENARIO_KINDS, classify_contact, sample_scenario, scenario_hand_frames_many
+
+    surf, hand = models
+    n = 8
+    params = [sample_scenario(k, surf, hand, np.random.default_rng([101, i, j])) for j, k in enumerate(SCENARIO_KINDS) for i in range(n)]
+    frames = scenario_hand_frames_many(params, surf, hand)
+    found = [classify_contact(surf, hand, f) for f in frames]
+    right = {k: sum(c["kind"] == k for p, c in zip(params, found) if p.kind == k) for k in SCENARIO_KINDS}
+    # fingertip presses are told apart without a miss; the flat-hand kinds (a palm, a thumb or
+    # flat fingers on the cheek or jaw) can look alike, so those are allowed the odd miss
+    assert right["index_poke"] == n and right["two_finger_press"] == n, right
+    assert sum(right.values()) >= 0.9 * len(params), right
+    for p, c in zip(params, found):
+        assert c["depth_m"] == pytest.approx(p.depth, abs=1e-3) or p.kind == "jaw_slide"  # the deepest frame is the press
+        assert abs(sum(c["shares"].values()) - 1.0) < 1e-9
+        if p.kind == "index_poke":
+            assert c["extended"] == ["index"] and c["shares"]["index"] > 0.9
+
+
+def test_no_contact_and_bad_inputs(models):
+    from warpavatar.scenarios import classify_contact, sample_scenario, scenario_hand_frames
+
+    surf, hand = models
+    frames = scenario_hand_frames(sample_scenario("index_poke", surf, hand, 3), surf, hand)
+    assert classify_contact(surf, hand, frames + np.array([0.0, 0.0, 0.5])) is None  # 50 cm in front of the face
+    with pytest.raises(ValueError, match=r"hand_vertices: expected shape \[T, Vh, 3\]"):
+        classify_contact(surf, hand, frames[0])
+    with pytest.raises(ValueError, match="MANO-layout hand"):
+        classify_contact(surf, hand, frames[:, :100])
