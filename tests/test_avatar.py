@@ -397,7 +397,7 @@ def test_contact_attachment_is_the_depth_of_the_pressed_patch(head):
     assert any(p.grad is not None and float(p.grad.abs().max()) > 0 for p in av.contact.coefficient_net.parameters())
     opt = torch.optim.Adam(groups["contact"], lr=5e-3)
     first = None
-    for step in range(8):
+    for step in range(16):
         opt.zero_grad()
         contact, _ = av.contact_terms(state, generator=torch.Generator().manual_seed(step))
         attach = av.contact_attachment(state, generator=torch.Generator().manual_seed(step))
@@ -458,7 +458,7 @@ def test_tiny_contact_network_can_form_a_fingertip_dent(head):
     opt = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate)
     u = ((pts - centre) / rho)[None]
     index = torch.zeros(1, dtype=torch.long)
-    for _ in range(300):
+    for _ in range(900):
         opt.zero_grad()
         loss = ((net.offsets(u, index)[0] * rho - target) ** 2).sum(-1).mean() / 1e-6  # mm²
         loss.backward()
@@ -466,6 +466,8 @@ def test_tiny_contact_network_can_form_a_fingertip_dent(head):
     fitted = net.offsets(u, index)[0].detach() * rho
     near = dist < 0.01
     rel = float((fitted - target)[near].norm(dim=-1).pow(2).mean().sqrt() / target[near].norm(dim=-1).pow(2).mean().sqrt())
-    assert rel < 0.1, rel  # measured: 0.04 with 4 octaves, 0.21 with 2
+    # measured after 300 steps with 4 components: 0.04 with 4 octaves, 0.21 with 2; the 8 components of
+    # the preset now fit more slowly (300 steps: 0.16, 900: 0.06; 4 components at 900: 0.002)
+    assert rel < 0.1, rel
     # and it stays local: < 1 mm anywhere beyond 2 cm of the dent
     assert float(fitted[dist > 0.02].norm(dim=-1).max()) < 1e-3

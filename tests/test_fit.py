@@ -515,8 +515,8 @@ def test_contact_gate_and_the_prior_of_the_contact_kind(seq_dir, tmp_path):
     pooled = tmp_path / "c.npz"
     shutil.copy(_CHART["path"], pooled)
     surface = ChartSurface(head.v_template.numpy(), head.faces.numpy())
-    events, centres = _dent_events(head, 8, seed=5)
-    build_chart_prior(events, centres, surface, n_components=6, radius=0.03, resolution=15, source="index dents").save(tmp_path / "c_index_poke.npz")
+    events, centres = _dent_events(head, 12, seed=5)
+    build_chart_prior(events, centres, surface, n_components=8, radius=0.03, resolution=15, source="index dents").save(tmp_path / "c_index_poke.npz")
     tr = Trainer(data, _config(prior_path=str(pooled)), tmp_path / "auto", head=head)
     info = tr.avatar.prior_info
     assert info["contact_kind_used"] == "index_poke" and info["source"] == str(tmp_path / "c_index_poke.npz")

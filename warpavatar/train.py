@@ -877,8 +877,8 @@ class Trainer:
         optimizers = self.optimizers if optimizers is None else optimizers
         for opt in self.optimizers:
             opt.zero_grad(set_to_none=True)
-        terms = av.losses(frame, generator=self.generator)
-        state = av.prepare(frame)
+        state = av.prepare(frame)  # once: the losses and the anchor share the frame's head-model state
+        terms = av.losses(state, generator=self.generator)
         V = state.head_vertices.shape[1]
         ids = torch.randint(V, (int(cfg.anchor_samples),), generator=self.generator).to(state.head_vertices.device)
         pts = state.head_vertices[:, ids].detach()

@@ -115,7 +115,7 @@ class AvatarConfig:
             hand_depth=2,
             hand_frequencies=2,
             contact_latent=8,
-            contact_components=4,
+            contact_components=8,  # 4 could not form the demo's fingertip dent (docs/fit.md, "Prior per contact kind")
             contact_width=32,
             contact_depth=2,
             contact_frequencies=4,  # 2 octaves cannot form a ~1 cm dent (docs/avatar.md)

@@ -26,8 +26,8 @@ __all__ = ["MarchResult", "ray_sphere_interval", "march_rays", "implicit_surface
 @dataclass
 class MarchResult:
     """Per ray, shapes [B, R]: ``t`` ray parameter of the surface point (hit rays) or of the
-    sample with the smallest SDF (missed rays); ``hit`` bool; ``sdf_min`` the smallest sampled SDF.
-    All detached."""
+    sample with the smallest SDF (missed rays); ``hit`` bool; ``sdf_min`` the smallest sampled SDF
+    (of a hit ray: up to its first crossing). All detached."""
 
     t: torch.Tensor
     hit: torch.Tensor
@@ -53,6 +53,52 @@ def ray_sphere_interval(origins: torch.Tensor, directions: torch.Tensor, center:
     return near, far
 
 
+# Samples per ray evaluated in one network pass while marching. Rays whose first crossing is
+# found stop taking samples at the next block boundary, so a hit ray costs about its crossing
+# index (rounded up to a block) instead of all ``steps`` samples; rays that never cross are
+# sampled in full, as their min-SDF sample is needed. Each block costs one host sync (the
+# count of rays still marching); 16 keeps those few while saving ~1/3 of the samples.
+_MARCH_BLOCK = 16
+
+
+class _RaySubset:
+    """The rays selected by ``rays`` [B, R] bool, for evaluating ``sdf_fn`` on them only.
+
+    The selected rays are moved to the front of each frame (a stable sort keeps their order) and
+    the frames padded to the largest count with unselected rays, whose values are discarded:
+    ``sdf_fn`` keeps its [B, M, 3] per-frame batching. Building one costs a host sync (the count).
+    """
+
+    def __init__(self, rays: torch.Tensor):
+        B, R = rays.shape
+        self.rays = rays
+        counts = rays.sum(1)
+        self.count = int(counts.max()) if B > 0 and R > 0 else 0
+        self.every = self.count == R
+        if 0 < self.count < R:
+            self.order = torch.argsort((~rays).to(torch.uint8), dim=1, stable=True)[:, : self.count]  # [B, M]
+            self.valid = torch.arange(self.count, device=rays.device)[None, :] < counts[:, None]
+
+    def sdf(self, sdf_fn, origins: torch.Tensor, directions: torch.Tensor, t: torch.Tensor, fill: float) -> torch.Tensor:
+        """``sdf_fn`` at o + t d (t [B, R, k]) of the selected rays; ``fill`` on the others."""
+        B, R, k = t.shape
+        if self.count == 0:
+            return torch.full((B, R, k), fill, dtype=origins.dtype, device=origins.device)
+        if self.every:
+            pts = origins[:, :, None, :] + t[..., None] * directions[:, :, None, :]
+            f = sdf_fn(pts.reshape(B, R * k, 3)).reshape(B, R, k).to(origins.dtype)
+            return f.masked_fill(~self.rays[..., None], fill)
+        M = self.count
+        o = torch.gather(origins, 1, self.order[..., None].expand(-1, -1, 3))
+        d = torch.gather(directions, 1, self.order[..., None].expand(-1, -1, 3))
+        ts = torch.gather(t, 1, self.order[..., None].expand(-1, -1, k))
+        pts = o[:, :, None, :] + ts[..., None] * d[:, :, None, :]
+        f = sdf_fn(pts.reshape(B, M * k, 3)).reshape(B, M, k).to(origins.dtype)
+        f = torch.where(self.valid[..., None], f, torch.full_like(f, fill))
+        out = torch.full((B, R, k), fill, dtype=origins.dtype, device=origins.device)
+        return out.scatter_(1, self.order[..., None].expand(-1, -1, k), f)
+
+
 @torch.no_grad()
 def march_rays(
     sdf_fn: Callable[[torch.Tensor], torch.Tensor],
@@ -67,7 +113,8 @@ def march_rays(
     """First outside-to-inside crossing of ``sdf_fn`` along each ray.
 
     Args:
-        sdf_fn: points [B, M, 3] -> signed distance [B, M] (negative inside).
+        sdf_fn: points [B, M, 3] -> signed distance [B, M] (negative inside). Its value at a
+            point must not depend on the other points of the call (it is called on subsets).
         origins, directions: rays [B, R, 3] (directions need not be unit; t is in their units).
         near, far: sampling range per ray [B, R].
         steps: uniform samples per ray (>= 2), endpoints included.
@@ -76,16 +123,33 @@ def march_rays(
     Returns:
         :class:`MarchResult`. A ray counts as a hit when some sample pair goes from f > 0 to
         f <= 0; a ray starting inside (f(near) <= 0) is a miss (the camera is never inside).
+
+    The samples are taken in blocks of ``_MARCH_BLOCK`` per ray and a ray stops once its first
+    crossing is bracketed (samples beyond it cannot change the result); a ray with an empty
+    range (near = far: all its samples are one point) is evaluated once. ``sdf_min`` of a hit
+    ray is therefore the smallest SDF of the samples up to its first crossing.
     """
     if steps < 2:
         raise ValueError(f"steps: expected >= 2, got {steps}")
     B, R = origins.shape[:2]
     frac = torch.linspace(0.0, 1.0, steps, dtype=origins.dtype, device=origins.device)
     t = near[..., None] + (far - near)[..., None] * frac  # [B, R, S]
-    pts = origins[:, :, None, :] + t[..., None] * directions[:, :, None, :]
-    f = sdf_fn(pts.reshape(B, R * steps, 3)).reshape(B, R, steps).to(origins.dtype)
+    ranged = far > near
+    # an empty range: every sample is the same point, so one value fills the row (same min,
+    # same arg-min 0 as sampling it `steps` times)
+    f0 = _RaySubset(~ranged).sdf(sdf_fn, origins, directions, t[..., :1], float("inf"))
+    f = f0.expand(B, R, steps).clone()
+    marching = ranged.clone()
+    for s0 in range(0, steps, _MARCH_BLOCK):
+        s1 = min(steps, s0 + _MARCH_BLOCK)
+        block = _RaySubset(marching).sdf(sdf_fn, origins, directions, t[..., s0:s1], float("inf"))
+        f[..., s0:s1] = torch.where(marching[..., None], block, f[..., s0:s1])
+        if s1 < steps:
+            lo = max(0, s0 - 1)  # the pair across the block boundary counts too
+            found = ((f[..., lo : s1 - 1] > 0) & (f[..., lo + 1 : s1] <= 0)).any(-1)
+            marching = marching & ~found
     crossing = (f[..., :-1] > 0) & (f[..., 1:] <= 0)  # [B, R, S-1]
-    hit = crossing.any(-1) & (far > near)
+    hit = crossing.any(-1) & ranged
     # index of the first crossing: argmax of a bool picks the first True
     first = torch.argmax(crossing.to(torch.uint8), dim=-1)  # [B, R]
     t_lo = torch.gather(t, -1, first[..., None])[..., 0]
@@ -104,12 +168,14 @@ def _secant(sdf_fn, origins, directions, t_lo, t_hi, f_lo, f_hi, iterations, act
     B, R = t_lo.shape
     side = torch.zeros_like(t_lo)  # +1 last moved lo, -1 last moved hi
     t_mid = t_lo
+    # only the active rays' values are used (the others return t_lo, which the caller drops):
+    # evaluate those alone; the others get f = 1, a finite placeholder
+    subset = _RaySubset(active) if iterations > 0 else None
     for _ in range(iterations):
         denom = f_hi - f_lo
         safe = torch.where(denom.abs() > 0, denom, torch.ones_like(denom))
         t_mid = torch.where(denom.abs() > 0, t_lo - f_lo * (t_hi - t_lo) / safe, 0.5 * (t_lo + t_hi))
-        pts = origins + t_mid[..., None] * directions
-        f_mid = sdf_fn(pts.reshape(B, R, 3)).reshape(B, R).to(t_lo.dtype)
+        f_mid = subset.sdf(sdf_fn, origins, directions, t_mid[..., None], 1.0)[..., 0].to(t_lo.dtype)
         outside = f_mid > 0
         # move the end with the same sign; halve the other end's value when it is kept twice
         f_hi = torch.where(outside & (side > 0), 0.5 * f_hi, f_hi)

@@ -26,7 +26,7 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
-from ..ops.mesh_sdf import mesh_sdf
+from ..ops.mesh_sdf import MeshSequence, mesh_sdf
 from ..ops.raycast import render
 from ..ops.sampling import interpolate_surface, sample_surface
 from . import losses as L
@@ -118,10 +118,23 @@ class HandAvatar(nn.Module):
         self.register_buffer("center", center)
         self.norm_radius = radius
         self.texture = HandTextureNetwork(width=config.hand_width, depth=config.hand_depth, frequencies=config.hand_frequencies)
+        # the hand meshes' BVHs, kept between calls and refitted to each call's vertices: a
+        # build per training step cost a device->host copy, two host syncs and a BVH build
+        self._sdf_meshes: MeshSequence | None = None
 
     def sdf(self, points: torch.Tensor, hand_vertices: torch.Tensor) -> torch.Tensor:
         """Signed distance [m] (negative inside) of points [B, N, 3] to the hand mesh [B, V_h, 3]."""
-        return mesh_sdf(points, hand_vertices, self.faces).sdf
+        meshes = self._sdf_meshes
+        frames = hand_vertices if hand_vertices.ndim == 3 else hand_vertices[None]
+        if (
+            meshes is None
+            or meshes.device != frames.device
+            or meshes.frame_count != frames.shape[0]
+            or meshes.vertex_count != frames.shape[1]
+            or meshes.face_count != self.faces.shape[0]
+        ):
+            meshes = self._sdf_meshes = MeshSequence(hand_vertices.detach(), self.faces)
+        return mesh_sdf(points, hand_vertices, self.faces, meshes=meshes).sdf
 
     def occupancy(self, points: torch.Tensor, hand_vertices: torch.Tensor, *, tau: float = 1e-3) -> torch.Tensor:
         """Soft occupancy sigmoid(−sdf / tau) [B, N] of the hand mesh (1 inside, 0.5 on the surface)."""
@@ -422,6 +435,28 @@ class HeadAvatar(nn.Module):
         terms["mask"] = L.mask_loss(out["sdf"], gt_face, out["face_hit"], gt_hand, cfg.mask_alpha)
 
         # head-model supervision at points near the posed head mesh
+        lbs, pts = self._lbs_terms(state, generator=generator)
+        terms.update(lbs)
+
+        # contact terms: gradients reach the contact deformer only
+        terms["contact"], terms["reg"] = self.contact_terms(state, face_points=pts, generator=generator)
+        if cfg.attach_weight > 0:
+            terms["attach"] = self.contact_attachment(state, generator=generator)
+
+        # eikonal on uniform canonical samples and the canonical face points
+        terms["eikonal"] = self._eikonal_term(out["canonical"], generator=generator)
+
+        terms["total"] = (
+            cfg.rgb_weight * terms["rgb"] + cfg.mask_weight * terms["mask"] + cfg.lbs_weight * terms["lbs"]
+            + cfg.contact_weight * terms["contact"] + cfg.reg_weight * terms["reg"] + cfg.eikonal_weight * terms["eikonal"]
+            + cfg.attach_weight * terms.get("attach", 0.0)
+        )  # fmt: skip
+        return terms
+
+    def _lbs_terms(self, state: FrameState, *, generator=None):
+        """L_lbs terms (dict of :func:`losses.lbs_loss`) at ``lbs_samples`` points near the posed
+        head mesh per frame, and those points [B, lbs_samples, 3] m (L_reg reuses them)."""
+        cfg = self.config
         pts, vids = self._head_samples(state, cfg.lbs_samples, generator)
         x_p = (pts - state.translation[:, None]) / state.scale[:, None, None]
         E, P, W = self.deformer(self.normalise(x_p), state.condition)
@@ -430,27 +465,18 @@ class HeadAvatar(nn.Module):
         if self.prior_basis is not None:
             canon = torch.gather(state.canonical_vertices, 1, vids[..., None].expand(-1, -1, 3))
             pred["N"] = self.contact.blendshapes(self.normalise(canon), state.frame_index)
-        terms.update(L.lbs_loss(pred, target, lambda_expression=cfg.lambda_expression, lambda_pose=cfg.lambda_pose,
-                                lambda_skinning=cfg.lambda_skinning, lambda_contact_basis=cfg.lambda_contact_basis))
+        terms = L.lbs_loss(pred, target, lambda_expression=cfg.lambda_expression, lambda_pose=cfg.lambda_pose,
+                           lambda_skinning=cfg.lambda_skinning, lambda_contact_basis=cfg.lambda_contact_basis)
+        return terms, pts
 
-        # contact terms: gradients reach the contact deformer only
-        terms["contact"], terms["reg"] = self.contact_terms(state, face_points=pts, generator=generator)
-        if cfg.attach_weight > 0:
-            terms["attach"] = self.contact_attachment(state, generator=generator)
-
-        # eikonal on uniform canonical samples and the canonical face points
-        u = torch.rand(1, cfg.eikonal_samples, 3, generator=generator).to(pts) * 2.0 - 1.0
-        u = torch.cat([u.expand(out["canonical"].shape[0], -1, -1), out["canonical"].detach()], dim=1).requires_grad_(True)
+    def _eikonal_term(self, face_canonical: torch.Tensor, *, generator=None) -> torch.Tensor:
+        """L_eikonal on ``eikonal_samples`` uniform canonical samples (shared by the frames) and
+        the rendered face points' canonical u_c [B, R, 3] (normalised; used detached)."""
+        u = torch.rand(1, self.config.eikonal_samples, 3, generator=generator).to(face_canonical) * 2.0 - 1.0
+        u = torch.cat([u.expand(face_canonical.shape[0], -1, -1), face_canonical.detach()], dim=1).requires_grad_(True)
         f_u = self.geometry.sdf(u)
         (g_u,) = torch.autograd.grad(f_u.sum(), u, create_graph=True)
-        terms["eikonal"] = L.eikonal_loss(g_u)
-
-        terms["total"] = (
-            cfg.rgb_weight * terms["rgb"] + cfg.mask_weight * terms["mask"] + cfg.lbs_weight * terms["lbs"]
-            + cfg.contact_weight * terms["contact"] + cfg.reg_weight * terms["reg"] + cfg.eikonal_weight * terms["eikonal"]
-            + cfg.attach_weight * terms.get("attach", 0.0)
-        )  # fmt: skip
-        return terms
+        return L.eikonal_loss(g_u)
 
     def contact_terms(self, frame: FrameBatch | FrameState, *, face_points: torch.Tensor | None = None, generator=None):
         """(L_contact, L_reg), both depending on the trainable parameters only through the

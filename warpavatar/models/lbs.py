@@ -68,8 +68,9 @@ def rigid_joint_transforms(rot_mats: torch.Tensor, joints: torch.Tensor, parents
     local[:, :, 3, 3] = 1.0
     # 3. chain them (J is small; a Python loop is the clearest form)
     chain = [local[:, 0]]
+    parent = parents.tolist() if torch.is_tensor(parents) else list(parents)  # one host copy, not one sync per joint
     for j in range(1, J):
-        chain.append(chain[int(parents[j])] @ local[:, j])
+        chain.append(chain[int(parent[j])] @ local[:, j])
     world = torch.stack(chain, dim=1)
     posed_joints = world[:, :, :3, 3]
     # 4. remove the rest pose: T_j = W_j · [I | −j_rest]

@@ -1,0 +1,224 @@
+"""Benchmark: one training step of the ``full`` avatar preset (Trainer.step), now and as before.
+
+The avatar has the full preset's networks (geometry 8x512, rendering 4x512, deformer 4x128),
+march / secant steps and sample counts; only the rays per frame are lowered on CPU (and with
+``--quick``) so that a step takes about a second. The sequence is a tiny synthetic one
+(3 frames, index finger on the cheek).
+
+Rows:
+
+* ``fit_step``: median wall time of ``Trainer.step`` after warm-up; the reference is the step
+  as it was before the speed-ups, measured in the same run on the same trainer (the old code
+  paths are copies kept in this module, swapped in by :func:`_step_before`).
+* ``fit_step:<phase>``: one step split into phases (march, hand first hits, the rest of
+  render_rays, L_lbs, contact terms, eikonal, backward, everything else), each timed with a
+  device synchronisation on both sides (so their sum is a little above the plain step). The
+  reference column is the same phase of the old step.
+
+Also printed to stderr: the loss of one old and one new step from the same trainer state
+(they must agree to float rounding).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import sys
+import tempfile
+import time
+
+import torch
+
+from .common import BenchRow, synchronize
+
+__all__ = ["cases"]
+
+PHASES = ("march", "hand_hits", "render_rest", "lbs", "contact", "eikonal", "backward", "other")
+
+
+# ---- the step as it was before (copies of the replaced code) -------------------------------------
+
+
+@torch.no_grad()
+def _march_rays_before(sdf_fn, origins, directions, near, far, *, steps, secant_steps):
+    """march_rays before the block-wise early stop: every ray takes all ``steps`` samples."""
+    from ..avatar.marching import MarchResult, _secant
+
+    B, R = origins.shape[:2]
+    frac = torch.linspace(0.0, 1.0, steps, dtype=origins.dtype, device=origins.device)
+    t = near[..., None] + (far - near)[..., None] * frac
+    pts = origins[:, :, None, :] + t[..., None] * directions[:, :, None, :]
+    f = sdf_fn(pts.reshape(B, R * steps, 3)).reshape(B, R, steps).to(origins.dtype)
+    crossing = (f[..., :-1] > 0) & (f[..., 1:] <= 0)
+    hit = crossing.any(-1) & (far > near)
+    first = torch.argmax(crossing.to(torch.uint8), dim=-1)
+    t_lo = torch.gather(t, -1, first[..., None])[..., 0]
+    t_hi = torch.gather(t, -1, first[..., None] + 1)[..., 0]
+    f_lo = torch.gather(f, -1, first[..., None])[..., 0]
+    f_hi = torch.gather(f, -1, first[..., None] + 1)[..., 0]
+    sdf_min, arg_min = f.min(-1)
+    t_min = torch.gather(t, -1, arg_min[..., None])[..., 0]
+    t_hit = _secant(sdf_fn, origins, directions, t_lo, t_hi, f_lo, f_hi, secant_steps, hit)
+    return MarchResult(t=torch.where(hit, t_hit, t_min), hit=hit, sdf_min=sdf_min)
+
+
+def _hand_sdf_before(self, points, hand_vertices):
+    """HandAvatar.sdf before the BVH cache: the hand meshes' BVHs built for every call."""
+    from ..ops.mesh_sdf import mesh_sdf
+
+    return mesh_sdf(points, hand_vertices, self.faces).sdf
+
+
+@contextlib.contextmanager
+def _patched(obj, name, value):
+    old = getattr(obj, name)
+    setattr(obj, name, value)
+    try:
+        yield old
+    finally:
+        setattr(obj, name, old)
+
+
+@contextlib.contextmanager
+def _step_before():
+    from ..avatar import model
+
+    with _patched(model, "march_rays", _march_rays_before), _patched(model.HandAvatar, "sdf", _hand_sdf_before):
+        yield
+
+
+# ---- phase timing ------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def _phase_timer(device: str, totals: dict):
+    """Wrap the step's phases with synchronised timers that add seconds into ``totals``."""
+    from ..avatar import model
+
+    def timed(key, fn):
+        def run(*args, **kwargs):
+            synchronize(device)
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                synchronize(device)
+                totals[key] = totals.get(key, 0.0) + time.perf_counter() - t0
+
+        return run
+
+    with contextlib.ExitStack() as stack:
+        for obj, name, key in (
+            (model, "march_rays", "march"),
+            (model.HandAvatar, "first_hits", "hand_hits"),
+            (model.HeadAvatar, "render_rays", "render"),
+            (model.HeadAvatar, "_lbs_terms", "lbs"),
+            (model.HeadAvatar, "contact_terms", "contact"),
+            (model.HeadAvatar, "_eikonal_term", "eikonal"),
+            (torch.Tensor, "backward", "backward"),
+        ):
+            stack.enter_context(_patched(obj, name, timed(key, getattr(obj, name))))
+        yield
+
+
+def _phases(trainer, device: str) -> dict:
+    totals: dict = {}
+    with _phase_timer(device, totals):
+        synchronize(device)
+        t0 = time.perf_counter()
+        trainer.step()
+        synchronize(device)
+        step = time.perf_counter() - t0
+    out = {k: totals.get(k, 0.0) for k in ("march", "hand_hits", "lbs", "contact", "eikonal", "backward")}
+    out["render_rest"] = totals.get("render", 0.0) - out["march"] - out["hand_hits"]
+    out["other"] = step - sum(out.values())
+    return out
+
+
+# ---- the cases ---------------------------------------------------------------------------------
+
+
+def _trainer(device: str, rays: int, resolution: int):
+    from ..subject import make_subject
+    from ..synth import generate_sequence
+    from ..train import FitConfig, Trainer, build_models, frame_data_from_params, resolve_params
+
+    torch.manual_seed(0)
+    seq = generate_sequence(make_subject(0), "index_cheek", frames=3, resolution=resolution, seed=0)
+    head, hand = build_models("right")
+    data = frame_data_from_params(seq, resolve_params(seq, "ground_truth"), head, hand)
+    cfg = FitConfig.full(device=device, cpu_threads=None, progress=False, checkpoint_every=0, image_every=0,
+                         avatar_overrides={"rays_per_frame": int(rays)})  # fmt: skip
+    return Trainer(data, cfg, tempfile.mkdtemp(prefix="warpavatar_bench_fit_"), head=head)
+
+
+def _timed_step(trainer, device: str) -> float:
+    synchronize(device)
+    t0 = time.perf_counter()
+    trainer.step()
+    synchronize(device)
+    return time.perf_counter() - t0
+
+
+def _snapshot(trainer) -> bytes:
+    buf = io.BytesIO()
+    torch.save(trainer.state_dict(), buf)
+    return buf.getvalue()
+
+
+def _restore(trainer, blob: bytes) -> None:
+    trainer.load_state_dict(torch.load(io.BytesIO(blob), map_location=trainer.config.device, weights_only=False))
+
+
+def cases(device: str, quick: bool) -> list[BenchRow]:
+    cuda = torch.device(device).type == "cuda"
+    if cuda:
+        return _cases(device, quick, cuda)
+    # one torch thread, as the fit runs on CPU (FitConfig.cpu_threads): more oversubscribe a
+    # shared machine and make every small op of the step several times slower
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _cases(device, quick, cuda)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _cases(device: str, quick: bool, cuda: bool) -> list[BenchRow]:
+    rays = 2048 if cuda and not quick else (256 if cuda else (32 if quick else 128))
+    resolution = 64 if quick else 128
+    repeats = 3 if quick else 5
+    trainer = _trainer(device, rays, resolution)
+    size = f"R={rays} S={trainer.avatar.config.march_steps} {resolution}px"
+
+    # warm-up both paths (Warp module loads, allocator, BVHs)
+    with _step_before():
+        trainer.step()
+    trainer.step()
+
+    # the same state through both paths: the losses must agree to float rounding
+    blob = _snapshot(trainer)
+    with _step_before():
+        before = trainer.step()["total"]
+    _restore(trainer, blob)
+    after = trainer.step()["total"]
+    print(f"[fit_step] total loss from one state: before {before:.7g}, after {after:.7g}, "
+          f"relative difference {abs(after - before) / max(abs(before), 1e-30):.2e}", file=sys.stderr)  # fmt: skip
+
+    # alternate the two so that drifts of a shared machine hit both alike
+    t_before, t_after = [], []
+    for _ in range(repeats):
+        with _step_before():
+            t_before.append(_timed_step(trainer, device))
+        t_after.append(_timed_step(trainer, device))
+    t_before.sort()
+    t_after.sort()
+    rows = [BenchRow("fit_step", size, rays, t_after[len(t_after) // 2], "step before (all samples, BVH builds)",
+                     t_before[len(t_before) // 2])]  # fmt: skip
+
+    with _step_before():
+        old = _phases(trainer, device)
+    new = _phases(trainer, device)
+    for phase in PHASES:
+        rows.append(BenchRow(f"fit_step:{phase}", size, rays, max(new[phase], 1e-9), "same phase before", max(old[phase], 1e-9)))
+    return rows
