@@ -532,3 +532,35 @@ def test_contact_gate_and_the_prior_of_the_contact_kind(seq_dir, tmp_path):
         Trainer(data, _config(prior_path=str(pooled), prior_contact_kind="palm_cheek"), tmp_path / "x", head=head)
     with pytest.raises(UserError, match="--prior-contact-kind: expected auto, pooled or one of"):
         Trainer(data, _config(prior_path=str(pooled), prior_contact_kind="elbow"), tmp_path / "y", head=head)
+
+
+def test_fit_ablation_averages_seeds(seq_dir, tmp_path):
+    """fit-ablation with two seeds: every (variant, seed) fitted into its own folder with that
+    seed, the table's numbers the mean and sample standard deviation of the per-seed evaluations
+    (recomputed here from each run's metrics.json)."""
+    from warpavatar.evaluate import headline
+    from warpavatar.errors import UserError
+    from warpavatar.pipeline import run_fit_ablation
+
+    with pytest.raises(UserError, match="--seeds: expected distinct seeds"):
+        run_fit_ablation(seq_dir, tmp_path / "dup", gt_params=True, seeds=[1, 1])
+    out = tmp_path / "abl"
+    r = run_fit_ablation(seq_dir, out, iterations=3, gt_params=True, variants=["full", "no_contact_net"], seeds=[0, 1],
+                         export_resolution=24, simulate=False, prior_path=_CHART["path"])
+    assert [row["variant"] for row in r["rows"]] == ["full", "no_contact_net"] and r["seeds"] == [0, 1]
+    for row in r["rows"]:
+        per = []
+        for seed in (0, 1):
+            run = out / f"{row['variant']}_seed{seed}"
+            assert json.loads((run / "fit_config.json").read_text())["fit"]["seed"] == seed
+            per.append(headline(json.loads((run / "metrics.json").read_text())))
+        assert row["per_seed"] == per
+        for key in ("chamfer_mm", "contact_chamfer_mm"):
+            vals = [p[key] for p in per]
+            assert row["metrics"][key] == pytest.approx(np.mean(vals)) and row["spread"][key] == pytest.approx(np.std(vals, ddof=1))
+        assert f"{row['metrics']['chamfer_mm']:.2f} ± {row['spread']['chamfer_mm']:.2f}" in r["table"]
+    # different seeds fit differently (else the spread would say nothing)
+    full = r["rows"][0]["per_seed"]
+    assert full[0]["chamfer_mm"] != full[1]["chamfer_mm"]
+    md = (out / "ablation.md").read_text()
+    assert "mean ± standard deviation over seeds 0, 1" in md and "(full_seed0/report.md)" in md

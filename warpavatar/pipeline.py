@@ -19,6 +19,8 @@ import pathlib
 import sys
 import time
 
+import numpy as np
+
 from .errors import UserError
 
 __all__ = ["fit_sequence", "run_chain", "synthetic_demo", "run_fit_ablation", "ABLATIONS", "format_ablation_table"]
@@ -148,15 +150,31 @@ def synthetic_demo(out, *, preset: str = "tiny", iterations: int | None = None, 
 
 
 def format_ablation_table(rows: list[dict]) -> str:
+    """One Markdown row per variant: its headline metrics (mean ± standard deviation over seeds
+    where a row has ``spread``)."""
     from .evaluate import HEADLINE_KEYS
 
     head = "| variant | " + " | ".join(label for _, label in HEADLINE_KEYS) + " |"
     sep = "|---" * (len(HEADLINE_KEYS) + 1) + "|"
     lines = [head, sep]
     for r in rows:
-        vals = ["–" if r["metrics"].get(k) is None else f"{r['metrics'][k]:.2f}" for k, _ in HEADLINE_KEYS]
+        spread = r.get("spread") or {}
+        vals = ["–" if r["metrics"].get(k) is None else f"{r['metrics'][k]:.2f}" + (f" ± {spread[k]:.2f}" if spread.get(k) is not None else "")
+                for k, _ in HEADLINE_KEYS]
         lines.append(f"| {r['variant']} | " + " | ".join(vals) + " |")
     return "\n".join(lines)
+
+
+def _seed_mean(per_seed: list[dict]) -> tuple[dict, dict]:
+    """(mean, sample standard deviation) of each headline metric over seeds (None where a seed
+    lacks it; no deviation from a single seed)."""
+    keys = {k for m in per_seed for k in m}
+    mean, spread = {}, {}
+    for k in keys:
+        vals = [m[k] for m in per_seed if m.get(k) is not None]
+        mean[k] = float(np.mean(vals)) if len(vals) == len(per_seed) else None
+        spread[k] = float(np.std(vals, ddof=1)) if mean[k] is not None and len(vals) > 1 else None
+    return mean, spread
 
 
 def _prior_note(rows: list[dict]) -> str:
@@ -175,11 +193,14 @@ def _prior_note(rows: list[dict]) -> str:
 def run_fit_ablation(sequence_path, out, *, preset: str = "tiny", iterations: int | None = None, device: str = "cpu",
                      tracked=None, gt_params: bool = False, export_resolution: int | None = None, variants=None,
                      track_iterations: int | None = None, prior_kind: str | None = None, prior_path=None,
-                     prior_contact_kind: str | None = None) -> dict:
+                     prior_contact_kind: str | None = None, seeds=None, simulate: bool = True) -> dict:
     """Fit, export and evaluate every variant of ``ABLATIONS`` on one sequence (same parameters:
     ``tracked``, else the tracker is run once into OUT/track unless ``gt_params``).
     ``prior_kind`` / ``prior_path`` / ``prior_contact_kind``: the FitConfig prior of every variant
-    that uses one (None: the FitConfig defaults)."""
+    that uses one (None: the FitConfig defaults). ``seeds``: fit each variant once per seed
+    (FitConfig.seed; default [0]) into OUT/<variant> (one seed) or OUT/<variant>_seed<S>; a row
+    then holds the mean of its seeds' metrics, their standard deviation (``spread``) and each
+    seed's (``per_seed``). ``simulate``: the evaluation's PBD re-simulation (B_N vs PBD)."""
     from .evaluate import evaluate_run, headline
     from .export import export_run
     from .fileio import atomic_path, write_json
@@ -201,9 +222,13 @@ def run_fit_ablation(sequence_path, out, *, preset: str = "tiny", iterations: in
         tracked = out / "track"
     rows = []
     names = variants or list(ABLATIONS)
+    seeds = [0] if not seeds else [int(x) for x in seeds]
+    if len(set(seeds)) != len(seeds):
+        raise UserError(f"--seeds: expected distinct seeds, got {seeds}")
     for name in names:
         if name not in ABLATIONS:
             raise UserError(f"--variants: unknown {name!r}; choose from {', '.join(ABLATIONS)}")
+    for name in names:
         overrides = dict(ABLATIONS[name], device=device)
         if prior_kind is not None:
             overrides["prior_kind"] = prior_kind
@@ -213,27 +238,37 @@ def run_fit_ablation(sequence_path, out, *, preset: str = "tiny", iterations: in
             overrides["prior_contact_kind"] = prior_contact_kind
         if iterations is not None:
             overrides["iterations"] = int(iterations)
-        config = FitConfig.preset_named(preset, **overrides)
-        run_dir = out / name
         t0 = time.perf_counter()
-        print(f"fit-ablation: {name}", file=sys.stderr)
-        fit_sequence(sequence_path, run_dir, config, tracked=tracked, gt_params=gt_params, sequence=seq,
-                     resume=(run_dir / "checkpoints").exists())
-        export_run(run_dir, resolution=export_resolution or (96 if preset == "tiny" else 256), device=device)
-        metrics = evaluate_run(run_dir, seq, device=device, sequence_path=sequence_path)
-        prior = json.loads((run_dir / "fit_config.json").read_text()).get("prior")
-        rows.append({"variant": name, "metrics": headline(metrics), "seconds": time.perf_counter() - t0,
-                     "iterations": metrics["iteration"], "prior": prior})
+        per_seed, prior, its = [], None, None
+        for seed in seeds:
+            config = FitConfig.preset_named(preset, **overrides, seed=seed)
+            run_dir = out / (name if len(seeds) == 1 else f"{name}_seed{seed}")
+            print(f"fit-ablation: {name}" + (f" (seed {seed})" if len(seeds) > 1 else ""), file=sys.stderr)
+            fit_sequence(sequence_path, run_dir, config, tracked=tracked, gt_params=gt_params, sequence=seq,
+                         resume=(run_dir / "checkpoints").exists())
+            export_run(run_dir, resolution=export_resolution or (96 if preset == "tiny" else 256), device=device)
+            metrics = evaluate_run(run_dir, seq, device=device, sequence_path=sequence_path, simulate=simulate)
+            prior = json.loads((run_dir / "fit_config.json").read_text()).get("prior")
+            per_seed.append(headline(metrics))
+            its = metrics["iteration"]
+        mean, spread = _seed_mean(per_seed)
+        row = {"variant": name, "metrics": mean, "seconds": time.perf_counter() - t0, "iterations": its, "prior": prior,
+               "seeds": seeds}
+        if len(seeds) > 1:
+            row.update(spread=spread, per_seed=per_seed)
+        rows.append(row)
     table = format_ablation_table(rows)
     result = {"format": "warpavatar.fit_ablation", "sequence": str(sequence_path), "preset": preset,
               "iterations": rows[0]["iterations"] if rows else None, "params": "ground_truth" if gt_params else "tracked",
-              "device": device, "prior_kind": prior_kind, "prior_path": None if prior_path is None else str(prior_path),
+              "device": device, "seeds": seeds, "prior_kind": prior_kind, "prior_path": None if prior_path is None else str(prior_path),
               "load_average_start": load0, "load_average_end": _loadavg(),
               "seconds": time.perf_counter() - t_start, "rows": rows}
     write_json(out / "ablation.json", result)
     with atomic_path(out / "ablation.md") as tmp:
+        seeds_note = f"seed {seeds[0]}" if len(seeds) == 1 else f"mean ± standard deviation over seeds {', '.join(map(str, seeds))}"
+        dirs = [r["variant"] if len(seeds) == 1 else f"{r['variant']}_seed{seeds[0]}" for r in rows]
         tmp.write_text(f"# Fit ablation on `{sequence_path}`\n\npreset {preset}, {result['iterations']} iterations, "
-                       f"parameters: {result['params']}, device {device}, prior {_prior_note(rows)}\n\n{table}\n\nPer-variant reports: "
-                       + ", ".join(f"[{r['variant']}]({r['variant']}/report.md)" for r in rows) + "\n")
+                       f"parameters: {result['params']}, device {device}, {seeds_note}, prior {_prior_note(rows)}\n\n{table}\n\n"
+                       "Per-variant reports: " + ", ".join(f"[{r['variant']}]({d}/report.md)" for r, d in zip(rows, dirs)) + "\n")
     result["table"] = table
     return result

@@ -67,6 +67,9 @@ def register(subparsers) -> None:
     p.add_argument("--tracked", default=None, help="tracked parameters (default: track once into OUT/track)")
     p.add_argument("--gt-params", action="store_true", help="UPPER BOUND ONLY: fit with the ground-truth parameters")
     p.add_argument("--variants", nargs="*", default=None, help="subset of: full no_prior no_contact_loss no_contact_net")
+    p.add_argument("--seeds", nargs="+", type=int, default=None,
+                   help="fit every variant once per seed; the table gives mean ± standard deviation (default: seed 0 only)")
+    p.add_argument("--no-sim", action="store_true", help="skip the evaluation's PBD re-simulation of the learned deformation")
     _prior_args(p)
     p.add_argument("--export-resolution", type=int, default=None, help="marching-cubes resolution")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch/Warp device")
@@ -186,7 +189,8 @@ def _cmd_ablation(args: argparse.Namespace) -> None:
     _check_positive(args.iterations, "--iterations")
     r = run_fit_ablation(args.sequence, args.out, preset=args.preset, iterations=args.iterations, device=args.device, tracked=args.tracked,
                          gt_params=args.gt_params, export_resolution=args.export_resolution, variants=args.variants,
-                         prior_kind=args.prior_kind, prior_path=args.prior_path, prior_contact_kind=args.prior_contact_kind)
+                         prior_kind=args.prior_kind, prior_path=args.prior_path, prior_contact_kind=args.prior_contact_kind,
+                         seeds=args.seeds, simulate=not args.no_sim)
     from ..pipeline import _prior_note
 
     print(f"preset {r['preset']}, {r['iterations']} iterations, parameters {r['params']}, {r['seconds']:.0f} s, "
