@@ -564,3 +564,20 @@ def test_fit_ablation_averages_seeds(seq_dir, tmp_path):
     assert full[0]["chamfer_mm"] != full[1]["chamfer_mm"]
     md = (out / "ablation.md").read_text()
     assert "mean ± standard deviation over seeds 0, 1" in md and "(full_seed0/report.md)" in md
+
+
+def test_resume_and_eval_on_each_device(seq_dir, tmp_path, device):
+    """A checkpoint written on the device resumes there (its RNG states are host tensors even
+    when torch.load maps the rest to the GPU), and an exported run evaluates there (the host-side
+    metrics must not meet the avatar's device tensors)."""
+    from warpavatar.evaluate import evaluate_run
+    from warpavatar.export import export_run
+    from warpavatar.pipeline import fit_sequence
+
+    out = tmp_path / "run"
+    fit_sequence(seq_dir, out, _config(device=device, iterations=2, checkpoint_every=1), gt_params=True)
+    again = fit_sequence(seq_dir, out, _config(device=device, iterations=3, checkpoint_every=1), gt_params=True, resume=True)
+    assert again.iteration == 3 and [h["iteration"] for h in again.history] == [1, 2, 3]
+    export_run(out, resolution=20, progress=False, device=device, video=False)
+    m = evaluate_run(out, load_sequence(seq_dir), samples=2000, device=device, simulate=False)
+    assert math.isfinite(m["mean"]["chamfer_mm"]) and m["deformation"]["learned_max_mm"] >= 0.0

@@ -31,6 +31,7 @@ Per frame (and the mean over frames), written to ``metrics.json`` and ``report.m
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -183,7 +184,9 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
             raise UserError(f"--gt: frame {n!r} of the run is not in the sequence (frames {seq_names[0]}..{seq_names[-1]})")
     if gt_sequence.frame_count != data.frame_count:
         raise UserError(f"--gt: the sequence has {gt_sequence.frame_count} frames, the run {data.frame_count}")
-    head = avatar.head_model
+    # a host copy of the head model for the numpy-side references (the avatar's own copy lives on
+    # the fit's device: on CUDA its buffers met the host-side frame data in one einsum and failed)
+    head = copy.deepcopy(avatar.head_model).cpu()
     gt_faces = torch.as_tensor(np.asarray(gt.face_faces), dtype=torch.long)
     face_mask = face_region_mask(head, int(gt.face_vertices.shape[1]))
     out = pathlib.Path(out) if out is not None else run

@@ -772,10 +772,11 @@ class Trainer:
             raise UserError("checkpoint: optimiser count differs (was it made with other ablation switches?)")
         for o, s in zip(self.optimizers, state["optimizers"]):
             o.load_state_dict(s)
-        self.generator.set_state(state["generator"])
-        torch.set_rng_state(state["torch_rng"])
+        # RNG states are host byte tensors; torch.load(map_location="cuda") moves them to the GPU
+        self.generator.set_state(state["generator"].cpu())
+        torch.set_rng_state(state["torch_rng"].cpu())
         if state.get("cuda_rng") is not None and torch.cuda.is_available():
-            torch.cuda.set_rng_state_all(state["cuda_rng"])
+            torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda_rng"]])
         np.random.set_state(state["numpy_rng"])
         self.iteration = int(state["iteration"])
         self.history = list(state["history"])

@@ -82,6 +82,8 @@ class AvatarConfig:
     # one-sided, so a dent deeper than the hand costs nothing where the finger hides it. Off: its
     # penetration cost was not stable across priors (docs/fit.md, "attach_weight")
     attach_weight: float = 0.0
+    # whether the rendering terms (RGB, mask) also train the contact deformer (latents, φ, N)
+    render_trains_contact: bool = True
     eikonal_weight: float = 0.1  # |grad sdf| = 1 on canonical samples (released code's SDF variant)
     eikonal_samples: int = 1024  # uniform canonical samples per step for the eikonal term
 

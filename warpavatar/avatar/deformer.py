@@ -226,7 +226,14 @@ class ContactDeformer(nn.Module):
         out = self.blendshape_net(torch.cat([self.encoding(u_c), lat], dim=-1))
         return out.reshape(B, N, self.components, 3)
 
-    def offsets(self, u_c: torch.Tensor, frame_index: torch.Tensor) -> torch.Tensor:
-        """B_N [B, N, 3] = g_f Σ_k φ_k N_k (normalised units)."""
+    def offsets(self, u_c: torch.Tensor, frame_index: torch.Tensor, *, frozen: bool = False) -> torch.Tensor:
+        """B_N [B, N, 3] = g_f Σ_k φ_k N_k (normalised units). ``frozen``: the parameters as
+        constants (gradients reach ``u_c`` only), for loss terms that must not train the contact
+        deformer."""
+        if frozen:
+            from torch.func import functional_call
+
+            params = {k: v.detach() for k, v in self.named_parameters()}
+            return functional_call(self, params, (u_c, frame_index))
         phi = self.coefficients(frame_index) * self.frame_gate[frame_index.long()][:, None]
         return torch.einsum("bk,bnkc->bnc", phi, self.blendshapes(u_c, frame_index))

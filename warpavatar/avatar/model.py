@@ -271,12 +271,14 @@ class HeadAvatar(nn.Module):
         return functional_call(self.geometry, params, (u,))
 
     def canonicalize(self, points_d: torch.Tensor, state: FrameState, *, contact_only: bool = False,
-                     with_contact: bool = True) -> dict:
+                     with_contact: bool = True, contact_frozen: bool = False) -> dict:
         """x_d [B, N, 3] world m -> x_c and the fields used on the way.
 
         With ``contact_only`` the deformation network runs without gradients, so the result
         depends on the trainable parameters only through B_N (the contact-only loss terms).
         With ``with_contact`` False, B_N is left out (zero): the head without hand contact.
+        With ``contact_frozen`` B_N is applied but the contact deformer's parameters get no
+        gradient (the rendering terms, unless ``config.render_trains_contact``).
         Returns "x_c" [B, N, 3] m, "u_c" normalised, "E", "P", "W" (network outputs at x_d),
         "B_N" [B, N, 3] normalised and "A" [B, N, 3, 3] the blended skinning rotation.
         """
@@ -287,15 +289,15 @@ class HeadAvatar(nn.Module):
             offsets = blend_offsets(state.expression, E, state.pose_features, P) * self.norm_radius
         x_c0 = inverse_deform(x_p, W, state.transforms, offsets)
         if with_contact:
-            B_N = self.contact.offsets(self.normalise(x_c0), state.frame_index)
+            B_N = self.contact.offsets(self.normalise(x_c0), state.frame_index, frozen=contact_frozen)
         else:
             B_N = torch.zeros_like(x_c0)
         x_c = x_c0 - B_N * self.norm_radius
         return {"x_c": x_c, "u_c": self.normalise(x_c), "E": E, "P": P, "W": W, "B_N": B_N,
                 "A": blended_rotation(W, state.transforms)}
 
-    def _deformed_sdf_normalised(self, points_d, state, *, contact_only=False, with_contact=True):
-        c = self.canonicalize(points_d, state, contact_only=contact_only, with_contact=with_contact)
+    def _deformed_sdf_normalised(self, points_d, state, *, contact_only=False, with_contact=True, contact_frozen=False):
+        c = self.canonicalize(points_d, state, contact_only=contact_only, with_contact=with_contact, contact_frozen=contact_frozen)
         f, feat = self._geometry(c["u_c"], frozen=contact_only)
         return f, feat, c
 
@@ -343,15 +345,16 @@ class HeadAvatar(nn.Module):
             lambda p: self._chunked(lambda q: self._deformed_sdf_normalised(q, state)[0] * world, p),
             o, d, near, far, steps=cfg.march_steps, secant_steps=cfg.secant_steps,
         )  # fmt: skip
+        frozen = not cfg.render_trains_contact
         x0 = march.points(o, d).detach().requires_grad_(True)
         with torch.enable_grad():
-            f0, _, _ = self._deformed_sdf_normalised(x0, state)
+            f0, _, _ = self._deformed_sdf_normalised(x0, state, contact_frozen=frozen)
             (g0,) = torch.autograd.grad(f0.sum(), x0, retain_graph=True)
         hit = march.hit
         x = implicit_surface_points(x0, d, f0 * world, g0 * world)
         x = torch.where(hit[..., None], x, x0.detach())
         with torch.enable_grad():
-            c = self.canonicalize(x, state)
+            c = self.canonicalize(x, state, contact_frozen=frozen)
             f, feat = self.geometry(c["u_c"])
             (grad_u,) = torch.autograd.grad(f.sum(), c["u_c"], create_graph=True)
         # ∇_{x_d} f ≈ A⁻ᵀ ∇_{x_c} f (spatial change of W and of the blendshapes neglected)
