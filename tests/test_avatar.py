@@ -471,3 +471,22 @@ def test_tiny_contact_network_can_form_a_fingertip_dent(head):
     assert rel < 0.1, rel
     # and it stays local: < 1 mm anywhere beyond 2 cm of the dent
     assert float(fitted[dist > 0.02].norm(dim=-1).max()) < 1e-3
+
+
+def test_frozen_contact_offsets_pass_gradients_to_points_only():
+    # the rendering terms with render_trains_contact off: same B_N, no gradient to the deformer
+    from warpavatar.avatar.deformer import ContactDeformer
+
+    torch.manual_seed(0)
+    net = ContactDeformer(frame_count=2, latent_dim=4, components=3, width=8, depth=1, frequencies=2, coefficient_width=8)
+    torch.nn.init.normal_(net.coefficient_net[-1].weight, 0.0, 0.5)  # B_N clearly non-zero
+    u = torch.rand(2, 5, 3, dtype=torch.float32, requires_grad=True)
+    index = torch.tensor([0, 1])
+    free = net.offsets(u, index)
+    frozen = net.offsets(u, index, frozen=True)
+    assert torch.equal(free, frozen) and float(free.detach().abs().max()) > 0
+    frozen.square().sum().backward()
+    assert u.grad is not None and float(u.grad.abs().max()) > 0
+    assert all(p.grad is None for p in net.parameters())
+    free.square().sum().backward()
+    assert any(p.grad is not None and float(p.grad.abs().max()) > 0 for p in net.parameters())

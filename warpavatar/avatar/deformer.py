@@ -226,6 +226,10 @@ class ContactDeformer(nn.Module):
         out = self.blendshape_net(torch.cat([self.encoding(u_c), lat], dim=-1))
         return out.reshape(B, N, self.components, 3)
 
+    def forward(self, u_c: torch.Tensor, frame_index: torch.Tensor) -> torch.Tensor:
+        """B_N (see :meth:`offsets`)."""
+        return self.offsets(u_c, frame_index)
+
     def offsets(self, u_c: torch.Tensor, frame_index: torch.Tensor, *, frozen: bool = False) -> torch.Tensor:
         """B_N [B, N, 3] = g_f Σ_k φ_k N_k (normalised units). ``frozen``: the parameters as
         constants (gradients reach ``u_c`` only), for loss terms that must not train the contact
