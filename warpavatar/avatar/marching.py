@@ -148,6 +148,13 @@ def march_rays(
             lo = max(0, s0 - 1)  # the pair across the block boundary counts too
             found = ((f[..., lo : s1 - 1] > 0) & (f[..., lo + 1 : s1] <= 0)).any(-1)
             marching = marching & ~found
+    return _first_crossing(sdf_fn, origins, directions, t, f, ranged, secant_steps)
+
+
+def _first_crossing(sdf_fn, origins, directions, t, f, ranged, secant_steps) -> MarchResult:
+    """The result of sampled rays: samples t and values f [B, R, S], ``ranged`` [B, R] (rays with
+    a non-empty range); the first f > 0 → f <= 0 pair of each ranged ray is refined by
+    :func:`_secant`, the others keep their min-SDF sample."""
     crossing = (f[..., :-1] > 0) & (f[..., 1:] <= 0)  # [B, R, S-1]
     hit = crossing.any(-1) & ranged
     # index of the first crossing: argmax of a bool picks the first True

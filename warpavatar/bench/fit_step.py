@@ -9,7 +9,8 @@ Rows:
 
 * ``fit_step``: median wall time of ``Trainer.step`` after warm-up; the reference is the step
   as it was before the speed-ups, measured in the same run on the same trainer (the old code
-  paths are copies kept in this module, swapped in by :func:`_step_before`).
+  paths are copies kept in this module, swapped in by :func:`_step_before`: the full-length
+  march and the uncached hand BVHs; the secant refinement on hit rays only is shared by both).
 * ``fit_step:<phase>``: one step split into phases (march, hand first hits, the rest of
   render_rays, L_lbs, contact terms, eikonal, backward, everything else), each timed with a
   device synchronisation on both sides (so their sum is a little above the plain step). The
@@ -41,25 +42,16 @@ PHASES = ("march", "hand_hits", "render_rest", "lbs", "contact", "eikonal", "bac
 
 @torch.no_grad()
 def _march_rays_before(sdf_fn, origins, directions, near, far, *, steps, secant_steps):
-    """march_rays before the block-wise early stop: every ray takes all ``steps`` samples."""
-    from ..avatar.marching import MarchResult, _secant
+    """march_rays before the block-wise early stop: every ray takes all ``steps`` samples in one
+    pass (the bracket and its refinement are the library's, secant on hit rays included)."""
+    from ..avatar.marching import _first_crossing
 
     B, R = origins.shape[:2]
     frac = torch.linspace(0.0, 1.0, steps, dtype=origins.dtype, device=origins.device)
     t = near[..., None] + (far - near)[..., None] * frac
     pts = origins[:, :, None, :] + t[..., None] * directions[:, :, None, :]
     f = sdf_fn(pts.reshape(B, R * steps, 3)).reshape(B, R, steps).to(origins.dtype)
-    crossing = (f[..., :-1] > 0) & (f[..., 1:] <= 0)
-    hit = crossing.any(-1) & (far > near)
-    first = torch.argmax(crossing.to(torch.uint8), dim=-1)
-    t_lo = torch.gather(t, -1, first[..., None])[..., 0]
-    t_hi = torch.gather(t, -1, first[..., None] + 1)[..., 0]
-    f_lo = torch.gather(f, -1, first[..., None])[..., 0]
-    f_hi = torch.gather(f, -1, first[..., None] + 1)[..., 0]
-    sdf_min, arg_min = f.min(-1)
-    t_min = torch.gather(t, -1, arg_min[..., None])[..., 0]
-    t_hit = _secant(sdf_fn, origins, directions, t_lo, t_hi, f_lo, f_hi, secant_steps, hit)
-    return MarchResult(t=torch.where(hit, t_hit, t_min), hit=hit, sdf_min=sdf_min)
+    return _first_crossing(sdf_fn, origins, directions, t, f, far > near, secant_steps)
 
 
 def _hand_sdf_before(self, points, hand_vertices):
