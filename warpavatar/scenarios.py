@@ -648,10 +648,11 @@ def scenario_hand_frames(params: ScenarioParams, head, hand, head_vertices=None,
 # -- which kind a contact resembles ----------------------------------------------------------
 
 # hand part of each MANO-layout joint (MANO_JOINT_NAMES order): the wrist joint carries the palm
-_JOINT_PART = ("palm",) + ("index",) * 3 + ("middle",) * 3 + ("pinky",) * 3 + ("ring",) * 3 + ("thumb",) * 3
+_PART_OF_JOINT = {0: "palm", **{j: finger for finger, joints in _FINGER_JOINTS.items() for j in joints}}
+_JOINT_PART = tuple(_PART_OF_JOINT[j] for j in range(len(_PART_OF_JOINT)))
 _HAND_PARTS = ("palm", "thumb", "index", "middle", "ring", "pinky")
 # base joint (MCP) of each long finger, for its extension
-_FINGER_BASE = {"index": 1, "middle": 4, "pinky": 7, "ring": 10}
+_FINGER_BASE = {f: js[0] for f, js in _FINGER_JOINTS.items() if f != "thumb"}
 _TIP_SLOT = {"index": 1, "middle": 2, "ring": 3, "pinky": 4}  # rows of fingertip_vertices (thumb first)
 # a finger counts as extended when its tip-to-knuckle distance keeps this share of the rest
 # hand's (the scenario poses: extended fingers ~0.99, a fist's curl 0.9 ~0.5, a flat hand ~0.98)
