@@ -406,6 +406,14 @@ def hand_in_head_frame(head, data: "FrameData") -> np.ndarray:
         return torch.einsum("tji,tvj->tvi", A, x - c[:, None]).numpy()
 
 
+def _frame_contacts(head, data: "FrameData") -> tuple[np.ndarray, np.ndarray]:
+    """Per frame, the contact vertex and the depth [m] of the tracked hand's deepest point in the
+    posed head model (:func:`warpavatar.chart_prior.contact_points`, one query for all frames)."""
+    from .chart_prior import contact_points
+
+    return contact_points(_posed_head_vertices(head, data).float().numpy(), head.faces.cpu().numpy(), data.hand_vertices.float().numpy())
+
+
 def contact_gate(head, data: "FrameData", gap: float | None) -> torch.Tensor:
     """Per-frame gate [T] of the contact deformation (``ContactDeformer.frame_gate``): 1 where the
     hand's deepest point comes within ``gap`` [m] of the posed head model (or inside it), else 0.
@@ -413,9 +421,7 @@ def contact_gate(head, data: "FrameData", gap: float | None) -> torch.Tensor:
     T = data.frame_count
     if gap is None or data.hand_vertices is None:
         return torch.ones(T)
-    from .chart_prior import contact_points
-
-    _, depth = contact_points(_posed_head_vertices(head, data).float().numpy(), head.faces.cpu().numpy(), data.hand_vertices.float().numpy())
+    _, depth = _frame_contacts(head, data)
     return torch.as_tensor(depth > -float(gap), dtype=torch.float32)
 
 
@@ -430,11 +436,9 @@ def contact_centre(head, data: "FrameData", *, max_gap: float = CONTACT_GAP) -> 
     Returns {"vertex": id, "frame": index, "depth_m": depth of the deepest hand point (> 0
     inside the head, < 0 a gap), "frame_depths_m": per frame}, or None without a hand or when
     every frame's deepest hand point is more than ``max_gap`` [m] outside the head."""
-    from .chart_prior import contact_points
-
     if data.hand_vertices is None:
         return None
-    vertices, depth = contact_points(_posed_head_vertices(head, data).float().numpy(), head.faces.cpu().numpy(), data.hand_vertices.float().numpy())
+    vertices, depth = _frame_contacts(head, data)
     t = int(np.argmax(depth))
     if not float(depth[t]) > -float(max_gap):
         return None
