@@ -490,3 +490,50 @@ def test_frozen_contact_offsets_pass_gradients_to_points_only():
     assert all(p.grad is None for p in net.parameters())
     free.square().sum().backward()
     assert any(p.grad is not None and float(p.grad.abs().max()) > 0 for p in net.parameters())
+
+
+def test_site_regulariser_is_the_contact_offset_on_the_site(head):
+    """L_site = mean |B_N| (normalised) at canonical head-model vertices of the contact site,
+    under the hand too: one site vertex gives exactly |B_N| there (contact_offsets is the
+    reference); an empty site gives 0; only the contact deformer gets gradients; and a dent with
+    no hand pressing into it shrinks under L_site while L_contact stays 0 (the one-sided
+    L_contact and the paper's L_reg, which skips the pressed patch, leave it as it is)."""
+    torch.manual_seed(0)
+    cfg = AvatarConfig.tiny(contact_samples=64)
+    av = HeadAvatar(head, cfg)
+    with torch.no_grad():  # a clearly non-zero B_N
+        av.contact.coefficient_net[-1].bias.fill_(0.3)
+    frame = _frame(head, _camera(), image=False)
+    state = av.prepare(frame)
+    assert float(av.site_regulariser(state)) == 0.0  # empty site
+    vid = int(head.v_template[:, 2].argmax())  # the most frontal vertex
+    av.contact_site[vid] = True
+    one = av.site_regulariser(state, generator=torch.Generator().manual_seed(0))
+    ref = av.contact_offsets(state.canonical_vertices[:, vid : vid + 1], state).norm(dim=-1) / av.norm_radius
+    assert torch.allclose(one.detach(), ref.detach().mean(), rtol=1e-5)
+    assert float(one.detach()) > 0
+    one.backward()
+    for p in av.parameter_groups()["main"]:
+        assert p.grad is None or float(p.grad.abs().max()) == 0.0
+    assert any(p.grad is not None and float(p.grad.abs().max()) > 0 for p in av.contact.coefficient_net.parameters())
+
+    # a site of the vertices within 2 cm of the frontal one; the hand 5 cm off the face: a few
+    # contact-group steps of L_contact + L_site shrink the dent, L_contact stays 0
+    v = state.canonical_vertices[0]
+    av.contact_site.copy_((v - v[vid]).norm(dim=-1) < 0.02)
+    verts, faces = _sphere_hand([0.0, float(av.center[1]), float(v[vid, 2]) + 0.06], 0.01)
+    av.hand = HandAvatar(faces, verts, cfg)
+    frame = _frame(head, _camera(), hand_vertices=verts, image=False)
+    state = av.prepare(frame)
+    site_pts = v[av.contact_site][None]
+    before = float(av.contact_offsets(site_pts, state).detach().norm(dim=-1).mean())
+    opt = torch.optim.Adam(av.parameter_groups()["contact"], lr=cfg.contact_learning_rate)
+    for step in range(20):
+        opt.zero_grad()
+        contact, _ = av.contact_terms(state, generator=torch.Generator().manual_seed(step))
+        site = av.site_regulariser(state, generator=torch.Generator().manual_seed(step))
+        assert float(contact.detach()) == 0.0
+        (cfg.contact_weight * contact + cfg.site_reg_weight * site).backward()
+        opt.step()
+    after = float(av.contact_offsets(site_pts, state).detach().norm(dim=-1).mean())
+    assert after < 0.5 * before, (before, after)
