@@ -108,10 +108,6 @@ class FitConfig:
     # deformation (ContactDeformer.frame_gate; None: every frame may deform). Why: without it a
     # hovering frame carried the pressing frames' dent (6-14 mm deep on the demo; docs/fit.md)
     contact_gate: float | None = 0.002
-    # head-model vertices within this distance [m] of the tracked hand in some frame form the
-    # contact site where L_site holds the contact deformation small (HeadAvatar.contact_site;
-    # None: no site, no L_site). Why: see AvatarConfig.site_reg_weight
-    site_radius: float | None = 0.03
     # steps of a warm start fitting the contact blend shapes N to the prior's basis before the fit
     # (0: off). Why: the prior's basis is sharp at the contact (a fingertip dent) and N, an MLP,
     # approached it there only slowly from the L_lbs samples; see docs/fit.md
@@ -157,7 +153,6 @@ class FitConfig:
             # B_N is identically zero: the contact and regulariser terms have nothing to move
             overrides["contact_weight"] = 0.0
             overrides["reg_weight"] = 0.0
-            overrides["site_reg_weight"] = 0.0
         return base(latent_count=int(latent_count), **overrides)
 
     def to_dict(self) -> dict:
@@ -582,8 +577,6 @@ def build_avatar(config: FitConfig, frame_count: int, head, hand_faces, hand_can
     if data is not None:
         gate = contact_gate(head, data, config.contact_gate)
         avatar.contact.frame_gate.copy_(gate)
-        if config.site_radius is not None:
-            avatar.contact_site.copy_(contact_site_mask(head, data, config.site_radius))
     if not config.contact_net:
         # φ's output layer at zero and frozen: B_N = Σ φ_k N_k ≡ 0 and nothing in the contact deformer trains
         with torch.no_grad():
@@ -823,7 +816,6 @@ class Trainer:
             "frame_count": self.data.frame_count, "frame_names": list(self.data.names),
             "validation_frame": self.validation_frame, "prior": self.avatar.prior_info,
             "contact_gate": [int(g) for g in self.avatar.contact.frame_gate.tolist()],
-            "contact_site_vertices": int(self.avatar.contact_site.sum()),
         })  # fmt: skip
 
     def write_validation_image(self) -> pathlib.Path:

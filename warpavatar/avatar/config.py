@@ -78,14 +78,6 @@ class AvatarConfig:
     contact_candidates: int = 8
     reg_weight: float = 10.0  # L_reg = mean |B_N| on face samples outside the hand
     reg_margin: float = 0.0  # [m] face samples with hand SDF > margin count as "outside"
-    # L_site = mean |B_N| at head-model vertices of the contact site (HeadAvatar.contact_site: the
-    # vertices near the tracked hand in some frame), under the hand as well (not the paper's).
-    # Why: L_contact is one-sided and L_reg skips the pressed patch, so a dent deeper or wider
-    # than the hand cost nothing where the finger hides it (11-17 mm vs the gt's 8 mm on the demo),
-    # and L_reg's head-wide samples seldom land near the contact at all; with L_site the least
-    # deformation that keeps the face out of the hand wins (docs/fit.md, "Contact-site regulariser")
-    site_reg_weight: float = 10.0
-    site_reg_samples: int = 1024  # contact-site vertices drawn per frame and step for L_site
     # L_attach = mean |sdf| at hand samples inside the untouched face (not the paper's): L_contact is
     # one-sided, so a dent deeper than the hand costs nothing where the finger hides it. Off: its
     # penetration cost was not stable across priors (docs/fit.md, "attach_weight")
@@ -136,7 +128,6 @@ class AvatarConfig:
             chunk_size=16384,
             lbs_samples=128,
             contact_samples=128,
-            site_reg_samples=128,
             eikonal_samples=128,
             learning_rate=5e-3,
             # the contact group at 5e-3 overshot: phi moves ~lr per step while the contact loss

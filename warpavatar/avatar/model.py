@@ -235,9 +235,6 @@ class HeadAvatar(nn.Module):
             self.register_buffer("prior_basis", basis[: config.contact_components].clone())
         else:
             self.prior_basis = None
-        # bool [V]: the head-model vertices of the contact site, where L_site holds B_N small
-        # (set by the fit from its frames; not saved, all False: no L_site)
-        self.register_buffer("contact_site", torch.zeros(head_model.vertex_count, dtype=torch.bool), persistent=False)
 
     # ---- parameters and optimisers ---------------------------------------------------------
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
@@ -419,10 +416,10 @@ class HeadAvatar(nn.Module):
     def losses(self, frame: FrameBatch | FrameState, rays: RayBatch | None = None, *, generator=None) -> dict:
         """All loss terms (tensors) and their weighted sum "total"; the frame needs image and masks.
 
-        L = w_rgb·L_RGB + w_mask·L_mask + w_lbs·L_lbs + w_c·L_contact + w_r·L_reg + w_s·L_site
-        + w_eik·L_eikonal. L_contact, L_reg and L_site reach only the contact deformer (latents,
-        φ and N networks): they are computed through :meth:`canonicalize` with ``contact_only``
-        (deformation network without gradients, geometry parameters as constants).
+        L = w_rgb·L_RGB + w_mask·L_mask + w_lbs·L_lbs + w_c·L_contact + w_r·L_reg + w_eik·L_eikonal.
+        L_contact and L_reg reach only the contact deformer (latents, φ and N networks): they are
+        computed through :meth:`canonicalize` with ``contact_only`` (deformation network without
+        gradients, geometry parameters as constants).
         """
         cfg = self.config
         state = self.prepare(frame)
@@ -446,7 +443,6 @@ class HeadAvatar(nn.Module):
 
         # contact terms: gradients reach the contact deformer only
         terms["contact"], terms["reg"] = self.contact_terms(state, face_points=pts, generator=generator)
-        terms["site_reg"] = self.site_regulariser(state, generator=generator)
         if cfg.attach_weight > 0:
             terms["attach"] = self.contact_attachment(state, generator=generator)
 
@@ -456,7 +452,6 @@ class HeadAvatar(nn.Module):
         terms["total"] = (
             cfg.rgb_weight * terms["rgb"] + cfg.mask_weight * terms["mask"] + cfg.lbs_weight * terms["lbs"]
             + cfg.contact_weight * terms["contact"] + cfg.reg_weight * terms["reg"] + cfg.eikonal_weight * terms["eikonal"]
-            + cfg.site_reg_weight * terms["site_reg"]
             + cfg.attach_weight * terms.get("attach", 0.0)
         )  # fmt: skip
         return terms
@@ -510,21 +505,6 @@ class HeadAvatar(nn.Module):
             contact = L.contact_loss(f_hand)
         reg = L.contact_regulariser(c["B_N"], outside)
         return contact, reg
-
-    def site_regulariser(self, frame: FrameBatch | FrameState, *, generator=None) -> torch.Tensor:
-        """L_site = mean |B_N| (normalised) at ``site_reg_samples`` canonical head-model vertices
-        per frame drawn from :attr:`contact_site`, inside the hand or not; reaches the contact
-        deformer only. 0 (with a graph) when the site is empty or the weight is 0."""
-        cfg = self.config
-        state = self.prepare(frame)
-        site = self.contact_site.nonzero()[:, 0]
-        if site.numel() == 0 or cfg.site_reg_weight == 0:
-            return state.scale.new_zeros(())
-        B = state.canonical_vertices.shape[0]
-        pick = torch.randint(int(site.numel()), (B, int(cfg.site_reg_samples)), generator=generator, device="cpu")
-        vids = site[pick.to(site.device)]
-        canon = torch.gather(state.canonical_vertices.detach(), 1, vids[..., None].expand(-1, -1, 3))
-        return self.contact.offsets(self.normalise(canon), state.frame_index).norm(dim=-1).mean()
 
     def contact_attachment(self, frame: FrameBatch | FrameState, *, generator=None) -> torch.Tensor:
         """L_attach = mean |f_d| (normalised units) at hand-surface samples that lie inside the
