@@ -477,6 +477,33 @@ def test_contact_delay_holds_the_contact_deformer(seq_dir, tmp_path):
     assert any(not torch.equal(mid[k], end[k]) for k in contact)
 
 
+def test_main_learning_rate_follows_the_cosine_schedule(seq_dir, tmp_path):
+    """The main group's rate at each step is lr · (f + (1 − f)(1 + cos(π i / n)) / 2) (written
+    out here, i the iterations done before the step): lr at the first step, close to f · lr at
+    the last (which comes before iteration n); the contact group keeps its own rate; a run saved before the schedule reloads
+    with f = 1 (the constant rate it was trained with)."""
+    from warpavatar.train import FitConfig, Trainer, build_models, frame_data_from_params, resolve_params
+
+    seq = load_sequence(seq_dir)
+    head, hand = build_models("right")
+    data = frame_data_from_params(seq, resolve_params(seq, "ground_truth"), head, hand)
+    n, f = 4, 0.1
+    tr = Trainer(data, _config(iterations=n, main_lr_final=f, checkpoint_every=0, image_every=0), tmp_path / "run", head=head)
+    lr = tr.avatar.config.learning_rate
+    contact_lr = tr.optimizers[1].param_groups[0]["lr"]
+    used = []
+    for i in range(n):
+        tr.step()
+        used.append(tr.optimizers[0].param_groups[0]["lr"])
+        assert tr.optimizers[1].param_groups[0]["lr"] == contact_lr
+    expected = [lr * (f + (1 - f) * 0.5 * (1 + np.cos(np.pi * i / n))) for i in range(n)]
+    assert np.allclose(used, expected, rtol=1e-12), (used, expected)
+    assert used[0] == lr and all(a > b for a, b in zip(used, used[1:])) and used[-1] < 0.25 * lr  # 0.23 lr at i = 3 of 4
+    old = {k: v for k, v in _config().to_dict().items() if k != "main_lr_final"}
+    assert FitConfig.from_dict(old).main_lr_final == 1.0
+    assert FitConfig.from_dict(_config(main_lr_final=0.3).to_dict()).main_lr_final == 0.3
+
+
 def test_contact_gate_and_the_prior_of_the_contact_kind(seq_dir, tmp_path):
     import shutil
 

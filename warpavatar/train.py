@@ -117,6 +117,13 @@ class FitConfig:
     # Why: L_contact fires from step 1 against the initial sphere-like geometry, so B_N dug a
     # 13 mm dent in the first 250 steps that only the slow L_reg pull undid later (docs/fit.md)
     contact_delay: float = 0.0
+    # the main group's learning rate falls along a cosine from AvatarConfig.learning_rate to this
+    # fraction of it at the last iteration (1: constant). Why: at the tiny preset's rate the
+    # surface next to the hand moves by millimetres from step to step, so the one-sided
+    # L_contact fired on ~11 % of the late steps although the final surface stood 5-7 mm clear of
+    # the hand, and the contact dent hedged against that motion (docs/fit.md, "Learning-rate
+    # decay"). The contact group keeps its rate: L_reg must still be able to pull a dent back.
+    main_lr_final: float = 0.05
     params_source: str = "estimate"  # where the per-frame parameters came from: tracked / estimate / ground_truth
     progress: bool = True  # draw a progress bar on stderr
     avatar_overrides: dict = field(default_factory=dict)  # AvatarConfig fields to override (e.g. rays_per_frame)
@@ -161,6 +168,7 @@ class FitConfig:
     @classmethod
     def from_dict(cls, data: dict) -> "FitConfig":
         known = {f.name for f in dataclasses.fields(cls)}
+        data = {"main_lr_final": 1.0, **data}  # runs saved before the schedule trained at a constant rate
         return cls(**{k: v for k, v in data.items() if k in known})
 
 
@@ -854,6 +862,8 @@ class Trainer:
         # while the contact deformer is held (contact_delay) its optimiser does not step: the
         # contact terms reach only it, so they are computed (and logged) but move nothing
         optimizers = self.optimizers[:1] if self.contact_held() else self.optimizers
+        for group in self.optimizers[0].param_groups:
+            group["lr"] = self.main_learning_rate()
         for opt in self.optimizers:  # a held optimiser's gradients must not pile up
             opt.zero_grad(set_to_none=True)
         if self.config.anchor_weight > 0:
@@ -864,6 +874,15 @@ class Trainer:
         logs = {"iteration": self.iteration, **logs}
         self.history.append(logs)
         return logs
+
+    def main_learning_rate(self) -> float:
+        """The main group's rate for the next step: cosine from AvatarConfig.learning_rate at
+        iteration 0 to ``main_lr_final`` times it at ``iterations`` (a function of the iteration
+        only, so a resumed fit follows the same schedule)."""
+        base = float(self.avatar.config.learning_rate)
+        frac = min(1.0, self.iteration / max(1, int(self.config.iterations)))
+        final = float(self.config.main_lr_final)
+        return base * (final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * frac)))
 
     def contact_held(self) -> bool:
         """Whether the next step keeps the contact deformer frozen (``config.contact_delay``)."""

@@ -23,6 +23,8 @@ def register(subparsers) -> None:
     p.add_argument("--image-every", type=int, default=None, help="validation picture every K iterations")
     p.add_argument("--seed", type=int, default=0, help="seed of the initialisation and random draws (default 0)")
     p.add_argument("--anchor-weight", type=float, default=None, help="template anchor weight (default 1; 0: off, the paper's losses only)")
+    p.add_argument("--main-lr-final", type=float, default=None,
+                   help="the main learning rate's cosine decay ends at this fraction of it (default 0.05; 1: constant)")
     p.add_argument("--no-contact-gate", action="store_true",
                    help="let every frame deform (default: frames whose hand stays over 2 mm off the head get no contact deformation)")
     _prior_args(p)
@@ -119,6 +121,12 @@ def _cmd_fit(args: argparse.Namespace) -> None:
 
             raise UserError(f"--anchor-weight: expected >= 0, got {args.anchor_weight}")
         overrides["anchor_weight"] = args.anchor_weight
+    if args.main_lr_final is not None:
+        if not 0.0 < args.main_lr_final <= 1.0:
+            from ..errors import UserError
+
+            raise UserError(f"--main-lr-final: expected a fraction in (0, 1], got {args.main_lr_final}")
+        overrides["main_lr_final"] = args.main_lr_final
     for key, v in (("iterations", args.iterations), ("checkpoint_every", args.checkpoint_every), ("image_every", args.image_every)):
         if v is not None:
             overrides[key] = v
