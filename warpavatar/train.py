@@ -118,11 +118,11 @@ class FitConfig:
     # 13 mm dent in the first 250 steps that only the slow L_reg pull undid later (docs/fit.md)
     contact_delay: float = 0.0
     # the main group's learning rate falls along a cosine from AvatarConfig.learning_rate to this
-    # fraction of it at the last iteration (1: constant). Why: at the tiny preset's rate the
-    # surface next to the hand moves by millimetres from step to step, so the one-sided
-    # L_contact fired on ~11 % of the late steps although the final surface stood 5-7 mm clear of
-    # the hand, and the contact dent hedged against that motion (docs/fit.md, "Learning-rate
-    # decay"). The contact group keeps its rate: L_reg must still be able to pull a dent back.
+    # fraction of it at the last iteration (1: constant). Why: at the tiny preset's constant rate
+    # the surface next to the hand moved by millimetres from step to step, so the one-sided
+    # L_contact still fired on ~11 % of the late steps while the final face stood 5-7 mm clear
+    # of the hand: the dent ratcheted deeper than the hand (docs/fit.md, "Learning-rate decay").
+    # The contact group keeps its rate, so the regulariser can still pull a dent back late.
     main_lr_final: float = 0.05
     params_source: str = "estimate"  # where the per-frame parameters came from: tracked / estimate / ground_truth
     progress: bool = True  # draw a progress bar on stderr
