@@ -479,9 +479,9 @@ def test_contact_delay_holds_the_contact_deformer(seq_dir, tmp_path):
 
 def test_main_learning_rate_follows_the_cosine_schedule(seq_dir, tmp_path):
     """The main group's rate at each step is lr · (f + (1 − f)(1 + cos(π i / n)) / 2) (written
-    out here, i the iterations done before the step): lr at the first step, close to f · lr at
-    the last (which comes before iteration n); the contact group keeps its own rate; a run saved before the schedule reloads
-    with f = 1 (the constant rate it was trained with)."""
+    out here, i the iterations done before the step): lr at the first step, falling towards
+    f · lr (reached at i = n, after the last step); the contact group keeps its own rate; a run
+    saved before the schedule reloads with f = 1 (the constant rate it was trained with)."""
     from warpavatar.train import FitConfig, Trainer, build_models, frame_data_from_params, resolve_params
 
     seq = load_sequence(seq_dir)
