@@ -140,7 +140,10 @@ def test_ablation_switches_change_the_model(seq_dir):
     offs = av.contact.offsets(pts, torch.zeros(1, dtype=torch.long))
     assert torch.count_nonzero(offs) == 0
     assert not any(p.requires_grad for p in av.contact.parameters())
+    frozen = build_avatar(_config(contact_net=False), 3, head, hand.faces, hand.v_template)
+    assert frozen.prior_basis is not None and frozen.config.lambda_contact_basis == 0.0 and frozen.config.reg_weight == 0.0
     full = build_avatar(_config(), 3, head, hand.faces, hand.v_template)
+    assert full.config.lambda_contact_basis > 0
     assert full.prior_basis is not None and torch.count_nonzero(full.contact.offsets(pts, torch.zeros(1, dtype=torch.long))) > 0
 
 

@@ -157,9 +157,12 @@ class FitConfig:
         if not self.contact_loss:
             overrides["contact_weight"] = 0.0
         if not self.contact_net:
-            # B_N is identically zero: the contact and regulariser terms have nothing to move
+            # B_N is identically zero: the contact and regulariser terms have nothing to move, and
+            # the frozen N's distance to the prior basis (L_lbs's N term, ~180) is a constant
+            # that only swamped the logged total and the loss plot
             overrides["contact_weight"] = 0.0
             overrides["reg_weight"] = 0.0
+            overrides["lambda_contact_basis"] = 0.0
         return base(latent_count=int(latent_count), **overrides)
 
     def to_dict(self) -> dict:
