@@ -98,6 +98,7 @@ def _check_positive(value, name):
 
 
 def _cmd_fit(args: argparse.Namespace) -> None:
+    from ..errors import UserError
     from ..pipeline import fit_sequence
     from ..train import FitConfig
 
@@ -117,14 +118,10 @@ def _cmd_fit(args: argparse.Namespace) -> None:
         overrides["contact_gate"] = None
     if args.anchor_weight is not None:
         if args.anchor_weight < 0:
-            from ..errors import UserError
-
             raise UserError(f"--anchor-weight: expected >= 0, got {args.anchor_weight}")
         overrides["anchor_weight"] = args.anchor_weight
     if args.main_lr_final is not None:
         if not 0.0 < args.main_lr_final <= 1.0:
-            from ..errors import UserError
-
             raise UserError(f"--main-lr-final: expected a fraction in (0, 1], got {args.main_lr_final}")
         overrides["main_lr_final"] = args.main_lr_final
     for key, v in (("iterations", args.iterations), ("checkpoint_every", args.checkpoint_every), ("image_every", args.image_every)):
