@@ -363,7 +363,7 @@ def test_export_meshes_near_the_head_and_pictures(seq_dir, exported):
 def test_eval_matches_mesh_metrics_and_report_pictures(seq_dir, exported):
     import trimesh
 
-    from warpavatar.evaluate import EVAL_SEED, contact_region_mask, evaluate_run, face_region_mask
+    from warpavatar.evaluate import EVAL_SEED, contact_region_mask, evaluate_run, face_region_mask, pressed_region_mask
     from warpavatar.models.procedural_head import build_procedural_head
     from warpavatar.ops.metrics import mesh_metrics
 
@@ -392,6 +392,14 @@ def test_eval_matches_mesh_metrics_and_report_pictures(seq_dir, exported):
     brute = (torch.cdist(gv.double(), gh.double()).min(1).values < 0.02) & fmask
     assert torch.equal(contact_region_mask(gv, gh) & fmask, brute)
     assert m["frames"][t]["contact_region_vertices"] == int(brute.sum())
+    # pressed region: gt vertices within 1 cm of one the gt contact field moves by > 1 mm, brute force
+    moved = torch.as_tensor(gt.contact[t], dtype=torch.float64).norm(dim=-1) > 1e-3
+    assert 0 < int(moved.sum()) < int(brute.sum())  # the synthetic press moves a few of the contact region's vertices
+    brute_p = (torch.cdist(gv.double(), gv.double()[moved]).min(1).values <= 0.01) & fmask
+    assert torch.equal(pressed_region_mask(gv, torch.as_tensor(gt.contact[t], dtype=torch.float32)) & fmask, brute_p)
+    assert m["frames"][t]["pressed_region_vertices"] == int(brute_p.sum())
+    assert m["frames"][0]["pressed_region"] is None  # the hovering frame presses nothing
+    assert m["mean"]["pressed_chamfer_mm"] == pytest.approx(np.mean([f["pressed_region"]["chamfer_mm"] for f in m["frames"][1:]]))
     assert m["frames"][t]["penetration"]["max_depth_mm"] >= 0.0
     d = m["deformation"]
     assert d["vs_gt"]["near"]["sim_rms_mm"] > 0.0  # the synthetic hand does dent the cheek

@@ -14,6 +14,12 @@ Per frame (and the mean over frames), written to ``metrics.json`` and ``report.m
 * **contact region**: the same, restricted to the gt face vertices within ``contact_radius``
   (2 cm) of that frame's ground-truth hand mesh (``None`` for a frame where no vertex is that
   close; the mean skips such frames).
+* **pressed region**: the same, restricted to the gt face vertices within ``PRESSED_MARGIN``
+  (1 cm) of a vertex that the frame's ground-truth contact field moves by more than
+  ``PRESSED_THRESHOLD`` (1 mm) (``None`` where the field moves none). Why beside the contact
+  region: most of the skin within 2 cm of a hand is skin the hand does not move, so there a
+  perfect dent and no dent at all score almost alike (docs/fit.md, "Which region measures the
+  dent"); the pressed region is the dent and a rim where a too-wide dent shows.
 * **penetration**: :func:`warpavatar.ops.contact.interpenetration` of the hand the avatar was
   trained with (the tracked hand, ``export/meshes/hand_<name>.ply``) against the reconstructed
   face: hand vertices inside the face (winding number), their max / mean depth [mm], overlap
@@ -48,6 +54,7 @@ __all__ = [
     "EVAL_SEED",
     "face_region_mask",
     "contact_region_mask",
+    "pressed_region_mask",
     "evaluate_run",
     "frame_mesh_metrics",
     "headline",
@@ -58,10 +65,13 @@ EXCLUDED_REGIONS = ("scalp", "neck", "ear_left", "ear_right")  # removed from th
 FACE_REGIONS = ("face", "forehead", "brows", "eye_left", "eye_right", "nose", "lips", "mouth", "chin", "cheeks")
 EVAL_SEED = 1234  # seeds mesh_metrics' surface samples (frame t uses EVAL_SEED + t)
 CONTACT_RADIUS = 0.02  # [m] gt face vertices this close to the gt hand form the contact region
+PRESSED_THRESHOLD = 1.0e-3  # [m] gt contact displacement that marks a vertex as pressed
+PRESSED_MARGIN = 0.01  # [m] the pressed region: gt face vertices this close to a pressed vertex
 MOVING_THRESHOLD = 1.0e-4  # [m] a reference displacement above this marks a vertex as "moving"
 
 HEADLINE_KEYS = [
     ("contact_chamfer_mm", "contact CD [mm]"),
+    ("pressed_chamfer_mm", "pressed CD [mm]"),
     ("penetration_max_mm", "penetration max [mm]"),
     ("chamfer_mm", "CD [mm]"),
     ("fscore@5", "F5 [%]"),
@@ -92,6 +102,19 @@ def contact_region_mask(gt_face_vertices: torch.Tensor, gt_hand_vertices: torch.
 
     _, d = nearest_points(gt_face_vertices.float(), gt_hand_vertices.float())
     return d < radius
+
+
+def pressed_region_mask(gt_face_vertices: torch.Tensor, gt_contact: torch.Tensor, *, threshold: float = PRESSED_THRESHOLD,
+                        margin: float = PRESSED_MARGIN) -> torch.Tensor:
+    """bool [V]: gt face vertices [V, 3] within ``margin`` m of a vertex whose gt contact
+    displacement (``gt_contact`` [V, 3] m, same vertex order) is longer than ``threshold`` m."""
+    from .ops.metrics import nearest_points
+
+    pressed = gt_contact.norm(dim=-1) > threshold
+    if not bool(pressed.any()):
+        return torch.zeros(gt_face_vertices.shape[0], dtype=torch.bool)
+    _, d = nearest_points(gt_face_vertices.float(), gt_face_vertices[pressed].float())
+    return d <= margin
 
 
 def frame_mesh_metrics(pred_v, pred_f, gt_v, gt_f, region: torch.Tensor, *, samples: int, seed: int) -> dict:
@@ -204,6 +227,11 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
             entry["contact_region_vertices"] = int(region.sum())
             entry["contact_region"] = (frame_mesh_metrics(pv, pf, gv, gt_faces, region, samples=samples, seed=EVAL_SEED + t)
                                        if int(region.sum()) >= 3 else None)
+            pressed = (pressed_region_mask(gv, torch.as_tensor(np.asarray(gt.contact[t]), dtype=torch.float32)) & face_mask
+                       if gt.contact is not None else torch.zeros_like(face_mask))
+            entry["pressed_region_vertices"] = int(pressed.sum())
+            entry["pressed_region"] = (frame_mesh_metrics(pv, pf, gv, gt_faces, pressed, samples=samples, seed=EVAL_SEED + t)
+                                       if int(pressed.sum()) >= 3 else None)
             hand_path = export_dir / "meshes" / f"hand_{name}.ply"
             if hand_path.exists():
                 hv, hf = _load_ply(hand_path)
@@ -224,6 +252,7 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
     mean["contact_chamfer_mm"] = _mean([f["contact_region"]["chamfer_mm"] if f["contact_region"] else None for f in frames])
     mean["contact_fscore@5"] = _mean([f["contact_region"]["fscore@5"] if f["contact_region"] else None for f in frames])
     mean["contact_normal_consistency"] = _mean([f["contact_region"]["normal_consistency"] if f["contact_region"] else None for f in frames])
+    mean["pressed_chamfer_mm"] = _mean([f["pressed_region"]["chamfer_mm"] if f["pressed_region"] else None for f in frames])
     mean["penetration_max_mm"] = _mean([f["penetration"]["max_depth_mm"] if f["penetration"] else None for f in frames])
     mean["penetration_mean_mm"] = _mean([f["penetration"]["mean_depth_mm"] if f["penetration"] else None for f in frames])
     if deformation is not None:
@@ -233,7 +262,8 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
         "format": "warpavatar.eval", "run": str(run), "sequence": None if sequence_path is None else str(sequence_path),
         "checkpoint": info["checkpoint"], "iteration": info["iteration"], "fit": info["fit"],
         "settings": {"samples": samples, "face_regions": list(FACE_REGIONS), "contact_radius_m": CONTACT_RADIUS,
-                     "seed": EVAL_SEED, "moving_threshold_m": MOVING_THRESHOLD},
+                     "seed": EVAL_SEED, "moving_threshold_m": MOVING_THRESHOLD, "pressed_threshold_m": PRESSED_THRESHOLD,
+                     "pressed_margin_m": PRESSED_MARGIN},
         "frames": frames, "mean": mean, "deformation": deformation, "seconds": time.perf_counter() - t0,
     }  # fmt: skip
     write_json(out / "metrics.json", metrics)
@@ -269,12 +299,13 @@ def _report(metrics: dict, run: pathlib.Path, out: pathlib.Path, export: dict) -
         lines.append(f"| {label} | {_fmt(m.get(k))} |")
     lines += [f"| contact F5 [%] | {_fmt(m.get('contact_fscore@5'))} |", f"| contact NC [%] | {_fmt(m.get('contact_normal_consistency'))} |",
               f"| penetration mean [mm] | {_fmt(m.get('penetration_mean_mm'))} |", ""]
-    lines += ["## Per frame", "", "| frame | CD | F5 | F10 | NC | contact CD | contact verts | pen. max | hand verts inside |",
-              "|---|---|---|---|---|---|---|---|---|"]
+    lines += ["## Per frame", "", "| frame | CD | F5 | F10 | NC | contact CD | contact verts | pressed CD | pressed verts | pen. max | hand verts inside |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for f in metrics["frames"]:
-        c, p = f["contact_region"], f["penetration"]
+        c, p, q = f["contact_region"], f["penetration"], f.get("pressed_region")
         lines.append(f"| {f['frame']} | {_fmt(f['face']['chamfer_mm'])} | {_fmt(f['face']['fscore@5'])} | {_fmt(f['face']['fscore@10'])} | "
                      f"{_fmt(f['face']['normal_consistency'])} | {_fmt(c['chamfer_mm'] if c else None)} | {f['contact_region_vertices']} | "
+                     f"{_fmt(q['chamfer_mm'] if q else None)} | {f.get('pressed_region_vertices', 0)} | "
                      f"{_fmt(p['max_depth_mm'] if p else None)} | {p['hand_vertices_inside'] if p else '–'} |")
     d = metrics.get("deformation")
     if d:
@@ -304,7 +335,8 @@ def _report(metrics: dict, run: pathlib.Path, out: pathlib.Path, export: dict) -
     lines += ["## Definitions", "",
               f"Face region: gt vertices of the head model's regions {', '.join(FACE_REGIONS)} minus {', '.join(EXCLUDED_REGIONS)} (scalp / hair cap, ears, "
               "neck stump and back of the head excluded). Contact region: face-region gt vertices within "
-              f"{CONTACT_RADIUS * 100:.0f} cm of the frame's gt hand. Metrics by `warpavatar.ops.metrics.mesh_metrics` "
+              f"{CONTACT_RADIUS * 100:.0f} cm of the frame's gt hand. Pressed region: face-region gt vertices within "
+              f"{PRESSED_MARGIN * 100:.0f} cm of a vertex that the frame's gt contact field moves by more than {PRESSED_THRESHOLD * 1000:.0f} mm. Metrics by `warpavatar.ops.metrics.mesh_metrics` "
               f"({metrics['settings']['samples']} samples per mesh, point-to-surface). Penetration: tracked hand vertices inside "
               "the reconstructed face (winding number) and their depth. B_N errors over vertices where the reference moves "
               f"> {MOVING_THRESHOLD * 1000:.1f} mm in some frame or within {CONTACT_RADIUS * 100:.0f} cm of the hand.", ""]
