@@ -236,6 +236,41 @@ def test_contact_terms_reach_only_the_contact_deformer(head):
     assert float(contact_after.detach()) < float(contact.detach())
 
 
+def test_coefficient_prior_is_the_standardised_coefficients_and_trains_only_the_contact_deformer(head):
+    """L_coef = mean (ρ g_f φ_k / σ_k)² with σ_k² the prior's variances; a gated frame adds 0;
+    gradients reach only the contact deformer; a prior without variances leaves the term out."""
+    from types import SimpleNamespace
+
+    torch.manual_seed(0)
+    K, V = 8, head.vertex_count
+    q, _ = torch.linalg.qr(torch.randn(3 * V, K, dtype=torch.float64))
+    variance = torch.linspace(0.013, 0.003, K, dtype=torch.float64) ** 2  # m²: σ from 13 to 3 mm
+    prior = SimpleNamespace(basis=q.T.reshape(K, V, 3).float(), explained_variance=variance.numpy())
+    cfg = AvatarConfig.tiny(contact_components=K, coefficient_prior_weight=1.0)
+    av = HeadAvatar(head, cfg, prior=prior)
+    torch.nn.init.normal_(av.contact.coefficient_net[-1].weight, std=0.05)
+    frame = _frame(head, _camera(), image=False)
+    got = av.coefficient_prior(frame)
+    phi = av.contact.coefficients(torch.tensor([0])).double()
+    expected = ((phi * av.norm_radius / variance.sqrt()) ** 2).mean()
+    assert float(got.detach()) == pytest.approx(float(expected.detach()), rel=1e-5)
+    with torch.no_grad():
+        av.contact.frame_gate[0] = 0.0
+    assert float(av.coefficient_prior(frame)) == 0.0
+    with torch.no_grad():
+        av.contact.frame_gate[0] = 1.0
+    av.coefficient_prior(frame).backward()
+    for p in av.parameter_groups()["main"]:
+        assert p.grad is None or float(p.grad.abs().max()) == 0.0
+    assert float(av.contact.latents.weight.grad.abs().max()) > 0
+    plain = HeadAvatar(head, cfg, prior=SimpleNamespace(basis=prior.basis))
+    assert plain.prior_sigma is None
+    plain.hand = None
+    assert "coef" not in plain.losses(_frame(head, _camera()), generator=torch.Generator().manual_seed(0))
+    with pytest.raises(ValueError, match="explained_variance"):
+        HeadAvatar(head, cfg, prior=SimpleNamespace(basis=prior.basis, explained_variance=variance.numpy()[:3]))
+
+
 def test_training_steps_lower_the_loss(head):
     torch.manual_seed(0)
     av = HeadAvatar(head, AvatarConfig.tiny())

@@ -82,6 +82,13 @@ class AvatarConfig:
     # one-sided, so a dent deeper than the hand costs nothing where the finger hides it. Off: its
     # penetration cost was not stable across priors (docs/fit.md, "attach_weight")
     attach_weight: float = 0.0
+    # L_coef = mean_k (ρ φ_k / σ_k)² over the frames (σ_k² the prior's variance along component k;
+    # gated frames count zero): the PCA prior read as a Gaussian over the coefficients, through
+    # the contact deformer only; 0: off (the paper has no such term). Why: L_contact only asks
+    # the dent to clear the hand and L_reg's sparse samples rarely see the dent's rim, so φ mixed
+    # in the narrow-variance components at 2-6 σ: dents of 67-145 vertices above 1 mm against the
+    # ground truth's 16 on the demo (docs/fit.md, "Coefficient prior")
+    coefficient_prior_weight: float = 0.0
     # whether the rendering terms (RGB, mask) also train the contact deformer (latents, φ, N)
     render_trains_contact: bool = True
     eikonal_weight: float = 0.1  # |grad sdf| = 1 on canonical samples (released code's SDF variant)
@@ -118,9 +125,11 @@ class AvatarConfig:
             hand_frequencies=2,
             contact_latent=8,
             contact_components=8,  # 4 could not form the demo's fingertip dent (docs/fit.md, "Prior per contact kind")
-            contact_width=32,
+            # N at 32 wide with 4 octaves kept 76 % error against the placed basis after its warm
+            # start (64 wide, 6 octaves: 26 %), so B_N could not form a fingertip dent (docs/avatar.md)
+            contact_width=64,
             contact_depth=2,
-            contact_frequencies=4,  # 2 octaves cannot form a ~1 cm dent (docs/avatar.md)
+            contact_frequencies=6,
             coefficient_width=16,
             rays_per_frame=256,
             march_steps=24,
@@ -134,5 +143,6 @@ class AvatarConfig:
             # fires (its ideal size on the demo is ~0.02-0.06 rho), and the sparse L_reg pull
             # never undid it (dent 15 mm vs the gt's 8 mm; docs/fit.md)
             contact_learning_rate=1e-3,
+            coefficient_prior_weight=0.1,  # measured on the tiny preset only (docs/fit.md, "Coefficient prior")
         )
         return replace(base, **overrides)

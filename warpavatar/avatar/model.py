@@ -233,8 +233,15 @@ class HeadAvatar(nn.Module):
             if basis.shape[0] < config.contact_components:
                 raise ValueError(f"prior.basis: expected at least {config.contact_components} components, got {basis.shape[0]}")
             self.register_buffer("prior_basis", basis[: config.contact_components].clone())
+            variance = getattr(prior, "explained_variance", None)
+            sigma = None if variance is None else torch.as_tensor(variance, dtype=torch.float32)[: config.contact_components].sqrt()
+            if sigma is not None and (len(sigma) < config.contact_components or not bool((sigma > 0).all())):
+                raise ValueError(f"prior.explained_variance: expected {config.contact_components} positive values, got {variance}")
+            # not persistent: rebuilt from the prior when a run is loaded (checkpoints without it load)
+            self.register_buffer("prior_sigma", sigma, persistent=False)
         else:
             self.prior_basis = None
+            self.prior_sigma = None
 
     # ---- parameters and optimisers ---------------------------------------------------------
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
@@ -445,6 +452,8 @@ class HeadAvatar(nn.Module):
         terms["contact"], terms["reg"] = self.contact_terms(state, face_points=pts, generator=generator)
         if cfg.attach_weight > 0:
             terms["attach"] = self.contact_attachment(state, generator=generator)
+        if cfg.coefficient_prior_weight > 0 and self.prior_sigma is not None:
+            terms["coef"] = self.coefficient_prior(state)
 
         # eikonal on uniform canonical samples and the canonical face points
         terms["eikonal"] = self._eikonal_term(out["canonical"], generator=generator)
@@ -452,7 +461,7 @@ class HeadAvatar(nn.Module):
         terms["total"] = (
             cfg.rgb_weight * terms["rgb"] + cfg.mask_weight * terms["mask"] + cfg.lbs_weight * terms["lbs"]
             + cfg.contact_weight * terms["contact"] + cfg.reg_weight * terms["reg"] + cfg.eikonal_weight * terms["eikonal"]
-            + cfg.attach_weight * terms.get("attach", 0.0)
+            + cfg.attach_weight * terms.get("attach", 0.0) + cfg.coefficient_prior_weight * terms.get("coef", 0.0)
         )  # fmt: skip
         return terms
 
@@ -505,6 +514,15 @@ class HeadAvatar(nn.Module):
             contact = L.contact_loss(f_hand)
         reg = L.contact_regulariser(c["B_N"], outside)
         return contact, reg
+
+    def coefficient_prior(self, frame: FrameBatch | FrameState) -> torch.Tensor:
+        """L_coef = mean over the batch's frames and the components of (ρ g_f φ_k / σ_k)²: the
+        contact coefficients in metres along the prior's directions (N ≈ its orthonormal basis),
+        standardised by the prior's standard deviations σ_k [m]; g_f the frame's contact gate."""
+        state = self.prepare(frame)
+        idx = state.frame_index.long()
+        phi = self.contact.coefficients(idx) * self.contact.frame_gate[idx][:, None]
+        return ((phi * self.norm_radius / self.prior_sigma) ** 2).mean()
 
     def contact_attachment(self, frame: FrameBatch | FrameState, *, generator=None) -> torch.Tensor:
         """L_attach = mean |f_d| (normalised units) at hand-surface samples that lie inside the
