@@ -86,7 +86,7 @@ class AvatarConfig:
     # gated frames count zero): the PCA prior read as a Gaussian over the coefficients, through
     # the contact deformer only; 0: off (the paper has no such term). Why: L_contact only asks
     # the dent to clear the hand and L_reg's sparse samples rarely see the dent's rim, so φ mixed
-    # in the narrow-variance components at 2-6 σ: dents of 67-145 vertices above 1 mm against the
+    # in the low-variance components at up to 8 σ: dents of 67-145 vertices above 1 mm against the
     # ground truth's 16 on the demo (docs/fit.md, "Coefficient prior")
     coefficient_prior_weight: float = 0.0
     # whether the rendering terms (RGB, mask) also train the contact deformer (latents, φ, N)
