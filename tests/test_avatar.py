@@ -256,7 +256,7 @@ def test_coefficient_prior_is_the_standardised_coefficients_and_trains_only_the_
     assert float(got.detach()) == pytest.approx(float(expected.detach()), rel=1e-5)
     with torch.no_grad():
         av.contact.frame_gate[0] = 0.0
-    assert float(av.coefficient_prior(frame)) == 0.0
+    assert float(av.coefficient_prior(frame).detach()) == 0.0
     with torch.no_grad():
         av.contact.frame_gate[0] = 1.0
     av.coefficient_prior(frame).backward()
