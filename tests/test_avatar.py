@@ -269,6 +269,10 @@ def test_coefficient_prior_is_the_standardised_coefficients_and_trains_only_the_
     assert "coef" not in plain.losses(_frame(head, _camera()), generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match="explained_variance"):
         HeadAvatar(head, cfg, prior=SimpleNamespace(basis=prior.basis, explained_variance=variance.numpy()[:3]))
+    zero = variance.clone()
+    zero[-1] = 0.0  # a component without variance is floored (pinned hard), not divided by
+    floored = HeadAvatar(head, cfg, prior=SimpleNamespace(basis=prior.basis, explained_variance=zero.numpy()))
+    assert 0.0 < float(floored.prior_sigma[-1]) <= 1e-6 * float(floored.prior_sigma.max()) * 1.0001
 
 
 def test_training_steps_lower_the_loss(head):
