@@ -302,10 +302,10 @@ def _report(metrics: dict, run: pathlib.Path, out: pathlib.Path, export: dict) -
     lines += ["## Per frame", "", "| frame | CD | F5 | F10 | NC | contact CD | contact verts | pressed CD | pressed verts | pen. max | hand verts inside |",
               "|---|---|---|---|---|---|---|---|---|---|---|"]
     for f in metrics["frames"]:
-        c, p, q = f["contact_region"], f["penetration"], f.get("pressed_region")
+        c, p, q = f["contact_region"], f["penetration"], f["pressed_region"]
         lines.append(f"| {f['frame']} | {_fmt(f['face']['chamfer_mm'])} | {_fmt(f['face']['fscore@5'])} | {_fmt(f['face']['fscore@10'])} | "
                      f"{_fmt(f['face']['normal_consistency'])} | {_fmt(c['chamfer_mm'] if c else None)} | {f['contact_region_vertices']} | "
-                     f"{_fmt(q['chamfer_mm'] if q else None)} | {f.get('pressed_region_vertices', 0)} | "
+                     f"{_fmt(q['chamfer_mm'] if q else None)} | {f['pressed_region_vertices']} | "
                      f"{_fmt(p['max_depth_mm'] if p else None)} | {p['hand_vertices_inside'] if p else '–'} |")
     d = metrics.get("deformation")
     if d:

@@ -234,10 +234,12 @@ class HeadAvatar(nn.Module):
                 raise ValueError(f"prior.basis: expected at least {config.contact_components} components, got {basis.shape[0]}")
             self.register_buffer("prior_basis", basis[: config.contact_components].clone())
             variance = getattr(prior, "explained_variance", None)
-            sigma = None if variance is None else torch.as_tensor(variance, dtype=torch.float32)[: config.contact_components].sqrt()
-            if sigma is not None and (len(sigma) < config.contact_components or not bool(torch.isfinite(sigma).all())):
-                raise ValueError(f"prior.explained_variance: expected {config.contact_components} finite values >= 0, got {variance}")
-            if sigma is not None:  # a component without variance is pinned hard, not divided by zero
+            sigma = None
+            if variance is not None:
+                sigma = torch.as_tensor(variance, dtype=torch.float32)[: config.contact_components].sqrt()
+                if len(sigma) < config.contact_components or not bool(torch.isfinite(sigma).all()):
+                    raise ValueError(f"prior.explained_variance: expected {config.contact_components} finite values >= 0, got {variance}")
+                # a component without variance is pinned hard, not divided by zero
                 sigma = sigma.clamp_min(1e-6 * float(sigma.max().clamp_min(1e-12)))
             # not persistent: rebuilt from the prior when a run is loaded (checkpoints without it load)
             self.register_buffer("prior_sigma", sigma, persistent=False)
