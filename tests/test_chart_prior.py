@@ -301,3 +301,49 @@ def test_load_refuses_a_prior_of_another_parametrisation(sphere, tmp_path):
     np.savez(other, parametrisation=np.str_("height_field"), **fields)
     with pytest.raises(UserError, match=r"height_field_chart\.npz.*'height_field'.*prior-build"):
         ChartPrior.load(other)
+
+
+def elongated_dent(vertices, centre, depth, axis, long_sigma, short_sigma):
+    """An anisotropic Gaussian dent of the sphere along its inward normals, in the exact
+    exponential-map coordinates at vertex ``centre`` (great-circle distance and direction):
+    ``long_sigma`` along the unit tangent ``axis`` there, ``short_sigma`` across it."""
+    n = vertices / np.linalg.norm(vertices, axis=1, keepdims=True)
+    nc = n[centre]
+    theta = np.arccos(np.clip(n @ nc, -1.0, 1.0))
+    tangent = n - np.outer(n @ nc, nc)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+    log = (R_HEAD * theta)[:, None] * tangent  # the log map at the centre, in the tangent plane
+    a = log @ axis
+    b = log @ np.cross(nc, axis)
+    near = theta < 0.5 * np.pi  # the log map's direction is undefined at the antipode
+    return -n * (depth * near * np.exp(-0.5 * ((a / long_sigma) ** 2 + (b / short_sigma) ** 2)))[:, None]
+
+
+def test_turned_and_scaled_charts_read_one_dent_shape_the_same(sphere):
+    # Two elongated dents at the same centre, one turned by 60° about the normal and 1.5x the size:
+    # the chart turned by 60° and scaled by 1.5 reads the second one as the first (up to the grid).
+    mesh, surf = sphere
+    c = int(np.argmax(mesh.vertices[:, 2]))
+    frame = surf.chart(c, 0.04, 81).frame
+    turn = np.radians(60.0)
+    axis0, axis1 = frame[0], np.cos(turn) * frame[0] + np.sin(turn) * frame[1]
+    d0 = elongated_dent(mesh.vertices, c, 0.005, axis0, 0.010, 0.004)
+    d1 = elongated_dent(mesh.vertices, c, 0.005, axis1, 0.015, 0.006)
+    plain = surf.chart(c, 0.04, 81)
+    turned = surf.chart(c, 0.04, 81, angle=turn, scale=1.5)
+    g0, g1 = plain.encode(d0), turned.encode(d1)
+    assert np.abs(g0).max() > 4e-3
+    # up to the linear interpolation over the 2.2 mm triangles (~0.2 mm on the 4 mm-wide dent)
+    assert np.abs(g1 - g0).max() < 0.06 * np.abs(g0).max()
+    # the plain chart does not: the two fields differ there by most of the dent
+    assert np.abs(plain.encode(d1) - g0).max() > 0.3 * np.abs(g0).max()
+    # the turned chart's axes and coordinates: its t1 is the turned axis, lengths in units of 1.5 m
+    np.testing.assert_allclose(turned.frame[0], axis1, atol=1e-12)
+    common, i0, i1 = np.intersect1d(plain.vertex_ids, turned.vertex_ids, return_indices=True)
+    rot = np.array([[np.cos(turn), -np.sin(turn)], [np.sin(turn), np.cos(turn)]])
+    np.testing.assert_allclose(turned.vertex_uv[i1], plain.vertex_uv[i0] @ rot / 1.5, atol=1e-12)
+    # and it decodes back to the second dent where that dent is inside it
+    back = turned.decode(g1, len(mesh.vertices))
+    assert np.linalg.norm(back - d1, axis=1).max() < 0.05 * 0.005
+    with pytest.raises(ValueError, match="scale"):
+        surf.chart(c, 0.04, 81, scale=0.0)
