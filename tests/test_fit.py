@@ -401,6 +401,18 @@ def test_eval_matches_mesh_metrics_and_report_pictures(seq_dir, exported):
     assert m["frames"][0]["pressed_region"] is None  # the hovering frame presses nothing
     assert m["mean"]["pressed_chamfer_mm"] == pytest.approx(np.mean([f["pressed_region"]["chamfer_mm"] for f in m["frames"][1:]]))
     assert m["frames"][t]["penetration"]["max_depth_mm"] >= 0.0
+    # surface penetration (the implicit surface at the hand vertices) against the exported mesh of
+    # that surface, by trimesh: they agree on every hand vertex farther than one grid cell from
+    # the mesh, and on the deepest penetration within a cell
+    cell = json.loads((out / "export" / "export.json").read_text())["frames"][t]["spacing_mm"] / 1000.0
+    hv = trimesh.load(out / "export" / "meshes" / f"hand_{name}.ply", process=False).vertices
+    inside_mesh = trimesh.proximity.signed_distance(pm, hv)  # + inside
+    sp = m["frames"][t]["surface_penetration"]
+    far = np.abs(inside_mesh) > cell
+    assert far.mean() > 0.5
+    assert abs(sp["hand_vertices_inside"] - int((inside_mesh > 0).sum())) <= int((~far).sum())
+    assert abs(sp["max_depth_mm"] - max(0.0, 1000.0 * inside_mesh.max())) <= 1000.0 * cell
+    assert m["mean"]["surface_penetration_max_mm"] == pytest.approx(np.mean([f["surface_penetration"]["max_depth_mm"] for f in m["frames"]]))
     d = m["deformation"]
     assert d["vs_gt"]["near"]["sim_rms_mm"] > 0.0  # the synthetic hand does dent the cheek
     assert np.isfinite(d["vs_sim"]["all"]["rms_mm"])

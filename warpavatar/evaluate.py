@@ -23,7 +23,12 @@ Per frame (and the mean over frames), written to ``metrics.json`` and ``report.m
 * **penetration**: :func:`warpavatar.ops.contact.interpenetration` of the hand the avatar was
   trained with (the tracked hand, ``export/meshes/hand_<name>.ply``) against the reconstructed
   face: hand vertices inside the face (winding number), their max / mean depth [mm], overlap
-  volume [mm³].
+  volume [mm³]. These are measured on the marching-cubes mesh, whose cells (``export
+  --resolution``, ~3.4 mm at the default 96) are coarser than the sub-millimetre penetrations
+  they are meant to show, so beside them:
+* **surface penetration**: the same hand vertices against the learned implicit surface itself,
+  ``HeadAvatar.deformed_sdf`` < 0 (no grid: the SDF is eikonal-regularised, so ≈ metres near the
+  surface): how many are inside and the deepest [mm].
 * **deformation**: the learned contact offsets B_N at the canonical head vertices (the head
   model's template + shape blend of the fit's shape), ``HeadAvatar.contact_offsets``, against
   (a) the PBD tissue simulator (:func:`warpavatar.prior.simulate_deformation`) re-run on that
@@ -73,6 +78,7 @@ HEADLINE_KEYS = [
     ("contact_chamfer_mm", "contact CD [mm]"),
     ("pressed_chamfer_mm", "pressed CD [mm]"),
     ("penetration_max_mm", "penetration max [mm]"),
+    ("surface_penetration_max_mm", "surface pen. max [mm]"),
     ("chamfer_mm", "CD [mm]"),
     ("fscore@5", "F5 [%]"),
     ("fscore@10", "F10 [%]"),
@@ -239,8 +245,13 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
                                       volume_samples=8192)
                 entry["penetration"] = {"hand_vertices_inside": ip.a_in_b_count, "max_depth_mm": ip.max_depth_mm,
                                         "mean_depth_mm": ip.mean_depth_mm, "volume_mm3": ip.volume_mm3}
+                with torch.no_grad():
+                    sdf_hand = avatar.deformed_sdf(torch.as_tensor(hv, dtype=torch.float32, device=device)[None],
+                                            data.batch([t], device, images=False))[0]
+                entry["surface_penetration"] = {"hand_vertices_inside": int((sdf_hand < 0).sum()),
+                                                "max_depth_mm": max(0.0, -1000.0 * float(sdf_hand.min()))}
             else:
-                entry["penetration"] = None
+                entry["penetration"] = entry["surface_penetration"] = None
             frames.append(entry)
         deformation = None
         if data.hand_vertices is not None:
@@ -254,6 +265,8 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
     mean["contact_normal_consistency"] = _mean([f["contact_region"]["normal_consistency"] if f["contact_region"] else None for f in frames])
     mean["pressed_chamfer_mm"] = _mean([f["pressed_region"]["chamfer_mm"] if f["pressed_region"] else None for f in frames])
     mean["penetration_max_mm"] = _mean([f["penetration"]["max_depth_mm"] if f["penetration"] else None for f in frames])
+    mean["surface_penetration_max_mm"] = _mean([f["surface_penetration"]["max_depth_mm"] if f["surface_penetration"] else None
+                                                for f in frames])
     mean["penetration_mean_mm"] = _mean([f["penetration"]["mean_depth_mm"] if f["penetration"] else None for f in frames])
     if deformation is not None:
         mean["deformation_vs_sim_rms_mm"] = deformation["vs_sim"]["near"]["rms_mm"] if "vs_sim" in deformation else None
@@ -299,14 +312,15 @@ def _report(metrics: dict, run: pathlib.Path, out: pathlib.Path, export: dict) -
         lines.append(f"| {label} | {_fmt(m.get(k))} |")
     lines += [f"| contact F5 [%] | {_fmt(m.get('contact_fscore@5'))} |", f"| contact NC [%] | {_fmt(m.get('contact_normal_consistency'))} |",
               f"| penetration mean [mm] | {_fmt(m.get('penetration_mean_mm'))} |", ""]
-    lines += ["## Per frame", "", "| frame | CD | F5 | F10 | NC | contact CD | contact verts | pressed CD | pressed verts | pen. max | hand verts inside |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines += ["## Per frame", "", "| frame | CD | F5 | F10 | NC | contact CD | contact verts | pressed CD | pressed verts | pen. max | hand verts inside "
+              "| surface pen. max | inside the surface |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for f in metrics["frames"]:
-        c, p, q = f["contact_region"], f["penetration"], f["pressed_region"]
+        c, p, q, sp = f["contact_region"], f["penetration"], f["pressed_region"], f["surface_penetration"]
         lines.append(f"| {f['frame']} | {_fmt(f['face']['chamfer_mm'])} | {_fmt(f['face']['fscore@5'])} | {_fmt(f['face']['fscore@10'])} | "
                      f"{_fmt(f['face']['normal_consistency'])} | {_fmt(c['chamfer_mm'] if c else None)} | {f['contact_region_vertices']} | "
                      f"{_fmt(q['chamfer_mm'] if q else None)} | {f['pressed_region_vertices']} | "
-                     f"{_fmt(p['max_depth_mm'] if p else None)} | {p['hand_vertices_inside'] if p else '–'} |")
+                     f"{_fmt(p['max_depth_mm'] if p else None)} | {p['hand_vertices_inside'] if p else '–'} | "
+                     f"{_fmt(sp['max_depth_mm'] if sp else None)} | {sp['hand_vertices_inside'] if sp else '–'} |")
     d = metrics.get("deformation")
     if d:
         lines += ["", "## Learned contact deformation B_N", "",
