@@ -147,13 +147,12 @@ class ChartSurface:
         self.max_edge = float(length.max()) if len(length) else 0.0
         self._charts: dict = {}
 
-    def chart(self, centre: int, radius: float, resolution: int, *, angle: float = 0.0, scale: float = 1.0) -> "ContactChart":
-        """The chart of half-width ``radius`` and ``resolution``² grid points at vertex
-        ``centre``, its axes turned by ``angle`` and its lengths divided by ``scale`` (see
-        :meth:`ContactChart.build`; cached per arguments)."""
-        key = (int(centre), float(radius), int(resolution), float(angle), float(scale))
+    def chart(self, centre: int, radius: float, resolution: int) -> "ContactChart":
+        """The chart of half-width ``radius`` [m] and ``resolution``² grid points at vertex
+        ``centre`` (cached per arguments)."""
+        key = (int(centre), float(radius), int(resolution))
         if key not in self._charts:
-            self._charts[key] = ContactChart.build(self, *key[:3], angle=key[3], scale=key[4])
+            self._charts[key] = ContactChart.build(self, *key)
         return self._charts[key]
 
 
@@ -310,26 +309,14 @@ class ContactChart:
     MAX_STRETCH = 3.0
 
     @classmethod
-    def build(cls, surface: ChartSurface, centre: int, radius: float, resolution: int, *, angle: float = 0.0,
-              scale: float = 1.0) -> "ContactChart":
-        """The chart at vertex ``centre``: half-width ``radius`` and ``resolution``² grid points
-        in chart units. ``angle`` [rad] turns the chart's axes about the centre's normal (t1 → cos·t1
-        + sin·t2: e.g. onto the hand's direction); ``scale`` divides the skin's lengths, so a
-        chart unit is ``scale`` metres of skin (e.g. the contact's size: a dent that grows with
-        the press reads the same in the chart). The defaults are the head-up, metric chart."""
+    def build(cls, surface: ChartSurface, centre: int, radius: float, resolution: int) -> "ContactChart":
         if not 0 <= centre < len(surface.vertices):
             raise ValueError(f"centre: expected a vertex id in [0, {len(surface.vertices)}), got {centre}")
-        if radius <= 0 or resolution < 2 or not scale > 0:
-            raise ValueError(f"radius, resolution, scale: expected > 0, >= 2 and > 0, got {radius}, {resolution}, {scale}")
+        if radius <= 0 or resolution < 2:
+            raise ValueError(f"radius, resolution: expected > 0 and >= 2, got {radius}, {resolution}")
         R, G = float(radius), int(resolution)
         # the square's corners are R·√2 away along the surface; graph distances run longer
-        ids, uv, frames = discrete_exponential_map(surface, centre, _GRAPH_OVER_GEODESIC * R * scale * np.sqrt(2.0) + 2.0 * surface.max_edge)
-        if angle:
-            c, s = np.cos(angle), np.sin(angle)
-            uv = uv @ np.array([[c, -s], [s, c]])  # coordinates along the turned axes
-            frames = frames.copy()
-            frames[:, 0], frames[:, 1] = c * frames[:, 0] + s * frames[:, 1], -s * frames[:, 0] + c * frames[:, 1]
-        uv = uv / scale
+        ids, uv, frames = discrete_exponential_map(surface, centre, _GRAPH_OVER_GEODESIC * R * np.sqrt(2.0) + 2.0 * surface.max_edge)
         V = len(surface.vertices)
         pos = np.full(V, -1, dtype=np.int64)
         pos[ids] = np.arange(len(ids))
@@ -345,7 +332,7 @@ class ContactChart:
         e_3d = np.linalg.norm(xyz[:, [1, 2, 0]] - xyz, axis=2)
         area = 0.5 * ((t_uv[:, 1, 0] - t_uv[:, 0, 0]) * (t_uv[:, 2, 1] - t_uv[:, 0, 1])
                       - (t_uv[:, 1, 1] - t_uv[:, 0, 1]) * (t_uv[:, 2, 0] - t_uv[:, 0, 0]))
-        keep = (np.all(e_uv * scale <= cls.MAX_STRETCH * e_3d + 1e-9, axis=1)) & (np.abs(area) > 1e-14 / scale**2)
+        keep = (np.all(e_uv <= cls.MAX_STRETCH * e_3d + 1e-9, axis=1)) & (np.abs(area) > 1e-14)
         tri, c, t_uv, area = tri[keep], c[keep], t_uv[keep], area[keep]
         # where faces overlap in uv (folds), the one settled first (nearest the centre) wins,
         # unfolded faces before folded ones
