@@ -124,7 +124,9 @@ class AvatarConfig:
             hand_depth=2,
             hand_frequencies=2,
             contact_latent=8,
-            contact_components=8,  # 4 could not form the demo's fingertip dent (docs/fit.md, "Prior per contact kind")
+            # 4 could not form the demo's fingertip dent; 8 reached 6.4 mm of its 8.2 (36 % error) and
+            # left 0.2-0.6 mm of the finger inside the face; 16: docs/fit.md, "Fit ablation"
+            contact_components=16,
             # N at 32 wide with 4 octaves kept 76 % error against the placed basis after its warm
             # start (64 wide, 6 octaves: 26 %), so B_N could not form a fingertip dent (docs/avatar.md)
             contact_width=64,
