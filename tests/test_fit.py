@@ -39,16 +39,16 @@ _CHART = {}  # the module's tiny chart prior file (fixture chart_prior_file): no
 
 @pytest.fixture(scope="module", autouse=True)
 def chart_prior_file(tmp_path_factory):
-    """A small chart prior built from analytic cheek dents on the procedural head (8 components,
-    3 cm, 15 x 15 grid); every fit of this module uses it unless told otherwise."""
+    """A small chart prior built from analytic cheek dents on the procedural head (16 components,
+    the tiny preset's count; 3 cm, 15 x 15 grid); every fit of this module uses it unless told otherwise."""
     from warpavatar.chart_prior import ChartSurface, build_chart_prior
     from warpavatar.train import build_models
 
     head = build_models("right")[0]
     surface = ChartSurface(head.v_template.numpy(), head.faces.numpy())
-    events, centres = _dent_events(head, 12, seed=3)
+    events, centres = _dent_events(head, 20, seed=3)
     path = tmp_path_factory.mktemp("chart") / "chart.npz"
-    build_chart_prior(events, centres, surface, n_components=8, radius=0.03, resolution=15, source="test dents").save(path)
+    build_chart_prior(events, centres, surface, n_components=16, radius=0.03, resolution=15, source="test dents").save(path)
     _CHART["path"] = str(path)
     yield path
     _CHART.clear()
@@ -565,8 +565,8 @@ def test_contact_gate_and_the_prior_of_the_contact_kind(seq_dir, tmp_path):
     pooled = tmp_path / "c.npz"
     shutil.copy(_CHART["path"], pooled)
     surface = ChartSurface(head.v_template.numpy(), head.faces.numpy())
-    events, centres = _dent_events(head, 12, seed=5)
-    build_chart_prior(events, centres, surface, n_components=8, radius=0.03, resolution=15, source="index dents").save(tmp_path / "c_index_poke.npz")
+    events, centres = _dent_events(head, 20, seed=5)
+    build_chart_prior(events, centres, surface, n_components=16, radius=0.03, resolution=15, source="index dents").save(tmp_path / "c_index_poke.npz")
     tr = Trainer(data, _config(prior_path=str(pooled)), tmp_path / "auto", head=head)
     info = tr.avatar.prior_info
     assert info["contact_kind_used"] == "index_poke" and info["source"] == str(tmp_path / "c_index_poke.npz")
