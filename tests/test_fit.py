@@ -402,8 +402,8 @@ def test_eval_matches_mesh_metrics_and_report_pictures(seq_dir, exported):
     assert m["mean"]["pressed_chamfer_mm"] == pytest.approx(np.mean([f["pressed_region"]["chamfer_mm"] for f in m["frames"][1:]]))
     assert m["frames"][t]["penetration"]["max_depth_mm"] >= 0.0
     # surface penetration (the implicit surface at the hand vertices) against the exported mesh of
-    # that surface, by trimesh: they agree on every hand vertex farther than one grid cell from
-    # the mesh, and on the deepest penetration within a cell
+    # that surface, by trimesh: the counts of hand vertices inside differ by at most those within
+    # one grid cell of the mesh, the deepest penetrations by at most a cell
     cell = json.loads((out / "export" / "export.json").read_text())["frames"][t]["spacing_mm"] / 1000.0
     hv = trimesh.load(out / "export" / "meshes" / f"hand_{name}.ply", process=False).vertices
     inside_mesh = trimesh.proximity.signed_distance(pm, hv)  # + inside

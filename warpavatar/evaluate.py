@@ -247,7 +247,7 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
                                         "mean_depth_mm": ip.mean_depth_mm, "volume_mm3": ip.volume_mm3}
                 with torch.no_grad():
                     sdf_hand = avatar.deformed_sdf(torch.as_tensor(hv, dtype=torch.float32, device=device)[None],
-                                            data.batch([t], device, images=False))[0]
+                                                   data.batch([t], device, images=False))[0]
                 entry["surface_penetration"] = {"hand_vertices_inside": int((sdf_hand < 0).sum()),
                                                 "max_depth_mm": max(0.0, -1000.0 * float(sdf_hand.min()))}
             else:
