@@ -107,6 +107,18 @@ def test_contact_violation_loss():
     torch.testing.assert_close(f.grad, torch.tensor([0.0, -0.25, 0.0, -0.25]))
 
 
+def test_contact_violation_loss_margin():
+    # with a clearance m the loss is mean(max(0, m - f)): points closer than m to the surface
+    # (0.5 here is not) count too, each pulled outward with slope -1/n
+    f = torch.tensor([0.5, -0.2, 0.0, 0.05], requires_grad=True)
+    loss = contact_violation_loss(f, margin=0.1)
+    assert math.isclose(loss.item(), (0.3 + 0.1 + 0.05) / 4, rel_tol=1e-6)
+    loss.backward()
+    torch.testing.assert_close(f.grad, torch.tensor([0.0, -0.25, -0.25, -0.25]))
+    with pytest.raises(ValueError, match="margin"):
+        contact_violation_loss(f, margin=-0.1)
+
+
 # ---------------------------------------------------------------------------------------------
 # interpenetration: icospheres against the analytic sphere-sphere lens
 

@@ -68,7 +68,11 @@ class AvatarConfig:
     lambda_contact_basis: float = 10000.0  # L_lbs: contact blendshapes N vs the PCA prior basis
     lbs_samples: int = 1024  # head-mesh surface samples per frame for L_lbs (and L_reg)
     lbs_jitter: float = 0.002  # std [m] of the normal jitter of those samples (points near the mesh)
-    contact_weight: float = 1000.0  # L_contact = mean relu(-sdf) at hand-surface samples
+    contact_weight: float = 1000.0  # L_contact = mean relu(contact_margin - sdf) at hand-surface samples
+    # [m] clearance L_contact asks of the face from the hand (0: the paper's relu(-sdf)). Why:
+    # with 0 the loss stops at the hand's surface, where a dent of the prior's few components
+    # that matches the finger only on average leaves parts of it a few tenths of a mm inside
+    contact_margin: float = 0.0
     contact_samples: int = 1024  # hand-surface samples per frame for L_contact
     # candidates per kept L_contact sample: the hand surface is drawn contact_candidates x
     # contact_samples times, the face SDF evaluated there without gradients, and the
@@ -146,5 +150,8 @@ class AvatarConfig:
             # never undid it (dent 15 mm vs the gt's 8 mm; docs/fit.md)
             contact_learning_rate=1e-3,
             coefficient_prior_weight=0.1,  # measured on the tiny preset only (docs/fit.md, "Coefficient prior")
+            # 0 left 0.16-0.63 mm of the finger inside the exported face at some seeds; 1 mm
+            # removed it and lowered the contact CD (docs/fit.md, "Contact margin"; tiny preset only)
+            contact_margin=0.001,
         )
         return replace(base, **overrides)

@@ -59,9 +59,10 @@ def lbs_loss(pred: dict, target: dict, *, lambda_expression: float, lambda_pose:
     return out
 
 
-def contact_loss(face_sdf_at_hand: torch.Tensor) -> torch.Tensor:
-    """mean relu(−f) of the face SDF at hand-surface samples: the face must not occupy the hand."""
-    return contact_violation_loss(face_sdf_at_hand)
+def contact_loss(face_sdf_at_hand: torch.Tensor, margin: float = 0.0) -> torch.Tensor:
+    """mean relu(margin − f) of the face SDF at hand-surface samples: the face must not occupy
+    the hand (and, with a margin, keep that clearance from it)."""
+    return contact_violation_loss(face_sdf_at_hand, margin)
 
 
 def contact_regulariser(contact_offsets: torch.Tensor, outside: torch.Tensor) -> torch.Tensor:

@@ -496,7 +496,8 @@ class HeadAvatar(nn.Module):
 
     def contact_terms(self, frame: FrameBatch | FrameState, *, face_points: torch.Tensor | None = None, generator=None):
         """(L_contact, L_reg), both depending on the trainable parameters only through the
-        contact deformer. L_contact = mean relu(−f_d) (normalised units) at hand-surface samples;
+        contact deformer. L_contact = mean relu(m − f_d) (normalised units; m = ``contact_margin``,
+        0 in the paper) at hand-surface samples;
         L_reg = mean |B_N| (normalised) at ``face_points`` [B, N, 3] (default: head-mesh samples)
         outside the hand (hand SDF > ``reg_margin``). Both 0 without a hand in the frame
         (L_reg then covers all face samples)."""
@@ -515,7 +516,7 @@ class HeadAvatar(nn.Module):
                 outside = self.hand.sdf(face_points, hand_verts.float()) > cfg.reg_margin
             hand_pts = self.contact_samples(state, generator=generator)
             f_hand, _, _ = self._deformed_sdf_normalised(hand_pts, state, contact_only=True)
-            contact = L.contact_loss(f_hand)
+            contact = L.contact_loss(f_hand, cfg.contact_margin / float(self.norm_radius))
         reg = L.contact_regulariser(c["B_N"], outside)
         return contact, reg
 

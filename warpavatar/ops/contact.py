@@ -5,7 +5,7 @@
   vertices (integer indices, no gradient); the squared distances are recomputed in torch from
   the gathered vertices, so the gradient reaches both hand points and face vertices through
   torch's own autograd (no custom backward needed: the neighbour choice is piecewise constant).
-* :func:`contact_violation_loss` — avatar training's contact loss, mean(max(0, −f)).
+* :func:`contact_violation_loss` — avatar training's contact loss, mean(max(0, margin − f)).
 * :func:`interpenetration` — evaluation: vertices of one mesh inside the other, their depths,
   and the overlap volume, by winding-number inside tests in Warp.
 """
@@ -132,19 +132,22 @@ def _region_knn(points, vertices, region, k):
 # contact violation
 
 
-def contact_violation_loss(field_values: torch.Tensor) -> torch.Tensor:
-    """Avatar contact loss: ``mean(max(0, −f))`` over field values f at hand-surface samples.
+def contact_violation_loss(field_values: torch.Tensor, margin: float = 0.0) -> torch.Tensor:
+    """Avatar contact loss: ``mean(max(0, margin − f))`` over field values f at hand-surface samples.
 
     field_values: any shape, the face field (an SDF/occupancy-style network output whose
     negative values mean the face occupies the point; the caller shifts occupancy so that the
-    surface is at 0) at points sampled on the hand surface. Returns a scalar.
+    surface is at 0) at points sampled on the hand surface. margin: the clearance (same units as
+    f, >= 0) the face must keep from the hand; 0 is the paper's loss. Returns a scalar.
 
     Pure torch on purpose: one elementwise clamp and a mean on a network output that is already
     a torch tensor; a Warp kernel would only add a copy and a custom backward.
     """
     if field_values.numel() == 0:
         raise ValueError("field_values: expected at least one value, got an empty tensor")
-    return torch.relu(-field_values).mean()
+    if not margin >= 0.0:
+        raise ValueError(f"margin: expected >= 0, got {margin}")
+    return torch.relu(margin - field_values).mean()
 
 
 # ---------------------------------------------------------------------------------------------
