@@ -1,6 +1,7 @@
 """Head avatar core: networks, ray marching + implicit differentiation, deformation, losses."""
 
 import copy
+import dataclasses
 import math
 
 import pytest
@@ -364,7 +365,8 @@ def test_contact_samples_find_a_small_penetration(head):
     """Regression: uniform hand samples mostly missed a fingertip-sized penetration, so L_contact
     was 0 on most steps while L_reg shrank B_N on every step (B_N stayed ~0 in fits)."""
     torch.manual_seed(0)
-    cfg = AvatarConfig.tiny(contact_samples=64)
+    # the paper's loss (no clearance): the regression is about which samples see the penetration
+    cfg = AvatarConfig.tiny(contact_samples=64, contact_margin=0.0)
     av = HeadAvatar(head, cfg)
     verts, faces = _fingertip_hand(av, _frame(head, _camera(), image=False))
     av.hand = HandAvatar(faces, verts, cfg)
@@ -400,6 +402,26 @@ def test_contact_samples_find_a_small_penetration(head):
     last, _ = av.contact_terms(state, generator=torch.Generator().manual_seed(0))
     assert first > 0 and float(last.detach()) < 0.5 * first
     assert float(av.contact_offsets(tip_canonical, state).detach().norm()) > 3 * bn0
+
+
+def test_contact_margin_adds_at_most_the_clearance(head):
+    """L_contact with a clearance m: the kept samples do not depend on m, and per sample
+    relu(m - f) - relu(-f) lies in [0, m], so L(m) - L(0) does too (normalised units); it is
+    strictly positive where the hand's surface comes within m of the face."""
+    torch.manual_seed(0)
+    cfg = AvatarConfig.tiny(contact_samples=64, contact_margin=0.0)
+    av = HeadAvatar(head, cfg)
+    verts, faces = _fingertip_hand(av, _frame(head, _camera(), image=False))
+    av.hand = HandAvatar(faces, verts, cfg)
+    state = av.prepare(_frame(head, _camera(), hand_vertices=verts, image=False))
+    losses = {}
+    for margin in (0.0, 0.001):
+        av.config = dataclasses.replace(cfg, contact_margin=margin)
+        with torch.no_grad():
+            losses[margin] = float(av.contact_terms(state, generator=torch.Generator().manual_seed(3))[0])
+    gap = 0.001 / float(av.norm_radius)
+    assert losses[0.0] > 0
+    assert 0 < losses[0.001] - losses[0.0] <= gap * (1 + 1e-5)
 
 
 def test_contact_attachment_is_the_depth_of_the_pressed_patch(head):
