@@ -150,8 +150,9 @@ class AvatarConfig:
             # never undid it (dent 15 mm vs the gt's 8 mm; docs/fit.md)
             contact_learning_rate=1e-3,
             coefficient_prior_weight=0.1,  # measured on the tiny preset only (docs/fit.md, "Coefficient prior")
-            # 0 left 0.16-0.63 mm of the finger inside the exported face at some seeds; 1 mm
-            # removed it and lowered the contact CD (docs/fit.md, "Contact margin"; tiny preset only)
+            # 0 left 0.17-0.63 mm of the finger inside the exported face (0.25 mm inside the learned
+            # surface at one of three seeds); 1 mm left none inside the learned surface (0.16 mm on
+            # the mesh at one seed) and lowered the contact CD (docs/fit.md, "Contact margin")
             contact_margin=0.001,
         )
         return replace(base, **overrides)
