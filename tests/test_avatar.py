@@ -17,6 +17,7 @@ from warpavatar.avatar import (
     HandAvatar,
     HeadAvatar,
     PositionalEncoding,
+    RayBatch,
     implicit_surface_points,
     inverse_deform,
     march_rays,
@@ -321,6 +322,29 @@ def test_hand_in_front_takes_the_pixel(head):
     behind, _ = _sphere_hand([0.0, -0.02, -0.35], 0.02)
     out2 = av.render_rays(_frame(head, cam, hand_vertices=behind, image=False), rays)
     assert (out2["label"][0][out2["face_hit"][0]] == LABEL_FACE).all()
+
+
+def test_two_frames_render_as_each_alone(head):
+    """Regression (FitConfig.frames_per_step > 1 crashed): a batch of two frames (different
+    scales, so per-frame factors must broadcast per frame) renders each frame as it renders alone."""
+    torch.manual_seed(0)
+    cfg = AvatarConfig.tiny(march_steps=12)
+    cam = _camera(size=12)
+    verts, faces = _sphere_hand([0.0, -0.02, 0.35], 0.02)
+    av = HeadAvatar(head, cfg, hand=HandAvatar(faces, verts, cfg))
+    one = _frame(head, cam, hand_vertices=verts, image=False)
+    scales = torch.tensor([1.0, 1.08])
+    both = FrameBatch(frame_index=torch.zeros(2, dtype=torch.long), cameras=[cam, cam], pose=torch.zeros(2, 15),
+                      expression=torch.zeros(2, 10), hand_vertices=verts[None].expand(2, -1, -1), scale=scales)
+    rays = sample_rays(both)
+    out = av.render_rays(both, rays)
+    for b in range(2):
+        single = dataclasses.replace(one, scale=scales[b : b + 1])
+        ref = av.render_rays(single, RayBatch(rays.pixels[b : b + 1], rays.origins[b : b + 1], rays.directions[b : b + 1]))
+        assert torch.equal(out["label"][b], ref["label"][0])
+        assert out["face_hit"][b].any()
+        torch.testing.assert_close(out["face_points"][b], ref["face_points"][0], atol=1e-5, rtol=0)
+        torch.testing.assert_close(out["rgb"][b], ref["rgb"][0], atol=1e-5, rtol=0)
 
 
 def test_losses_and_backward_on_device(head, device):

@@ -362,7 +362,8 @@ class HeadAvatar(nn.Module):
             f0, _, _ = self._deformed_sdf_normalised(x0, state, contact_frozen=frozen)
             (g0,) = torch.autograd.grad(f0.sum(), x0, retain_graph=True)
         hit = march.hit
-        x = implicit_surface_points(x0, d, f0 * world, g0 * world)
+        # world [B, 1] scales f [B, R]; the gradients [B, R, 3] need it as [B, 1, 1]
+        x = implicit_surface_points(x0, d, f0 * world, g0 * world[..., None])
         x = torch.where(hit[..., None], x, x0.detach())
         with torch.enable_grad():
             c = self.canonicalize(x, state, contact_frozen=frozen)
