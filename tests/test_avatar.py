@@ -25,6 +25,7 @@ from warpavatar.avatar import (
     sample_rays,
 )
 from warpavatar.camera import PinholeCamera
+from warpavatar.errors import UserError
 from warpavatar.models.procedural_head import build_procedural_head
 from warpavatar.ops.lbs import skin_points
 from warpavatar.ops.raycast import render
@@ -446,6 +447,19 @@ def test_contact_margin_adds_at_most_the_clearance(head):
     gap = 0.001 / float(av.norm_radius)
     assert losses[0.0] > 0
     assert 0 < losses[0.001] - losses[0.0] <= gap * (1 + 1e-5)
+
+
+@pytest.mark.parametrize(
+    "field, value, expected",
+    [("contact_margin", -0.001, "a number >= 0"), ("rays_per_frame", 0, "an integer >= 1"), ("march_steps", 2.5, "an integer >= 1"),
+     ("learning_rate", float("nan"), "a number > 0"), ("contact_learning_rate", 0.0, "None or a number > 0"),
+     ("secant_steps", -1, "an integer >= 0")],
+)
+def test_avatar_config_names_the_bad_field(field, value, expected):
+    with pytest.raises(UserError, match=rf"^AvatarConfig\.{field}: expected {expected}, got "):
+        AvatarConfig.tiny(**{field: value})
+    with pytest.raises(UserError, match=rf"^AvatarConfig\.{field}: "):
+        AvatarConfig.full(**{field: value})
 
 
 def test_contact_attachment_is_the_depth_of_the_pressed_patch(head):

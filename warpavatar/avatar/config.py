@@ -11,7 +11,26 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+from ..errors import UserError
+
 __all__ = ["AvatarConfig"]
+
+# field-name checks of AvatarConfig.__post_init__ (a bad value would otherwise fail deep inside a
+# network's constructor or, for a weight or margin, only at the first training step)
+_POSITIVE_INTS = (
+    "geometry_width", "geometry_depth", "geometry_feature", "deformer_width", "deformer_depth", "render_width",
+    "render_depth", "hand_width", "hand_depth", "contact_latent", "contact_components", "contact_width",
+    "contact_depth", "coefficient_width", "rays_per_frame", "march_steps", "chunk_size", "lbs_samples",
+    "contact_samples", "contact_candidates", "eikonal_samples", "latent_count",
+)
+_NON_NEGATIVE_INTS = ("geometry_frequencies", "deformer_frequencies", "render_frequencies", "hand_frequencies",
+                      "contact_frequencies", "secant_steps")
+_POSITIVE_FLOATS = ("softplus_beta", "bound_margin", "bound_scale", "mask_alpha", "learning_rate")
+_NON_NEGATIVE_FLOATS = (
+    "rgb_weight", "mask_weight", "lbs_weight", "lambda_expression", "lambda_pose", "lambda_skinning",
+    "lambda_contact_basis", "lbs_jitter", "contact_weight", "contact_margin", "reg_weight", "reg_margin",
+    "attach_weight", "coefficient_prior_weight", "eikonal_weight",
+)
 
 
 @dataclass
@@ -104,6 +123,31 @@ class AvatarConfig:
     latent_count: int = 1  # frames of the sequence (rows of the contact latent table)
 
     extra: dict = field(default_factory=dict)  # free-form notes kept with checkpoints
+
+    def __post_init__(self):
+        def bad(name, expected):
+            raise UserError(f"AvatarConfig.{name}: expected {expected}, got {getattr(self, name)!r}")
+
+        def is_int(v):
+            return isinstance(v, int) and not isinstance(v, bool)
+
+        for name in _POSITIVE_INTS:
+            if not is_int(getattr(self, name)) or getattr(self, name) < 1:
+                bad(name, "an integer >= 1")
+        for name in _NON_NEGATIVE_INTS:
+            if not is_int(getattr(self, name)) or getattr(self, name) < 0:
+                bad(name, "an integer >= 0")
+        for name in _POSITIVE_FLOATS:
+            if not getattr(self, name) > 0:  # also refuses NaN
+                bad(name, "a number > 0")
+        for name in _NON_NEGATIVE_FLOATS:
+            if not getattr(self, name) >= 0:
+                bad(name, "a number >= 0")
+        for name in ("init_radius", "contact_learning_rate"):
+            if getattr(self, name) is not None and not getattr(self, name) > 0:
+                bad(name, "None or a number > 0")
+        if self.expression_count is not None and (not is_int(self.expression_count) or self.expression_count < 0):
+            bad("expression_count", "None or an integer >= 0")
 
     @classmethod
     def full(cls, **overrides) -> "AvatarConfig":

@@ -321,8 +321,13 @@ class HeadAvatar(nn.Module):
         (chunked; differentiable when grad mode is on). For marching-cubes export per frame.
         ``with_contact`` False: without the contact deformation B_N (the head as if untouched)."""
         state = self.prepare(frame)
-        world = (state.scale * self.norm_radius)[:, None]
+        world = self._metres_per_unit(state)
         return self._chunked(lambda p: self._deformed_sdf_normalised(p, state, with_contact=with_contact)[0] * world, points_d)
+
+    def _metres_per_unit(self, state: FrameState) -> torch.Tensor:
+        """[B, 1]: metres per normalised SDF unit in each frame's world (the frame's scale times
+        the normalisation radius); multiplies SDF values [B, N]."""
+        return (state.scale * self.norm_radius)[:, None]
 
     def canonical_sdf(self, points_c: torch.Tensor) -> torch.Tensor:
         """Signed distance [m] of the canonical surface at canonical points [..., 3]."""
@@ -351,7 +356,7 @@ class HeadAvatar(nn.Module):
         cfg = self.config
         o, d = rays.origins.float(), rays.directions.float()
         near, far = ray_sphere_interval(o, d, state.center, state.radius)
-        world = (state.scale * self.norm_radius)[:, None]
+        world = self._metres_per_unit(state)
         march = march_rays(
             lambda p: self._chunked(lambda q: self._deformed_sdf_normalised(q, state)[0] * world, p),
             o, d, near, far, steps=cfg.march_steps, secant_steps=cfg.secant_steps,
