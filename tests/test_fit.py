@@ -413,6 +413,21 @@ def test_eval_matches_mesh_metrics_and_report_pictures(seq_dir, exported):
     assert abs(sp["hand_vertices_inside"] - int((inside_mesh > 0).sum())) <= int((~far).sum())
     assert abs(sp["max_depth_mm"] - max(0.0, 1000.0 * inside_mesh.max())) <= 1000.0 * cell
     assert m["mean"]["surface_penetration_max_mm"] == pytest.approx(np.mean([f["surface_penetration"]["max_depth_mm"] for f in m["frames"]]))
+    # template baseline: the head model posed at the run's parameters (torch skinning, the reference
+    # path) against the same gt, by mesh_metrics directly
+    from warpavatar.train import FrameData
+
+    data = FrameData.load(out / "frames.npz")
+    sl = slice(t, t + 1)
+    posed = head(shape=data.shape[sl, : head.shape_count].float(), expression=data.expression[sl, : head.expression_count].float(),
+                 pose=data.pose[sl].float(), translation=data.translation[sl].float(), scale=data.scale[sl].float(), skinning="torch")
+    gen = torch.Generator().manual_seed(EVAL_SEED + t)
+    ref_t = mesh_metrics(posed.vertices[0].float(), head.faces.long(), gv, torch.as_tensor(gt.face_faces, dtype=torch.long), samples=3000,
+                         region_gt=fmask, generator=gen)
+    assert m["frames"][t]["template"]["face"]["chamfer_mm"] == pytest.approx(ref_t["chamfer_mm"], rel=1e-4)
+    assert m["frames"][0]["template"]["pressed_region"] is None
+    assert m["mean"]["template_chamfer_mm"] == pytest.approx(np.mean([f["template"]["face"]["chamfer_mm"] for f in m["frames"]]))
+    assert 0.0 < m["mean"]["template_pressed_chamfer_mm"] < float("inf")
     d = m["deformation"]
     assert d["vs_gt"]["near"]["sim_rms_mm"] > 0.0  # the synthetic hand does dent the cheek
     assert np.isfinite(d["vs_sim"]["all"]["rms_mm"])

@@ -238,6 +238,15 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
             entry["pressed_region_vertices"] = int(pressed.sum())
             entry["pressed_region"] = (frame_mesh_metrics(pv, pf, gv, gt_faces, pressed, samples=samples, seed=EVAL_SEED + t)
                                        if int(pressed.sum()) >= 3 else None)
+            # the template baseline: the posed head model at the fit's parameters (what the template
+            # anchor pulls the surface towards; no learned geometry, no dent), on the same regions
+            with torch.no_grad():
+                tv = avatar.prepare(data.batch([t], device, images=False)).head_vertices[0].cpu()
+            entry["template"] = {"face": frame_mesh_metrics(tv, head.faces, gv, gt_faces, face_mask, samples=samples, seed=EVAL_SEED + t),
+                                 "contact_region": (frame_mesh_metrics(tv, head.faces, gv, gt_faces, region, samples=samples, seed=EVAL_SEED + t)
+                                                    if int(region.sum()) >= 3 else None),
+                                 "pressed_region": (frame_mesh_metrics(tv, head.faces, gv, gt_faces, pressed, samples=samples, seed=EVAL_SEED + t)
+                                                    if int(pressed.sum()) >= 3 else None)}  # fmt: skip
             hand_path = export_dir / "meshes" / f"hand_{name}.ply"
             if hand_path.exists():
                 hv, hf = _load_ply(hand_path)
@@ -267,6 +276,9 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
     mean["penetration_max_mm"] = _mean([f["penetration"]["max_depth_mm"] if f["penetration"] else None for f in frames])
     mean["surface_penetration_max_mm"] = _mean([f["surface_penetration"]["max_depth_mm"] if f["surface_penetration"] else None
                                                 for f in frames])
+    for key, region in (("template_chamfer_mm", "face"), ("template_contact_chamfer_mm", "contact_region"),
+                        ("template_pressed_chamfer_mm", "pressed_region")):
+        mean[key] = _mean([f["template"][region]["chamfer_mm"] if f["template"][region] else None for f in frames])
     mean["penetration_mean_mm"] = _mean([f["penetration"]["mean_depth_mm"] if f["penetration"] else None for f in frames])
     if deformation is not None:
         mean["deformation_vs_sim_rms_mm"] = deformation["vs_sim"]["near"]["rms_mm"] if "vs_sim" in deformation else None
@@ -312,6 +324,10 @@ def _report(metrics: dict, run: pathlib.Path, out: pathlib.Path, export: dict) -
         lines.append(f"| {label} | {_fmt(m.get(k))} |")
     lines += [f"| contact F5 [%] | {_fmt(m.get('contact_fscore@5'))} |", f"| contact NC [%] | {_fmt(m.get('contact_normal_consistency'))} |",
               f"| penetration mean [mm] | {_fmt(m.get('penetration_mean_mm'))} |", ""]
+    if m.get("template_chamfer_mm") is not None:
+        lines += ["Template baseline (the posed head model at the fit's parameters: no learned geometry, no dent): "
+                  f"CD {_fmt(m['template_chamfer_mm'])} mm, contact CD {_fmt(m.get('template_contact_chamfer_mm'))} mm, "
+                  f"pressed CD {_fmt(m.get('template_pressed_chamfer_mm'))} mm.", ""]
     lines += ["## Per frame", "", "| frame | CD | F5 | F10 | NC | contact CD | contact verts | pressed CD | pressed verts | pen. max | hand verts inside "
               "| surface pen. max | inside the surface |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for f in metrics["frames"]:
