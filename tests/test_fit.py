@@ -58,7 +58,7 @@ def _config(**kw):
     from warpavatar.train import FitConfig
 
     base = dict(iterations=6, checkpoint_every=3, image_every=3, validation_size=24, progress=False, avatar_overrides=SMALL,
-                prior_kind="chart", prior_path=_CHART.get("path"), prior_warmup=0)
+                prior_kind="chart", prior_path=_CHART.get("path"), prior_warmup=0, geometry_warmup=0)
     base.update(kw)
     return FitConfig.tiny(**base)
 
@@ -462,6 +462,47 @@ def test_cli_malformed_inputs_are_one_line_errors(seq_dir, fitted, tmp_path):
     r = _cli("fit", str(seq_dir), "--out", str(tmp_path / "y"), "--prior-path", str(tmp_path / "no_prior.npz"))
     lines = [ln for ln in r.stderr.strip().splitlines() if "Warp CUDA warning" not in ln]
     assert r.returncode == 2 and len(lines) == 1 and "--prior-path" in lines[0] and "no_prior.npz" in lines[0], r.stderr
+
+
+def test_geometry_warm_start_fits_the_template_sdf(seq_dir, tmp_path):
+    """The geometry warm start moves the canonical SDF from the initial sphere onto the canonical
+    template: the reported mean |f| at the template's vertices is recomputed here and far below the
+    sphere's; near the surface its sign agrees with trimesh's signed distance to the template; only
+    the geometry network moves."""
+    import trimesh
+
+    from warpavatar.train import Trainer, build_models, canonical_template, frame_data_from_params, resolve_params
+
+    seq = load_sequence(seq_dir)
+    head, hand = build_models("right")
+    data = frame_data_from_params(seq, resolve_params(seq, "ground_truth"), head, hand)
+    canon = canonical_template(head, data, "cpu")
+    ref = head.v_template + torch.einsum("vkc,c->vk", head.shapedirs[:, :, : data.shape.shape[1]], data.shape[0])
+    assert torch.allclose(canon, ref.float())
+
+    def abs_sdf_mm(avatar):
+        with torch.no_grad():
+            return 1000.0 * float(avatar.geometry.sdf(avatar.normalise(canon)).abs().mean()) * float(avatar.norm_radius)
+
+    cold = Trainer(data, _config(), tmp_path / "cold", head=head)
+    assert cold.geometry_warmup_info is None
+    warm = Trainer(data, _config(geometry_warmup=300), tmp_path / "warm", head=head)
+    info = warm.geometry_warmup_info
+    assert info["steps"] == 300 and info["template_abs_sdf_mm"] == pytest.approx(abs_sdf_mm(warm.avatar), rel=1e-5)
+    assert info["template_abs_sdf_mm"] < 0.25 * abs_sdf_mm(cold.avatar)
+    # sign near the surface against trimesh (points 3-10 mm from the template, where the sign is clear)
+    mesh = trimesh.Trimesh(canon.numpy(), head.faces.numpy(), process=False)
+    g = np.random.default_rng(0)
+    pts = mesh.sample(4000, seed=0) + g.normal(scale=0.008, size=(4000, 3))
+    sd = trimesh.proximity.signed_distance(mesh, pts)  # + inside
+    keep = (np.abs(sd) > 0.003) & (np.abs(sd) < 0.01)
+    with torch.no_grad():
+        f = warm.avatar.geometry.sdf(warm.avatar.normalise(torch.as_tensor(pts[keep], dtype=torch.float32))).numpy()
+    assert keep.sum() > 1000 and np.mean(np.sign(f) == -np.sign(sd[keep])) > 0.95
+    # only the geometry network moved
+    for (name, a), (_, b) in zip(cold.avatar.state_dict().items(), warm.avatar.state_dict().items()):
+        if not name.startswith("geometry."):
+            assert torch.equal(a, b), name
 
 
 def test_warm_start_fits_the_blend_shapes_to_the_prior(seq_dir, tmp_path):

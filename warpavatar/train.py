@@ -113,6 +113,13 @@ class FitConfig:
     # approached it there only slowly from the L_lbs samples; see docs/fit.md
     prior_warmup: int = 0
     prior_warmup_samples: int = 256  # head-model vertices per warm-start step (half on the basis's support)
+    # steps of a warm start fitting the canonical SDF to the signed distance of the head model's
+    # canonical template (0: off; the geometry then starts as the IDR sphere). Why: from the sphere
+    # the tiny fit filled the eye sockets at some seeds (gt eye vertices 6-9 mm inside the fitted
+    # surface, CD 1.9-3.0 mm where other seeds reach 1.1; docs/fit.md, "Geometry warm start")
+    geometry_warmup: int = 0
+    geometry_warmup_samples: int = 1024  # points per warm-start step: half near the template surface, half in the unit ball
+    geometry_warmup_jitter: float = 0.01  # [m] std of the near-surface points' offsets from the template surface
     # the contact deformer (latents, φ, N) is frozen for this fraction of the iterations (0: off).
     # Why: L_contact fires from step 1 against the initial sphere-like geometry, so B_N dug a
     # 13 mm dent in the first 250 steps that only the slow L_reg pull undid later (docs/fit.md)
@@ -131,7 +138,11 @@ class FitConfig:
     @classmethod
     def tiny(cls, **overrides) -> "FitConfig":
         """CPU preset: the tiny avatar, 1000 steps of one frame (~2-4 min on a 2-core CPU at 64 px)."""
-        return dataclasses.replace(cls(preset="tiny", iterations=1000, checkpoint_every=250, image_every=250, prior_warmup=1000), **overrides)
+        # anchor 5 (not 1) and the geometry warm start: with either alone the tiny fit still filled the
+        # eye sockets at some seeds, or left more error in the contact region (docs/fit.md, "Geometry warm start")
+        base = cls(preset="tiny", iterations=1000, checkpoint_every=250, image_every=250, prior_warmup=1000, geometry_warmup=1000,
+                   anchor_weight=5.0)
+        return dataclasses.replace(base, **overrides)
 
     @classmethod
     def full(cls, **overrides) -> "FitConfig":
@@ -599,6 +610,58 @@ def build_avatar(config: FitConfig, frame_count: int, head, hand_faces, hand_can
     return avatar.to(config.device)
 
 
+def canonical_template(head, data: "FrameData", device) -> torch.Tensor:
+    """[V, 3] m: the head model's template plus the shape blend of the fit's (first frame's) shape:
+    the canonical head the warm starts fit to."""
+    with torch.no_grad():
+        shape = data.shape[0, : head.shape_count].to(device).float()
+        return (head.v_template.to(device).float() + torch.einsum("vkc,c->vk", head.shapedirs[:, :, : shape.shape[0]].to(device).float(), shape))
+
+
+def warm_start_geometry(avatar, data: "FrameData", *, steps: int, samples: int = 1024, jitter: float = 0.01, seed: int = 0) -> dict:
+    """Fit the canonical geometry network's SDF to the signed distance of the canonical template
+    (:func:`canonical_template`; Warp mesh SDF, winding-number sign) before the fit: ``steps``
+    Adam steps (the avatar's learning rate) of mean |f(u) − sdf(x)/ρ| over ``samples`` points per
+    step, half on the template's surface offset by N(0, ``jitter``²) per axis, half uniform in the
+    normalisation ball. Only the geometry network moves. Seeded by ``seed`` with its own
+    generator, so the fit's random draws are unchanged.
+
+    Returns {"steps", "template_abs_sdf_mm" (mean |f| [mm] at the template's vertices after the
+    warm start: 0 where its zero level set passes through them), "seconds"}."""
+    from .ops.mesh_sdf import MeshSequence, mesh_sdf
+    from .ops.sampling import interpolate_surface, sample_surface
+
+    head = avatar.head_model
+    dev = avatar.center.device
+    canon = canonical_template(head, data, dev)
+    faces = head.faces.to(dev).long()
+    meshes = MeshSequence(canon, faces)
+    rho = float(avatar.norm_radius)
+    net = avatar.geometry
+    opt = torch.optim.Adam(net.parameters(), lr=avatar.config.learning_rate)
+    gen = torch.Generator(device="cpu")
+    gen.manual_seed(int(seed) + 104729)
+    near = samples // 2
+    t0 = time.perf_counter()
+    for _ in range(int(steps)):
+        with torch.no_grad():
+            face_ids, bary = sample_surface(canon.cpu(), faces.cpu(), near, generator=gen)
+            p = interpolate_surface(canon, faces, face_ids.to(dev), bary.to(dev))
+            p = p + (torch.randn((near, 3), generator=gen) * jitter).to(dev)
+            # uniform in the unit ball: a direction times radius r = U^(1/3)
+            d = torch.nn.functional.normalize(torch.randn((samples - near, 3), generator=gen), dim=-1)
+            u = d * torch.rand((samples - near, 1), generator=gen) ** (1.0 / 3.0)
+            pts = torch.cat([p, avatar.center + u.to(dev) * rho])
+            target = mesh_sdf(pts, canon, faces, meshes=meshes).sdf / rho
+        loss = (net.sdf(avatar.normalise(pts)) - target).abs().mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        at_template = float(net.sdf(avatar.normalise(canon)).abs().mean()) * rho
+    return {"steps": int(steps), "template_abs_sdf_mm": 1000.0 * at_template, "seconds": time.perf_counter() - t0}
+
+
 def warm_start_blendshapes(avatar, data: "FrameData", *, steps: int, samples: int = 256, seed: int = 0) -> dict:
     """Fit the contact blend-shape network N to the avatar's prior basis (the λ_n target of
     L_lbs) before the fit: ``steps`` Adam steps (the avatar's learning rate) of mean squared
@@ -615,9 +678,7 @@ def warm_start_blendshapes(avatar, data: "FrameData", *, steps: int, samples: in
     dev = avatar.prior_basis.device
     T = data.frame_count
     with torch.no_grad():
-        shape = data.shape[0, : head.shape_count].to(dev)
-        canon = (head.v_template.to(dev) + torch.einsum("vkc,c->vk", head.shapedirs[:, :, : shape.shape[0]].to(dev), shape)).float()
-        u = avatar.normalise(canon)
+        u = avatar.normalise(canonical_template(head, data, dev))
     target = avatar.prior_basis.permute(1, 0, 2)  # [V, k, 3]
     norm = target.norm(dim=-1).amax(-1)  # [V]
     support = torch.nonzero(norm > 0).reshape(-1).cpu()
@@ -750,6 +811,11 @@ class Trainer:
         self.sequence_path = None if sequence_path is None else str(sequence_path)
         self.head = head if head is not None else build_models(data.hand_side)[0]
         self.avatar = build_avatar(config, data.frame_count, self.head, data.hand_faces, data.hand_canonical, data=data)
+        self.geometry_warmup_info = None
+        if config.geometry_warmup > 0:
+            self.geometry_warmup_info = warm_start_geometry(self.avatar, data, steps=config.geometry_warmup,
+                                                            samples=config.geometry_warmup_samples,
+                                                            jitter=config.geometry_warmup_jitter, seed=config.seed)
         if config.prior_warmup > 0 and config.contact_net and self.avatar.prior_basis is not None:
             self.avatar.prior_info["warmup"] = warm_start_blendshapes(self.avatar, data, steps=config.prior_warmup,
                                                                      samples=config.prior_warmup_samples, seed=config.seed)
@@ -825,7 +891,7 @@ class Trainer:
             "format": "warpavatar.fit_run", "version": 1, "sequence": self.sequence_path,
             "fit": self.config.to_dict(), "avatar": dataclasses.asdict(self.avatar.config),
             "frame_count": self.data.frame_count, "frame_names": list(self.data.names),
-            "validation_frame": self.validation_frame, "prior": self.avatar.prior_info,
+            "validation_frame": self.validation_frame, "prior": self.avatar.prior_info, "geometry_warmup": self.geometry_warmup_info,
             "contact_gate": [int(g) for g in self.avatar.contact.frame_gate.tolist()],
         })  # fmt: skip
 
