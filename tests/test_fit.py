@@ -459,6 +459,9 @@ def test_cli_malformed_inputs_are_one_line_errors(seq_dir, fitted, tmp_path):
     assert len(lines) == 1 and "ground truth" in lines[0]
     r = _cli("fit", str(tmp_path / "no_such_seq"), "--out", str(tmp_path / "x"))
     assert r.returncode == 2 and "SEQ" in r.stderr
+    r = _cli("fit", str(seq_dir), "--out", str(tmp_path / "z"), "--geometry-warmup", "-1")
+    lines = [ln for ln in r.stderr.strip().splitlines() if "Warp CUDA warning" not in ln]
+    assert r.returncode == 2 and len(lines) == 1 and "--geometry-warmup" in lines[0] and not (tmp_path / "z").exists(), r.stderr
     r = _cli("fit", str(seq_dir), "--out", str(tmp_path / "y"), "--prior-path", str(tmp_path / "no_prior.npz"))
     lines = [ln for ln in r.stderr.strip().splitlines() if "Warp CUDA warning" not in ln]
     assert r.returncode == 2 and len(lines) == 1 and "--prior-path" in lines[0] and "no_prior.npz" in lines[0], r.stderr

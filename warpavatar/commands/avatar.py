@@ -22,7 +22,10 @@ def register(subparsers) -> None:
     p.add_argument("--checkpoint-every", type=int, default=None, help="checkpoint every K iterations")
     p.add_argument("--image-every", type=int, default=None, help="validation picture every K iterations")
     p.add_argument("--seed", type=int, default=0, help="seed of the initialisation and random draws (default 0)")
-    p.add_argument("--anchor-weight", type=float, default=None, help="template anchor weight (default 1; 0: off, the paper's losses only)")
+    p.add_argument("--anchor-weight", type=float, default=None,
+                   help="template anchor weight (preset default: tiny 5, full 1; 0: off, the paper's losses only)")
+    p.add_argument("--geometry-warmup", type=int, default=None,
+                   help="steps of the geometry warm start on the template's SDF (preset default: tiny 1000, full 0; 0: off)")
     p.add_argument("--main-lr-final", type=float, default=None,
                    help="the main learning rate's cosine decay ends at this fraction of it (default 0.05; 1: constant)")
     p.add_argument("--no-contact-gate", action="store_true",
@@ -120,6 +123,10 @@ def _cmd_fit(args: argparse.Namespace) -> None:
         if args.anchor_weight < 0:
             raise UserError(f"--anchor-weight: expected >= 0, got {args.anchor_weight}")
         overrides["anchor_weight"] = args.anchor_weight
+    if args.geometry_warmup is not None:
+        if args.geometry_warmup < 0:
+            raise UserError(f"--geometry-warmup: expected >= 0, got {args.geometry_warmup}")
+        overrides["geometry_warmup"] = args.geometry_warmup
     if args.main_lr_final is not None:
         if not 0.0 < args.main_lr_final <= 1.0:
             raise UserError(f"--main-lr-final: expected a fraction in (0, 1], got {args.main_lr_final}")
