@@ -138,8 +138,8 @@ class FitConfig:
     @classmethod
     def tiny(cls, **overrides) -> "FitConfig":
         """CPU preset: the tiny avatar, 1000 steps of one frame (~2-4 min on a 2-core CPU at 64 px)."""
-        # anchor 5 (not 1) and the geometry warm start: with either alone the tiny fit still filled the
-        # eye sockets at some seeds, or left more error in the contact region (docs/fit.md, "Geometry warm start")
+        # anchor 5 (not 1) and the geometry warm start: either alone mended the seeds whose fit filled
+        # the eye sockets; together they gave the lowest CD and contact CD (docs/fit.md, "Geometry warm start")
         base = cls(preset="tiny", iterations=1000, checkpoint_every=250, image_every=250, prior_warmup=1000, geometry_warmup=1000,
                    anchor_weight=5.0)
         return dataclasses.replace(base, **overrides)
