@@ -146,8 +146,9 @@ def _load_ply(path):
 def deformation_comparison(avatar, data, head, gt_contact=None, *, device="cpu", simulate: bool = True) -> dict:
     """Learned B_N at the canonical head vertices vs the PBD simulator (same hand) and the gt field."""
     from .prior import deformation_error, simulate_deformation
+    from .train import canonical_template
 
-    canon = (head.v_template + torch.einsum("vkc,c->vk", head.shapedirs[:, :, : data.shape.shape[1]], data.shape[0])).float()
+    canon = canonical_template(head, data, "cpu")
     T = data.frame_count
     frame = data.batch(list(range(T)), device, images=False)
     with torch.no_grad():
@@ -228,25 +229,26 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
             pv, pf = _load_ply(export_dir / "meshes" / f"face_{name}.ply")
             gv = torch.as_tensor(np.asarray(gt.face_vertices[t]), dtype=torch.float32)
             ghv = torch.as_tensor(np.asarray(gt.hand_vertices[t]), dtype=torch.float32)
-            entry = {"frame": name, "face": frame_mesh_metrics(pv, pf, gv, gt_faces, face_mask, samples=samples, seed=EVAL_SEED + t)}
             region = contact_region_mask(gv, ghv) & face_mask
-            entry["contact_region_vertices"] = int(region.sum())
-            entry["contact_region"] = (frame_mesh_metrics(pv, pf, gv, gt_faces, region, samples=samples, seed=EVAL_SEED + t)
-                                       if int(region.sum()) >= 3 else None)
             pressed = (pressed_region_mask(gv, torch.as_tensor(np.asarray(gt.contact[t]), dtype=torch.float32)) & face_mask
                        if gt.contact is not None else torch.zeros_like(face_mask))
-            entry["pressed_region_vertices"] = int(pressed.sum())
-            entry["pressed_region"] = (frame_mesh_metrics(pv, pf, gv, gt_faces, pressed, samples=samples, seed=EVAL_SEED + t)
-                                       if int(pressed.sum()) >= 3 else None)
+
+            def region_metrics(v, f):
+                """Face, contact-region and pressed-region metrics of mesh (v, f) against this frame's
+                gt (a region with fewer than 3 vertices: None)."""
+                def on(mask):
+                    return frame_mesh_metrics(v, f, gv, gt_faces, mask, samples=samples, seed=EVAL_SEED + t)
+
+                return {"face": on(face_mask), "contact_region": on(region) if int(region.sum()) >= 3 else None,
+                        "pressed_region": on(pressed) if int(pressed.sum()) >= 3 else None}
+
+            entry = {"frame": name, **region_metrics(pv, pf), "contact_region_vertices": int(region.sum()),
+                     "pressed_region_vertices": int(pressed.sum())}
             # the template baseline: the posed head model at the fit's parameters (what the template
             # anchor pulls the surface towards; no learned geometry, no dent), on the same regions
             with torch.no_grad():
                 tv = avatar.prepare(data.batch([t], device, images=False)).head_vertices[0].cpu()
-            entry["template"] = {"face": frame_mesh_metrics(tv, head.faces, gv, gt_faces, face_mask, samples=samples, seed=EVAL_SEED + t),
-                                 "contact_region": (frame_mesh_metrics(tv, head.faces, gv, gt_faces, region, samples=samples, seed=EVAL_SEED + t)
-                                                    if int(region.sum()) >= 3 else None),
-                                 "pressed_region": (frame_mesh_metrics(tv, head.faces, gv, gt_faces, pressed, samples=samples, seed=EVAL_SEED + t)
-                                                    if int(pressed.sum()) >= 3 else None)}  # fmt: skip
+            entry["template"] = region_metrics(tv, head.faces)
             hand_path = export_dir / "meshes" / f"hand_{name}.ply"
             if hand_path.exists():
                 hv, hf = _load_ply(hand_path)

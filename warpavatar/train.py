@@ -642,10 +642,11 @@ def warm_start_geometry(avatar, data: "FrameData", *, steps: int, samples: int =
     gen = torch.Generator(device="cpu")
     gen.manual_seed(int(seed) + 104729)
     near = samples // 2
+    canon_host, faces_host = canon.cpu(), faces.cpu()  # the draws use the host generator
     t0 = time.perf_counter()
     for _ in range(int(steps)):
         with torch.no_grad():
-            face_ids, bary = sample_surface(canon.cpu(), faces.cpu(), near, generator=gen)
+            face_ids, bary = sample_surface(canon_host, faces_host, near, generator=gen)
             p = interpolate_surface(canon, faces, face_ids.to(dev), bary.to(dev))
             p = p + (torch.randn((near, 3), generator=gen) * jitter).to(dev)
             # uniform in the unit ball: a direction times radius r = U^(1/3)
