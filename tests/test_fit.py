@@ -508,6 +508,37 @@ def test_geometry_warm_start_fits_the_template_sdf(seq_dir, tmp_path):
             assert torch.equal(a, b), name
 
 
+def test_resume_skips_the_warm_starts_and_keeps_their_records(seq_dir, tmp_path, monkeypatch):
+    import json
+
+    import warpavatar.train as train
+    from warpavatar.pipeline import fit_sequence
+
+    cfg = _config(geometry_warmup=20, prior_warmup=10, prior_warmup_samples=64)
+    seq = load_sequence(seq_dir)
+    head, hand = train.build_models("right")
+    data = train.frame_data_from_params(seq, train.resolve_params(seq, "estimate"), head, hand)
+    run = tmp_path / "run"
+    first = train.Trainer(data, cfg, run, head=head)
+    first.fit(stop_after=3)
+    recorded = json.loads((run / "fit_config.json").read_text())
+    assert recorded["geometry_warmup"]["steps"] == 20 and recorded["prior"]["warmup"]["steps"] == 10
+
+    def must_not_run(*args, **kwargs):
+        raise AssertionError("a warm start ran again on resume")
+
+    monkeypatch.setattr(train, "warm_start_geometry", must_not_run)
+    monkeypatch.setattr(train, "warm_start_blendshapes", must_not_run)
+    second = fit_sequence(seq_dir, run, cfg, resume=True)
+    assert second.iteration == 6
+    again = json.loads((run / "fit_config.json").read_text())
+    assert again["geometry_warmup"] == recorded["geometry_warmup"]
+    assert again["prior"]["warmup"] == recorded["prior"]["warmup"]
+    # a fresh folder with resume=True has nothing to resume: the warm starts run
+    with pytest.raises(AssertionError, match="warm start ran"):
+        train.Trainer(data, cfg, tmp_path / "fresh", head=head, resume=True)
+
+
 def test_warm_start_fits_the_blend_shapes_to_the_prior(seq_dir, tmp_path):
     from warpavatar.train import Trainer, build_models, frame_data_from_params, resolve_params, warm_start_blendshapes
 

@@ -63,7 +63,8 @@ def fit_sequence(sequence_path, out, config, *, tracked=None, gt_params: bool = 
 
     head, hand = build_models(hand_side_of(seq))
     data = frame_data_from_params(seq, params, head, hand)
-    trainer = Trainer(data, config, out, sequence_path=None if sequence_path is None else pathlib.Path(sequence_path).resolve(), head=head)
+    trainer = Trainer(data, config, out, sequence_path=None if sequence_path is None else pathlib.Path(sequence_path).resolve(), head=head,
+                      resume=resume)
     trainer.fit(resume=resume)
     return trainer
 

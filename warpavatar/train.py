@@ -791,6 +791,17 @@ def normal_image(normal: np.ndarray, camera) -> np.ndarray:
 # the trainer
 
 
+def _saved_warmups(run: pathlib.Path) -> tuple[dict | None, dict | None] | None:
+    """(geometry warm-start info, blend-shape warm-start info) recorded in ``run``/fit_config.json,
+    None when the file is missing or unreadable (the warm starts then run again)."""
+    try:
+        info = json.loads((run / "fit_config.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    prior = info.get("prior")
+    return info.get("geometry_warmup"), prior.get("warmup") if isinstance(prior, dict) else None
+
+
 class Trainer:
     """Fit a HeadAvatar to the frames of a sequence, with checkpoints and resume.
 
@@ -799,9 +810,11 @@ class Trainer:
         config: :class:`FitConfig`.
         out: the run folder.
         sequence_path: recorded in fit_config.json (export / evaluation read it from there).
+        resume: the caller will ``fit(resume=True)``: when ``out`` holds a checkpoint the warm
+            starts are skipped (the checkpoint's weights replace theirs).
     """
 
-    def __init__(self, data: FrameData, config: FitConfig, out, *, sequence_path=None, head=None):
+    def __init__(self, data: FrameData, config: FitConfig, out, *, sequence_path=None, head=None, resume: bool = False):
         if config.device.startswith("cuda") and not torch.cuda.is_available():
             raise UserError("--device: cuda requested but no CUDA device is available")
         if config.iterations < 1:
@@ -813,14 +826,21 @@ class Trainer:
         self.head = head if head is not None else build_models(data.hand_side)[0]
         self.avatar = build_avatar(config, data.frame_count, self.head, data.hand_faces, data.hand_canonical, data=data)
         self.geometry_warmup_info = None
+        saved = _saved_warmups(self.out) if resume and latest_checkpoint(self.out) is not None else None
+        if saved is not None:
+            # resuming: the checkpoint overwrites every weight the warm starts would set, so they
+            # are not run again; their records come from the run's fit_config.json
+            self.geometry_warmup_info, prior_warmup = saved
+            if prior_warmup is not None:
+                self.avatar.prior_info["warmup"] = prior_warmup
         # the warm starts are fits too: at torch's default thread count they ran 5-10x slower on a
         # 2-core CPU (1000 geometry steps 147-322 s instead of ~25 s with two processes sharing it)
         with cpu_threads(config.cpu_threads, config.device):
-            if config.geometry_warmup > 0:
+            if saved is None and config.geometry_warmup > 0:
                 self.geometry_warmup_info = warm_start_geometry(self.avatar, data, steps=config.geometry_warmup,
                                                                 samples=config.geometry_warmup_samples,
                                                                 jitter=config.geometry_warmup_jitter, seed=config.seed)
-            if config.prior_warmup > 0 and config.contact_net and self.avatar.prior_basis is not None:
+            if saved is None and config.prior_warmup > 0 and config.contact_net and self.avatar.prior_basis is not None:
                 self.avatar.prior_info["warmup"] = warm_start_blendshapes(self.avatar, data, steps=config.prior_warmup,
                                                                          samples=config.prior_warmup_samples, seed=config.seed)
         self.optimizers = make_optimizers(self.avatar, config)
