@@ -704,6 +704,35 @@ def test_fit_ablation_averages_seeds(seq_dir, tmp_path):
     assert full[0]["chamfer_mm"] != full[1]["chamfer_mm"]
     md = (out / "ablation.md").read_text()
     assert "mean ± standard deviation over seeds 0, 1" in md and "(full_seed0/report.md)" in md
+    # the paired rows: no_contact_net − full at each seed, recomputed from the per-seed metrics
+    pair = next(p for p in r["paired"] if p["variant"] == "no_contact_net" and p["metric"] == "contact_chamfer_mm")
+    d = [b["contact_chamfer_mm"] - a["contact_chamfer_mm"] for a, b in zip(r["rows"][0]["per_seed"], r["rows"][1]["per_seed"])]
+    assert pair["mean_difference"] == pytest.approx(np.mean(d)) and pair["wins"] + pair["ties"] + pair["losses"] == 2
+    assert "Seed by seed against full" in md
+
+
+def test_paired_comparison_counts_and_differences():
+    """paired_comparison on hand-made per-seed metrics: differences variant − full, their mean and
+    sample deviation, wins / ties / losses with the 0.005 mm tie band, missing values skipped."""
+    from warpavatar.pipeline import format_paired_comparison, paired_comparison
+
+    full = {"variant": "full", "seeds": [0, 1, 2], "per_seed": [{"contact_chamfer_mm": 1.0, "penetration_max_mm": 0.0},
+                                                                {"contact_chamfer_mm": 0.8, "penetration_max_mm": 0.1},
+                                                                {"contact_chamfer_mm": 0.9, "penetration_max_mm": None}]}
+    other = {"variant": "no_prior", "seeds": [0, 1, 2], "per_seed": [{"contact_chamfer_mm": 1.5, "penetration_max_mm": 0.0},
+                                                                     {"contact_chamfer_mm": 0.7, "penetration_max_mm": 0.0},
+                                                                     {"contact_chamfer_mm": 0.903, "penetration_max_mm": 2.0}]}
+    pairs = {p["metric"]: p for p in paired_comparison([full, other])}
+    c = pairs["contact_chamfer_mm"]
+    assert c["mean_difference"] == pytest.approx((0.5 - 0.1 + 0.003) / 3)
+    assert c["std_difference"] == pytest.approx(np.std([0.5, -0.1, 0.003], ddof=1))
+    assert (c["wins"], c["ties"], c["losses"]) == (1, 1, 1)
+    p = pairs["penetration_max_mm"]  # seed 2 lacks the full variant's value
+    assert p["seeds"] == 2 and (p["wins"], p["ties"], p["losses"]) == (0, 1, 1)
+    assert "| no_prior | contact CD | +0.13 ± 0.32 | 1 / 1 / 1 of 3 |" in format_paired_comparison(list(pairs.values()))
+    assert paired_comparison([other]) == []  # no reference row
+    with pytest.raises(ValueError, match="seeds"):
+        paired_comparison([full, dict(other, seeds=[0, 1, 3])])
 
 
 def test_resume_and_eval_on_each_device(seq_dir, tmp_path, device):

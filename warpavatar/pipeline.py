@@ -178,6 +178,51 @@ def _seed_mean(per_seed: list[dict]) -> tuple[dict, dict]:
     return mean, spread
 
 
+# what the paired comparison reports: the done-when metrics of the contact model (lower is better)
+PAIRED_KEYS = (("contact_chamfer_mm", "contact CD"), ("pressed_chamfer_mm", "pressed CD"),
+               ("penetration_max_mm", "penetration max"), ("surface_penetration_max_mm", "surface pen. max"))
+PAIRED_TIE_MM = 0.005  # |difference| below this [mm] counts as a tie (the table prints 0.01 mm)
+
+
+def paired_comparison(rows: list[dict], reference: str = "full", keys=PAIRED_KEYS, tie: float = PAIRED_TIE_MM) -> list[dict]:
+    """Seed-by-seed comparison of ``reference`` with every other variant (rows with ``per_seed``
+    and the same seeds): per metric of ``keys`` the differences d_s = variant_s − reference_s
+    [mm] (> 0: the reference is better at seed s), their mean and sample standard deviation, and
+    how many seeds the reference wins (d > ``tie``), ties (|d| ≤ ``tie``) and loses. Why: the
+    seeds' spread of one variant is mostly the fit's own (the same seed with the warm start at
+    two threads instead of one moved contact CD from 0.82 to 1.16 mm), shared by the variants
+    at one seed; the paired differences remove it. Returns [] without a reference row or seeds."""
+    ref = next((r for r in rows if r["variant"] == reference and r.get("per_seed")), None)
+    if ref is None:
+        return []
+    out = []
+    for r in rows:
+        if r is ref or not r.get("per_seed"):
+            continue
+        if r.get("seeds") != ref.get("seeds"):
+            raise ValueError(f"paired comparison: {r['variant']} has seeds {r.get('seeds')}, {reference} {ref.get('seeds')}")
+        for key, label in keys:
+            d = [b[key] - a[key] for a, b in zip(ref["per_seed"], r["per_seed"]) if a.get(key) is not None and b.get(key) is not None]
+            if not d:
+                continue
+            out.append({"variant": r["variant"], "metric": key, "label": label, "seeds": len(d),
+                        "mean_difference": float(np.mean(d)), "std_difference": float(np.std(d, ddof=1)) if len(d) > 1 else None,
+                        "wins": sum(x > tie for x in d), "ties": sum(abs(x) <= tie for x in d), "losses": sum(x < -tie for x in d)})
+    return out
+
+
+def format_paired_comparison(pairs: list[dict], reference: str = "full") -> str:
+    """Markdown table of :func:`paired_comparison`: one row per (variant, metric)."""
+    if not pairs:
+        return ""
+    lines = [f"| variant | metric | variant − {reference} [mm] (mean ± sd over seeds) | {reference} better / tie / worse |",
+             "|---|---|---|---|"]
+    for p in pairs:
+        sd = f" ± {p['std_difference']:.2f}" if p["std_difference"] is not None else ""
+        lines.append(f"| {p['variant']} | {p['label']} | {p['mean_difference']:+.2f}{sd} | {p['wins']} / {p['ties']} / {p['losses']} of {p['seeds']} |")
+    return "\n".join(lines)
+
+
 def _prior_note(rows: list[dict]) -> str:
     """The prior of the first variant that uses one (kind, what supervised N, source, centre)."""
     for r in rows:
@@ -259,17 +304,20 @@ def run_fit_ablation(sequence_path, out, *, preset: str = "tiny", iterations: in
             row.update(spread=spread, per_seed=per_seed)
         rows.append(row)
     table = format_ablation_table(rows)
+    pairs = paired_comparison(rows)
     result = {"format": "warpavatar.fit_ablation", "sequence": str(sequence_path), "preset": preset,
               "iterations": rows[0]["iterations"] if rows else None, "params": "ground_truth" if gt_params else "tracked",
               "device": device, "seeds": seeds, "prior_kind": prior_kind, "prior_path": None if prior_path is None else str(prior_path),
               "load_average_start": load0, "load_average_end": _loadavg(),
-              "seconds": time.perf_counter() - t_start, "rows": rows}
+              "seconds": time.perf_counter() - t_start, "rows": rows, "paired": pairs}
     write_json(out / "ablation.json", result)
     with atomic_path(out / "ablation.md") as tmp:
         seeds_note = f"seed {seeds[0]}" if len(seeds) == 1 else f"mean ± standard deviation over seeds {', '.join(map(str, seeds))}"
         dirs = [r["variant"] if len(seeds) == 1 else f"{r['variant']}_seed{seeds[0]}" for r in rows]
         tmp.write_text(f"# Fit ablation on `{sequence_path}`\n\npreset {preset}, {result['iterations']} iterations, "
                        f"parameters: {result['params']}, device {device}, {seeds_note}, prior {_prior_note(rows)}\n\n{table}\n\n"
-                       "Per-variant reports: " + ", ".join(f"[{r['variant']}]({d}/report.md)" for r, d in zip(rows, dirs)) + "\n")
+                       + (f"Seed by seed against full (d = variant − full at the same seed; tie: |d| ≤ {PAIRED_TIE_MM} mm):\n\n"
+                          f"{format_paired_comparison(pairs)}\n\n" if pairs else "")
+                       + "Per-variant reports: " + ", ".join(f"[{r['variant']}]({d}/report.md)" for r, d in zip(rows, dirs)) + "\n")
     result["table"] = table
     return result

@@ -208,4 +208,9 @@ def _cmd_ablation(args: argparse.Namespace) -> None:
     print(f"preset {r['preset']}, {r['iterations']} iterations, parameters {r['params']}, {r['seconds']:.0f} s, "
           f"prior {_prior_note(r['rows'])}")
     print(r["table"])
+    if r["paired"]:
+        from ..pipeline import format_paired_comparison
+
+        print("\nseed by seed against full:")
+        print(format_paired_comparison(r["paired"]))
     print(f"wrote {args.out}/ablation.md, ablation.json")
