@@ -833,16 +833,17 @@ class Trainer:
             self.geometry_warmup_info, prior_warmup = saved
             if prior_warmup is not None:
                 self.avatar.prior_info["warmup"] = prior_warmup
-        # the warm starts are fits too: at torch's default thread count they ran 5-10x slower on a
-        # 2-core CPU (1000 geometry steps 147-322 s instead of ~25 s with two processes sharing it)
-        with cpu_threads(config.cpu_threads, config.device):
-            if saved is None and config.geometry_warmup > 0:
-                self.geometry_warmup_info = warm_start_geometry(self.avatar, data, steps=config.geometry_warmup,
-                                                                samples=config.geometry_warmup_samples,
-                                                                jitter=config.geometry_warmup_jitter, seed=config.seed)
-            if saved is None and config.prior_warmup > 0 and config.contact_net and self.avatar.prior_basis is not None:
-                self.avatar.prior_info["warmup"] = warm_start_blendshapes(self.avatar, data, steps=config.prior_warmup,
-                                                                         samples=config.prior_warmup_samples, seed=config.seed)
+        else:
+            # the warm starts are fits too: at torch's default thread count two fits sharing a 2-core
+            # CPU took 322 s for 1000 geometry steps instead of 21 s
+            with cpu_threads(config.cpu_threads, config.device):
+                if config.geometry_warmup > 0:
+                    self.geometry_warmup_info = warm_start_geometry(self.avatar, data, steps=config.geometry_warmup,
+                                                                    samples=config.geometry_warmup_samples,
+                                                                    jitter=config.geometry_warmup_jitter, seed=config.seed)
+                if config.prior_warmup > 0 and config.contact_net and self.avatar.prior_basis is not None:
+                    self.avatar.prior_info["warmup"] = warm_start_blendshapes(self.avatar, data, steps=config.prior_warmup,
+                                                                             samples=config.prior_warmup_samples, seed=config.seed)
         self.optimizers = make_optimizers(self.avatar, config)
         self.generator = torch.Generator(device="cpu")
         self.generator.manual_seed(int(config.seed) + 1)
