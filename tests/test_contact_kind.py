@@ -49,3 +49,26 @@ def test_no_contact_and_bad_inputs(models):
         classify_contact(surf, hand, frames[0])
     with pytest.raises(ValueError, match="MANO-layout hand"):
         classify_contact(surf, hand, frames[:, :100])
+
+
+def test_palm_events_press_the_cheek_they_name(models):
+    """A flat palm set on a lateral cheek reaches the ear or the brow first; sample_scenario draws
+    again until the press lands on the cheek. Reference: trimesh's signed distance of the placed
+    hand at the press frame (not the Warp query the sampler uses), its deepest vertex's nearest
+    head vertex."""
+    import trimesh
+
+    from warpavatar.scenarios import sample_scenario, scenario_hand_frames_many
+
+    surf, hand = models
+    params = [sample_scenario("palm_cheek", surf, hand, np.random.default_rng([202, i])) for i in range(6)]
+    frames = scenario_hand_frames_many(params, surf, hand)
+    mesh = trimesh.Trimesh(surf.vertices, surf.faces, process=False)
+    ears = set(np.concatenate([np.asarray(ids) for name, ids in surf.regions.items() if name.startswith("ear")]).tolist())
+    for p, f in zip(params, frames):
+        press = f[p.press_frame].astype(np.float64)
+        inside = trimesh.proximity.signed_distance(mesh, press)  # > 0 inside
+        deepest = press[int(np.argmax(inside))]
+        assert float(inside.max()) == pytest.approx(p.depth, abs=5e-4)  # pressed to the drawn depth
+        vertex = int(np.argmin(np.linalg.norm(surf.vertices - deepest, axis=1)))
+        assert vertex in set(np.asarray(surf.regions[p.region]).tolist()) and vertex not in ears, (p.region, vertex)

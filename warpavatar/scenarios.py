@@ -21,6 +21,7 @@ layout): fingers along +x, palm facing −y.
 from __future__ import annotations
 
 import functools
+import warnings
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -31,6 +32,8 @@ __all__ = [
     "ScenarioParams",
     "HeadSurface",
     "sample_scenario",
+    "pressed_vertex",
+    "presses_target",
     "scenario_hand_frames",
     "scenario_hand_frames_many",
     "offset_for_depth",
@@ -239,7 +242,13 @@ def sample_scenario(
 
     ``rng``: a ``numpy.random.Generator`` or an int seed. ``pose_jitter``: uniform noise on the
     finger pose, as a fraction of each joint's range (clamped to the limits). Depth is uniform in
-    ``depth_range`` [m], the tilt of the approach uniform in [0, ``max_tilt``] rad."""
+    ``depth_range`` [m], the tilt of the approach uniform in [0, ``max_tilt``] rad.
+
+    ``palm_cheek`` draws again (up to :data:`PALM_ATTEMPTS` times, from the same generator) until
+    the placed palm's deepest point at the press frame lies on the target cheek: a flat palm set
+    on a lateral cheek reaches the ear, the scalp or the brow before the cheek (about half of the
+    draws without this), and such an event presses skin that is not the cheek it names. Where no
+    draw does, the first one is returned with a warning."""
     from .errors import UserError
 
     if kind not in SCENARIO_KINDS:
@@ -247,13 +256,32 @@ def sample_scenario(
     seed = int(rng) if isinstance(rng, (int, np.integer)) else int(rng.integers(0, 2**31 - 1))
     g = np.random.default_rng(seed)
     surf = _surface(head)
-    if region is None:
-        options = [r for r in _KIND_REGIONS[kind] if r in surf.regions and len(surf.regions[r])]
-        if not options:
-            raise UserError(f"{kind}: the head has none of the regions {list(_KIND_REGIONS[kind])}")
-        region = options[int(g.integers(len(options)))]
-    elif region not in surf.regions:
+    if region is not None and region not in surf.regions:
         raise UserError(f"region: the head has no region {region!r}; known: {sorted(surf.regions)}")
+    options = [region] if region is not None else [r for r in _KIND_REGIONS[kind] if r in surf.regions and len(surf.regions[r])]
+    if not options:
+        raise UserError(f"{kind}: the head has none of the regions {list(_KIND_REGIONS[kind])}")
+    first = None
+    for _ in range(PALM_ATTEMPTS if kind == "palm_cheek" else 1):
+        params = _draw_event(kind, surf, hand, g, options, region is not None, seed, depth_range=depth_range, max_tilt=max_tilt,
+                             pose_jitter=pose_jitter, slide_range=slide_range, approach_frames=approach_frames,
+                             hold_frames=hold_frames, slide_frames=slide_frames)
+        if kind != "palm_cheek" or presses_target(params, surf, hand):
+            return params
+        first = first or params
+    warnings.warn(f"palm_cheek (seed {seed}): no palm of {PALM_ATTEMPTS} draws pressed the target cheek first; "
+                  "keeping the first draw", stacklevel=2)
+    return first
+
+
+PALM_ATTEMPTS = 32  # draws of a palm_cheek event before sample_scenario keeps the first one
+
+
+def _draw_event(kind, surf, hand, g, options, named, seed, *, depth_range, max_tilt, pose_jitter, slide_range, approach_frames,
+                hold_frames, slide_frames) -> ScenarioParams:
+    """One draw of an event's parameters from ``g`` (the region among ``options``, or the named one)."""
+    # a named region is not drawn (and draws nothing from g): the streams of earlier versions hold
+    region = options[0] if named else options[int(g.integers(len(options)))]
     cand = _candidates(kind, surf, region, surf.normals)
     target = int(cand[g.integers(len(cand))])
     pose = _base_pose(kind, hand)
@@ -281,6 +309,29 @@ def sample_scenario(
         hold_frames=int(hold_frames),
         seed=seed,
     )
+
+
+def pressed_vertex(params: ScenarioParams, head, hand) -> int:
+    """The head vertex the event presses deepest at its press frame
+    (:func:`warpavatar.chart_prior.contact_points` of the placed hand on the rest head)."""
+    from .chart_prior import contact_points
+
+    surf = _surface(head)
+    frames = scenario_hand_frames_many([params], surf, hand)[0]
+    vertex, _ = contact_points(surf.vertices, surf.faces, frames[params.press_frame][None])
+    return int(vertex[0])
+
+
+def presses_target(params: ScenarioParams, head, hand) -> bool:
+    """Whether :func:`pressed_vertex` lies in the event's target region and in no ear region
+    (ears overlap the cheeks at their edges). An event that cannot be placed does not."""
+    surf = _surface(head)
+    try:
+        v = pressed_vertex(params, surf, hand)
+    except ValueError:
+        return False
+    in_ear = any(v in set(np.asarray(ids).tolist()) for name, ids in surf.regions.items() if name.startswith("ear"))
+    return v in set(np.asarray(surf.regions[params.region]).tolist()) and not in_ear
 
 
 # -- trajectories ----------------------------------------------------------------------------
