@@ -268,7 +268,8 @@ def sample_scenario(
                              hold_frames=hold_frames, slide_frames=slide_frames)
         if kind != "palm_cheek" or presses_target(params, surf, hand):
             return params
-        first = first or params
+        if first is None:
+            first = params
     warnings.warn(f"palm_cheek (seed {seed}): no palm of {PALM_ATTEMPTS} draws pressed the target cheek first; "
                   "keeping the first draw", stacklevel=2)
     return first
