@@ -727,9 +727,13 @@ def test_paired_comparison_counts_and_differences():
     assert c["mean_difference"] == pytest.approx((0.5 - 0.1 + 0.003) / 3)
     assert c["std_difference"] == pytest.approx(np.std([0.5, -0.1, 0.003], ddof=1))
     assert (c["wins"], c["ties"], c["losses"]) == (1, 1, 1)
+    d = [0.5, -0.1, 0.003]  # paired t = mean / (sd / sqrt(n)), sd with n - 1
+    assert c["t"] == pytest.approx((sum(d) / 3) / (math.sqrt(sum((x - sum(d) / 3) ** 2 for x in d) / 2) / math.sqrt(3)))
     p = pairs["penetration_max_mm"]  # seed 2 lacks the full variant's value
     assert p["seeds"] == 2 and (p["wins"], p["ties"], p["losses"]) == (0, 1, 1)
-    assert "| no_prior | contact CD | +0.13 ± 0.32 | 1 / 1 / 1 of 3 |" in format_paired_comparison(list(pairs.values()))
+    assert "| no_prior | contact CD | +0.13 ± 0.32 | 0.7 | 1 / 1 / 1 of 3 |" in format_paired_comparison(list(pairs.values()))
+    same = dict(other, per_seed=[dict(x, contact_chamfer_mm=x["contact_chamfer_mm"]) for x in full["per_seed"]])
+    assert {q["metric"]: q for q in paired_comparison([full, same])}["contact_chamfer_mm"]["t"] is None  # no spread: no t
     assert paired_comparison([other]) == []  # no reference row
     with pytest.raises(ValueError, match="seeds"):
         paired_comparison([full, dict(other, seeds=[0, 1, 3])])

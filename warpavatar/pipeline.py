@@ -188,7 +188,8 @@ def paired_comparison(rows: list[dict], reference: str = "full", keys=PAIRED_KEY
     """Seed-by-seed comparison of ``reference`` with every other variant (rows with ``per_seed``
     and the same seeds): per metric of ``keys`` the differences d_s = variant_s − reference_s
     [mm] (> 0: the reference is better at seed s), their mean and sample standard deviation, and
-    how many seeds the reference wins (d > ``tie``), ties (|d| ≤ ``tie``) and loses. Why: the
+    how many seeds the reference wins (d > ``tie``), ties (|d| ≤ ``tie``) and loses, and the paired
+    t statistic mean / (sd / √n) (None with fewer than two seeds or no spread). Why: the
     seeds' spread of one variant is mostly the fit's own (the same seed with the warm start at
     two threads instead of one moved contact CD from 0.82 to 1.16 mm), shared by the variants
     at one seed; the paired differences remove it. Returns [] without a reference row or seeds."""
@@ -205,8 +206,10 @@ def paired_comparison(rows: list[dict], reference: str = "full", keys=PAIRED_KEY
             d = [b[key] - a[key] for a, b in zip(ref["per_seed"], r["per_seed"]) if a.get(key) is not None and b.get(key) is not None]
             if not d:
                 continue
+            sd = float(np.std(d, ddof=1)) if len(d) > 1 else None
+            t = float(np.mean(d)) / (sd / np.sqrt(len(d))) if sd else None
             out.append({"variant": r["variant"], "metric": key, "label": label, "seeds": len(d),
-                        "mean_difference": float(np.mean(d)), "std_difference": float(np.std(d, ddof=1)) if len(d) > 1 else None,
+                        "mean_difference": float(np.mean(d)), "std_difference": sd, "t": t,
                         "wins": sum(x > tie for x in d), "ties": sum(abs(x) <= tie for x in d), "losses": sum(x < -tie for x in d)})
     return out
 
@@ -215,11 +218,12 @@ def format_paired_comparison(pairs: list[dict], reference: str = "full") -> str:
     """Markdown table of :func:`paired_comparison`: one row per (variant, metric)."""
     if not pairs:
         return ""
-    lines = [f"| variant | metric | variant − {reference} [mm] (mean ± sd over seeds) | {reference} better / tie / worse |",
-             "|---|---|---|---|"]
+    lines = [f"| variant | metric | variant − {reference} [mm] (mean ± sd over seeds) | paired t | {reference} better / tie / worse |",
+             "|---|---|---|---|---|"]
     for p in pairs:
         sd = f" ± {p['std_difference']:.2f}" if p["std_difference"] is not None else ""
-        lines.append(f"| {p['variant']} | {p['label']} | {p['mean_difference']:+.2f}{sd} | {p['wins']} / {p['ties']} / {p['losses']} of {p['seeds']} |")
+        t = f"{p['t']:.1f}" if p.get("t") is not None else "–"
+        lines.append(f"| {p['variant']} | {p['label']} | {p['mean_difference']:+.2f}{sd} | {t} | {p['wins']} / {p['ties']} / {p['losses']} of {p['seeds']} |")
     return "\n".join(lines)
 
 
