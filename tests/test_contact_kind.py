@@ -55,7 +55,7 @@ def test_palm_events_press_the_cheek_they_name(models):
     """A flat palm set on a lateral cheek reaches the ear or the brow first; sample_scenario draws
     again until the press lands on the cheek. Reference: trimesh's signed distance of the placed
     hand at the press frame (not the Warp query the sampler uses), its deepest vertex's nearest
-    head vertex."""
+    head vertex. Without the check (PALM_ATTEMPTS = 1) 5 of these 6 draws fail: ears, scalp, brow."""
     import trimesh
 
     from warpavatar.scenarios import sample_scenario, scenario_hand_frames_many

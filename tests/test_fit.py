@@ -732,7 +732,7 @@ def test_paired_comparison_counts_and_differences():
     p = pairs["penetration_max_mm"]  # seed 2 lacks the full variant's value
     assert p["seeds"] == 2 and (p["wins"], p["ties"], p["losses"]) == (0, 1, 1)
     assert "| no_prior | contact CD | +0.13 ± 0.32 | 0.7 | 1 / 1 / 1 of 3 |" in format_paired_comparison(list(pairs.values()))
-    same = dict(other, per_seed=[dict(x, contact_chamfer_mm=x["contact_chamfer_mm"]) for x in full["per_seed"]])
+    same = dict(other, per_seed=[dict(x) for x in full["per_seed"]])  # the full variant's own values again
     assert {q["metric"]: q for q in paired_comparison([full, same])}["contact_chamfer_mm"]["t"] is None  # no spread: no t
     assert paired_comparison([other]) == []  # no reference row
     with pytest.raises(ValueError, match="seeds"):
