@@ -72,3 +72,27 @@ def test_palm_events_press_the_cheek_they_name(models):
         assert float(inside.max()) == pytest.approx(p.depth, abs=5e-4)  # pressed to the drawn depth
         vertex = int(np.argmin(np.linalg.norm(surf.vertices - deepest, axis=1)))
         assert vertex in set(np.asarray(surf.regions[p.region]).tolist()) and vertex not in ears, (p.region, vertex)
+
+
+def test_a_palm_on_the_ear_is_no_chin_rest(models):
+    """An earlobe's underside faces down like the chin's, so the skin normal alone called a palm
+    pressing the ear a chin rest; the touching hand then faces sideways, not up. Reference: palm
+    events re-aimed at ear vertices whose normal points down (y < −0.3), placed by the library.
+    Some of them must meet the old rule (palm-borne, contact normal down), or the test tests nothing."""
+    import dataclasses
+
+    from warpavatar.scenarios import classify_contact, sample_scenario, scenario_hand_frames_many
+
+    surf, hand = models
+    params = []
+    for side in ("ear_left", "ear_right"):
+        ids = np.asarray(surf.regions[side])
+        for i, v in enumerate(ids[surf.normals[ids, 1] < -0.3][::6]):
+            base = sample_scenario("palm_cheek", surf, hand, np.random.default_rng([606, i]))
+            params.append(dataclasses.replace(base, region=side, target_vertex=int(v), tilt=0.0))
+    found = [classify_contact(surf, hand, f) for f in scenario_hand_frames_many(params, surf, hand)]
+    old_rule = [c for c in found if c["shares"]["palm"] >= 0.5 and c["normal_y"] < -0.3]
+    assert len(old_rule) >= 3, len(old_rule)
+    assert all(c["kind"] != "chin_rest" for c in found), [(c["contact_vertex"], c["hand_facing"]) for c in found if c["kind"] == "chin_rest"]
+    for c in old_rule:  # sideways: the lateral component of the hand's facing dominates
+        assert abs(c["hand_facing"][0]) > c["hand_facing"][1]

@@ -718,14 +718,16 @@ def classify_contact(head, hand, hand_vertices, *, margin: float = 0.003, max_ga
     ``head``: a :class:`HeadSurface` (or head model) in the frame the hand is given in; only its
     template's normals matter for "from below", so a posed head of the same vertex order works
     when its rotation is small. ``hand``: the hand model (MANO layout: ``lbs_weights``,
-    ``j_regressor``, ``fingertip_vertices``, ``v_template``). ``hand_vertices`` [T, Vh, 3] m.
+    ``j_regressor``, ``fingertip_vertices``, ``v_template``, ``faces``). ``hand_vertices`` [T, Vh, 3] m.
 
     In the frame where the hand reaches deepest into the head, hand vertices closer than
     ``margin`` [m] to the skin (or inside) touch, weighted by margin − signed distance; each
     belongs to the part (palm, thumb, a finger) of its strongest skinning joint. A long finger
     is extended when its tip-to-knuckle distance is ≥ 80 % of the rest hand's. Rules, in order:
-    the palm carries ≥ half the touch and the skin there faces down (normal y < −0.3, under the
-    chin) → chin_rest; only the index extended and it carries ≥ half → index_poke; exactly two
+    the palm carries ≥ half the touch, the skin there faces down (normal y < −0.3, under the
+    chin) and the touching hand faces up more than sideways (the touch-weighted mean of its vertex
+    normals, ``hand_facing``: an earlobe's underside also faces down, but a palm on the ear
+    presses it sideways) → chin_rest; only the index extended and it carries ≥ half → index_poke; exactly two
     fingers extended → two_finger_press; the palm carries ≥ half → palm_cheek; the contact point
     moves more than ``slide`` [m] over the frames pressed at least half as deep as the deepest →
     jaw_slide; palm and thumb carry ≥ half → palm_cheek; otherwise (the
@@ -733,10 +735,12 @@ def classify_contact(head, hand, hand_vertices, *, margin: float = 0.003, max_ga
 
     Returns None when the hand stays farther than ``max_gap`` [m] outside the head in every
     frame, else {"kind", "frame", "depth_m", "shares" {part: share of the touch}, "extended"
-    [finger names], "normal_y" (head normal at the contact vertex), "contact_vertex",
+    [finger names], "normal_y" (head normal at the contact vertex), "hand_facing" [3] (unit),
+    "contact_vertex",
     "slide_m" (how far the contact vertex moves over those frames)}."""
     from .chart_prior import contact_points
     from .ops.mesh_sdf import mesh_sdf
+    from .sims.tissue import vertex_normals
 
     surf = _surface(head)
     hv = np.asarray(hand_vertices, dtype=np.float64)
@@ -757,6 +761,8 @@ def classify_contact(head, hand, hand_vertices, *, margin: float = 0.003, max_ga
     w = np.clip(max(float(margin), float(-depth[t]) + 1e-4) - sdf, 0.0, None)
     part = np.asarray(_JOINT_PART)[weights.argmax(axis=1)]
     shares = {p: float(w[part == p].sum() / w.sum()) for p in _HAND_PARTS}
+    facing = (w[:, None] * vertex_normals(hv[t], hand.faces.detach().cpu().numpy())).sum(axis=0)
+    facing = facing / max(float(np.linalg.norm(facing)), 1e-12)
     regressor = hand.j_regressor.detach().cpu().double().numpy()
     tips = hand.fingertip_vertices.detach().cpu().numpy()
     rest = hand.v_template.detach().cpu().double().numpy()
@@ -773,7 +779,7 @@ def classify_contact(head, hand, hand_vertices, *, margin: float = 0.003, max_ga
     held = depth >= 0.5 * depth[t] if depth[t] > 0 else depth >= depth[t]
     touching = surf.vertices[vertices[held]]
     slide_m = float(np.linalg.norm(touching[:, None] - touching[None], axis=2).max())
-    if shares["palm"] >= 0.5 and normal_y < -0.3:
+    if shares["palm"] >= 0.5 and normal_y < -0.3 and facing[1] > abs(facing[0]):
         kind = "chin_rest"
     elif extended == ["index"] and shares["index"] >= 0.5:
         kind = "index_poke"
@@ -788,4 +794,4 @@ def classify_contact(head, hand, hand_vertices, *, margin: float = 0.003, max_ga
     else:
         kind = "jaw_slide"
     return {"kind": kind, "frame": t, "depth_m": float(depth[t]), "shares": shares, "extended": extended,
-            "normal_y": normal_y, "contact_vertex": contact, "slide_m": slide_m}
+            "normal_y": normal_y, "hand_facing": facing.tolist(), "contact_vertex": contact, "slide_m": slide_m}
