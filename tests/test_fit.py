@@ -428,6 +428,30 @@ def test_eval_matches_mesh_metrics_and_report_pictures(seq_dir, exported):
     assert m["frames"][0]["template"]["pressed_region"] is None
     assert m["mean"]["template_chamfer_mm"] == pytest.approx(np.mean([f["template"]["face"]["chamfer_mm"] for f in m["frames"]]))
     assert 0.0 < m["mean"]["template_pressed_chamfer_mm"] < float("inf")
+    # vertex error: the signed distance of the gt vertices to the exported mesh, against trimesh's
+    # (positive inside the mesh). trimesh's nearest point lies on the mesh, so its distance bounds
+    # ours from above; where the two differ most, every triangle is tried (trimesh's candidate
+    # search misses the nearest one by up to ~0.02 mm). Signs: winding number here, trimesh's
+    # own inside test there, wherever the vertex is not on the surface
+    from warpavatar.evaluate import vertex_error_mm
+
+    ref_e = 1000.0 * trimesh.proximity.signed_distance(pm, gv.double().numpy())
+    got_e = vertex_error_mm(gv, torch.as_tensor(pm.vertices), torch.as_tensor(pm.faces))
+    assert (np.abs(got_e) <= np.abs(ref_e) + 2e-3).all() and np.abs(np.abs(got_e) - np.abs(ref_e)).max() < 0.05
+    for k in np.argsort(np.abs(np.abs(got_e) - np.abs(ref_e)))[-5:]:
+        p = np.repeat(gv.double().numpy()[k][None], len(pm.faces), axis=0)
+        brute_d = 1000.0 * np.linalg.norm(trimesh.triangles.closest_point(pm.triangles, p) - p, axis=1).min()
+        assert abs(abs(got_e[k]) - brute_d) < 2e-3
+    off_surface = np.abs(ref_e) > 0.05
+    assert off_surface.mean() > 0.9 and np.array_equal(np.sign(got_e[off_surface]), np.sign(ref_e[off_surface]))
+    ve = m["frames"][t]["vertex_error"]
+    assert ve["face"]["mean_mm"] == pytest.approx(ref_e[fmask.numpy()].mean(), abs=2e-3)
+    assert ve["contact_region"]["rms_mm"] == pytest.approx(np.sqrt((ref_e[brute.numpy()] ** 2).mean()), abs=2e-3)
+    assert ve["contact_region"]["vertices"] == int(brute.sum())
+    import cv2
+
+    picture = cv2.imread(str(out / "error" / f"{name}.png"))
+    assert max(picture.shape[:2]) == 256 and picture.std() > 0
     d = m["deformation"]
     assert d["vs_gt"]["near"]["sim_rms_mm"] > 0.0  # the synthetic hand does dent the cheek
     assert np.isfinite(d["vs_sim"]["all"]["rms_mm"])
@@ -435,7 +459,7 @@ def test_eval_matches_mesh_metrics_and_report_pictures(seq_dir, exported):
     assert saved["mean"]["chamfer_mm"] == pytest.approx(m["mean"]["chamfer_mm"])
     report = (out / "report.md").read_text()
     links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report)
-    assert len(links) >= 2 + 3 * seq.frame_count
+    assert len(links) >= 2 + 4 * seq.frame_count
     for link in links:
         assert (out / link).exists(), link
 

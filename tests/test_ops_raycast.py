@@ -65,6 +65,18 @@ def test_camera_dict_round_trip_and_intrinsics():
         PinholeCamera(fx=1, fy=1, cx=0, cy=0, width=4, height=4, R=torch.eye(2), t=torch.zeros(3))
 
 
+def test_resized_camera_keeps_the_view():
+    """A point lands at the same fraction of the image at any size (the continuous pixel frame:
+    image corners at 0 and width), and the pose is unchanged."""
+    cam = PinholeCamera.look_at((0.3, 0.2, 1.5), (0.0, 0.1, 0.0), width=40, height=30, fx=50.0)
+    big = cam.resized(256)
+    assert (big.width, big.height) == (256, 192) and torch.equal(big.R, cam.R) and torch.equal(big.t, cam.t)
+    x = torch.tensor([[0.05, 0.12, 0.02], [-0.1, 0.0, 0.1]], dtype=torch.float64)
+    (p, d), (q, e) = cam.project(x), big.project(x)
+    assert torch.allclose(q / torch.tensor([256.0, 192.0], dtype=q.dtype), p / torch.tensor([40.0, 30.0], dtype=p.dtype), atol=1e-12)
+    assert torch.allclose(d, e) and cam.resized(40) is cam
+
+
 def test_rays_pass_through_pixel_centres():
     cam = _camera()
     origins, directions = cam.rays()

@@ -116,6 +116,17 @@ class PinholeCamera:
             t=t,
         )
 
+    def resized(self, longest_side: int) -> "PinholeCamera":
+        """The same camera (pose and field of view) for an image whose longest side is
+        ``longest_side`` pixels; itself when that is already its size."""
+        f = longest_side / max(self.width, self.height)
+        if abs(f - 1.0) < 1e-9:
+            return self
+        w, h = max(1, round(self.width * f)), max(1, round(self.height * f))
+        sx, sy = w / self.width, h / self.height
+        return PinholeCamera(fx=self.fx * sx, fy=self.fy * sy, cx=self.cx * sx, cy=self.cy * sy, width=w, height=h,
+                             R=self.R.clone(), t=self.t.clone())
+
     # ---- geometry -----------------------------------------------------------------------------
 
     def intrinsics_matrix(self, *, dtype: torch.dtype | None = None, device=None) -> torch.Tensor:

@@ -29,6 +29,13 @@ Per frame (and the mean over frames), written to ``metrics.json`` and ``report.m
 * **surface penetration**: the same hand vertices against the learned implicit surface itself,
   ``HeadAvatar.deformed_sdf`` < 0 (no grid: the SDF is eikonal-regularised, so ≈ metres near the
   surface): how many are inside and the deepest [mm].
+* **vertex error**: the signed distance [mm] of each gt face vertex to the exported face mesh
+  (:func:`vertex_error_mm`: positive where the reconstruction stands outside the gt skin, negative
+  where it is sunk below it), its mean (the bias) and RMS over the face and the contact region, and
+  a picture per frame, ``error/<frame>.png``: the gt face coloured by it (red outside, blue
+  inside, white on the skin, clipped at ±``ERROR_HEAT_MM``; grey outside the face region) with the
+  gt hand, through the frame's camera at ``ERROR_PICTURE_SIZE`` px. Where the CD says how far off,
+  the picture says where and which way.
 * **deformation**: the learned contact offsets B_N at the canonical head vertices (the head
   model's template + shape blend of the fit's shape), ``HeadAvatar.contact_offsets``, against
   (a) the PBD tissue simulator (:func:`warpavatar.prior.simulate_deformation`) re-run on that
@@ -62,6 +69,7 @@ __all__ = [
     "pressed_region_mask",
     "evaluate_run",
     "frame_mesh_metrics",
+    "vertex_error_mm",
     "headline",
     "HEADLINE_KEYS",
 ]
@@ -73,6 +81,9 @@ CONTACT_RADIUS = 0.02  # [m] gt face vertices this close to the gt hand form the
 PRESSED_THRESHOLD = 1.0e-3  # [m] gt contact displacement that marks a vertex as pressed
 PRESSED_MARGIN = 0.01  # [m] the pressed region: gt face vertices this close to a pressed vertex
 MOVING_THRESHOLD = 1.0e-4  # [m] a reference displacement above this marks a vertex as "moving"
+# the error pictures' colour scale: fixed (not per run) so that two runs' pictures compare
+ERROR_HEAT_MM = 2.0
+ERROR_PICTURE_SIZE = 256  # [px] longest side of the error pictures (the sequences' own are often 64)
 
 HEADLINE_KEYS = [
     ("contact_chamfer_mm", "contact CD [mm]"),
@@ -86,6 +97,24 @@ HEADLINE_KEYS = [
     ("deformation_vs_sim_rms_mm", "B_N vs PBD RMS [mm]"),
     ("deformation_vs_gt_rms_mm", "B_N vs GT RMS [mm]"),
 ]
+
+
+def vertex_error_mm(gt_vertices: torch.Tensor, pred_vertices: torch.Tensor, pred_faces: torch.Tensor) -> np.ndarray:
+    """Signed distance [mm] of each gt vertex [V, 3] to the reconstructed mesh: positive where the
+    gt vertex lies inside the reconstruction (the reconstruction stands proud of the skin),
+    negative where it lies outside (the reconstruction is sunk). Sign by winding number."""
+    from .ops.mesh_sdf import mesh_sdf
+
+    with torch.no_grad():
+        sdf = mesh_sdf(torch.as_tensor(gt_vertices, dtype=torch.float32)[None], torch.as_tensor(pred_vertices, dtype=torch.float32),
+                       torch.as_tensor(pred_faces, dtype=torch.long), max_distance=1.0).sdf[0]
+    return -1000.0 * sdf.double().cpu().numpy()
+
+
+def _error_summary(err: np.ndarray, mask: torch.Tensor) -> dict | None:
+    e = err[mask.cpu().numpy()]
+    return None if e.size == 0 else {"mean_mm": float(e.mean()), "rms_mm": float(np.sqrt((e * e).mean())),
+                                     "max_abs_mm": float(np.abs(e).max()), "vertices": int(e.size)}
 
 
 def face_region_mask(head_model, vertex_count: int) -> torch.Tensor:
@@ -194,9 +223,10 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
                  sequence_path=None) -> dict:
     """Evaluate ``run`` (exported) against ``gt_sequence`` (a Sequence with ground truth).
     Writes ``metrics.json`` and ``report.md`` into ``out`` (default: RUN). Returns the metrics."""
-    from .fileio import atomic_path, write_json
+    from .fileio import atomic_path, write_json, write_png
     from .ops.contact import interpenetration
     from .train import cpu_threads, load_run
+    from .viz import heat_picture, signed_heat_colors
 
     run = pathlib.Path(run)
     gt = gt_sequence.ground_truth
@@ -244,6 +274,13 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
 
             entry = {"frame": name, **region_metrics(pv, pf), "contact_region_vertices": int(region.sum()),
                      "pressed_region_vertices": int(pressed.sum())}
+            err = vertex_error_mm(gv, pv, pf)
+            entry["vertex_error"] = {"face": _error_summary(err, face_mask), "contact_region": _error_summary(err, region)}
+            colours = np.where(face_mask.numpy()[:, None], signed_heat_colors(err, ERROR_HEAT_MM), np.float32(0.8))
+            hand_faces = None if data.hand_faces is None else data.hand_faces.numpy()
+            picture = heat_picture(gv.numpy(), gt_faces.numpy(), colours, None if hand_faces is None else ghv.numpy(), hand_faces,
+                                   data.cameras[t].resized(ERROR_PICTURE_SIZE))
+            write_png(out / "error" / f"{name}.png", picture)
             # the template baseline: the posed head model at the fit's parameters (what the template
             # anchor pulls the surface towards; no learned geometry, no dent), on the same regions
             with torch.no_grad():
@@ -288,7 +325,7 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
     metrics = {
         "format": "warpavatar.eval", "run": str(run), "sequence": None if sequence_path is None else str(sequence_path),
         "checkpoint": info["checkpoint"], "iteration": info["iteration"], "fit": info["fit"],
-        "settings": {"samples": samples, "face_regions": list(FACE_REGIONS), "contact_radius_m": CONTACT_RADIUS,
+        "settings": {"samples": samples, "face_regions": list(FACE_REGIONS), "contact_radius_m": CONTACT_RADIUS, "error_heat_mm": ERROR_HEAT_MM,
                      "seed": EVAL_SEED, "moving_threshold_m": MOVING_THRESHOLD, "pressed_threshold_m": PRESSED_THRESHOLD,
                      "pressed_margin_m": PRESSED_MARGIN},
         "frames": frames, "mean": mean, "deformation": deformation, "seconds": time.perf_counter() - t0,
@@ -302,6 +339,10 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
 
 def _fmt(x, nd=2):
     return "–" if x is None else f"{x:.{nd}f}"
+
+
+def _error_cell(summary: dict | None) -> str:
+    return "–" if summary is None else f"{summary['mean_mm']:+.2f} / {summary['rms_mm']:.2f}"
 
 
 def _report(metrics: dict, run: pathlib.Path, out: pathlib.Path, export: dict) -> str:
@@ -331,14 +372,16 @@ def _report(metrics: dict, run: pathlib.Path, out: pathlib.Path, export: dict) -
                   f"CD {_fmt(m['template_chamfer_mm'])} mm, contact CD {_fmt(m.get('template_contact_chamfer_mm'))} mm, "
                   f"pressed CD {_fmt(m.get('template_pressed_chamfer_mm'))} mm.", ""]
     lines += ["## Per frame", "", "| frame | CD | F5 | F10 | NC | contact CD | contact verts | pressed CD | pressed verts | pen. max | hand verts inside "
-              "| surface pen. max | inside the surface |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "| surface pen. max | inside the surface | vertex err. mean / RMS | contact vertex err. mean / RMS |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for f in metrics["frames"]:
         c, p, q, sp = f["contact_region"], f["penetration"], f["pressed_region"], f["surface_penetration"]
         lines.append(f"| {f['frame']} | {_fmt(f['face']['chamfer_mm'])} | {_fmt(f['face']['fscore@5'])} | {_fmt(f['face']['fscore@10'])} | "
                      f"{_fmt(f['face']['normal_consistency'])} | {_fmt(c['chamfer_mm'] if c else None)} | {f['contact_region_vertices']} | "
                      f"{_fmt(q['chamfer_mm'] if q else None)} | {f['pressed_region_vertices']} | "
                      f"{_fmt(p['max_depth_mm'] if p else None)} | {p['hand_vertices_inside'] if p else '–'} | "
-                     f"{_fmt(sp['max_depth_mm'] if sp else None)} | {sp['hand_vertices_inside'] if sp else '–'} |")
+                     f"{_fmt(sp['max_depth_mm'] if sp else None)} | {sp['hand_vertices_inside'] if sp else '–'} | "
+                     f"{_error_cell(f['vertex_error']['face'])} | {_error_cell(f['vertex_error']['contact_region'])} |")
     d = metrics.get("deformation")
     if d:
         lines += ["", "## Learned contact deformation B_N", "",
@@ -358,10 +401,12 @@ def _report(metrics: dict, run: pathlib.Path, out: pathlib.Path, export: dict) -
         lines += ["Validation frame (render | ground truth | normals | |difference|), last iteration:", "",
                   f"![validation]({rel(vals[-1])})", ""]
     lines += ["Per frame: render, normals, learned contact |B_N| heat map "
-              f"(0 – {export['contact_heat_max_mm']:.3f} mm, inferno).", ""]
+              f"(0 – {export['contact_heat_max_mm']:.3f} mm, inferno), and the reconstruction's error on the gt face (signed "
+              f"distance of the gt vertices to the exported mesh: red = reconstruction outside the skin, blue = sunk below it, "
+              f"±{metrics['settings']['error_heat_mm']:.0f} mm; grey: outside the face region).", ""]
     for f in metrics["frames"]:
         n = f["frame"]
-        pics = [run / "export" / sub / f"{n}.png" for sub in ("renders", "normals", "contact")]
+        pics = [run / "export" / sub / f"{n}.png" for sub in ("renders", "normals", "contact")] + [out / "error" / f"{n}.png"]
         lines.append(f"{n}: " + " ".join(f"![{p.parent.name} {n}]({rel(p)})" for p in pics if p.exists()))
         lines.append("")
     lines += ["## Definitions", "",

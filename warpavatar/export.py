@@ -29,7 +29,7 @@ import torch
 
 from .errors import UserError
 
-__all__ = ["extract_face_mesh", "export_run", "heat_colors", "face_grid"]
+__all__ = ["extract_face_mesh", "export_run", "face_grid"]
 
 
 def face_grid(head_vertices: torch.Tensor, resolution: int, *, padding: float = 0.15):
@@ -88,15 +88,6 @@ def extract_face_mesh(avatar, frame_state, resolution: int, *, keep_largest: boo
     return verts.astype(np.float32), faces, info
 
 
-def heat_colors(values: np.ndarray, vmax: float) -> np.ndarray:
-    """Per-vertex values [V] → RGB [V, 3] in [0, 1] (matplotlib inferno over 0..vmax)."""
-    import matplotlib
-
-    cmap = matplotlib.colormaps["inferno"]
-    x = np.clip(np.asarray(values, dtype=np.float64) / max(vmax, 1e-9), 0.0, 1.0)
-    return cmap(x)[:, :3].astype(np.float32)
-
-
 def _contact_magnitude_mm(avatar, state, verts: np.ndarray) -> np.ndarray:
     """|B_N| [mm] at the canonical points of deformed points ``verts`` [V, 3] (one frame)."""
     pts = torch.as_tensor(verts, dtype=torch.float32, device=state.head_vertices.device)[None]
@@ -108,24 +99,6 @@ def _contact_magnitude_mm(avatar, state, verts: np.ndarray) -> np.ndarray:
     return (torch.cat(out).cpu().numpy() * 1000.0) if out else np.zeros(0)
 
 
-def _heat_picture(face_v, face_f, colors, hand_v, hand_f, camera) -> np.ndarray:
-    """The face mesh with per-vertex colours (and the hand in grey) ray-cast through ``camera``."""
-    from .ops.raycast import render
-    from .viz import shade
-
-    meshes = [(torch.as_tensor(face_v, dtype=torch.float32), torch.as_tensor(face_f, dtype=torch.long))]
-    attrs = [torch.as_tensor(np.maximum(colors, 1e-3), dtype=torch.float32)]
-    palette = [(0.8, 0.8, 0.8)]
-    if hand_v is not None:
-        meshes.append((torch.as_tensor(hand_v, dtype=torch.float32), torch.as_tensor(hand_f, dtype=torch.long)))
-        attrs.append(None)
-        palette.append((0.55, 0.55, 0.55))
-    with torch.no_grad():
-        r = render(meshes, [camera], attributes=attrs)
-        dirs = camera.rays()[1].reshape(1, camera.height, camera.width, 3).float()
-    return shade(r, dirs, palette)[0]
-
-
 def export_run(run, *, resolution: int = 96, frames=None, device: str = "cpu", out=None, video: bool = True,
                progress: bool = True) -> dict:
     """Export a fit run (see the module docstring). ``frames``: frame indices or names (None: all).
@@ -133,6 +106,7 @@ def export_run(run, *, resolution: int = 96, frames=None, device: str = "cpu", o
     from .fileio import write_json, write_mesh_ply, write_png
     from .tracking_eval import write_video
     from .train import cpu_threads, load_run, normal_image, render_frame
+    from .viz import heat_colors, heat_picture
 
     if resolution < 8 or resolution > 1024:
         raise UserError(f"--resolution: expected 8..1024 cells, got {resolution}")
@@ -170,7 +144,7 @@ def export_run(run, *, resolution: int = 96, frames=None, device: str = "cpu", o
         for i in indices:
             name = data.names[i]
             fv, ff, hv, mag = meshes[i]
-            heat = _heat_picture(fv, ff, heat_colors(mag, vmax), hv, data.hand_faces, data.cameras[i])
+            heat = heat_picture(fv, ff, heat_colors(mag, vmax), hv, data.hand_faces, data.cameras[i])
             write_png(out / "contact" / f"{name}.png", heat)
             if video:
                 rgb = cv2.imread(str(out / "renders" / f"{name}.png"))[..., ::-1]

@@ -733,20 +733,6 @@ def _pick_validation_frame(data: FrameData) -> int:
     return int(data.hand_masks.flatten(1).sum(1).argmax())
 
 
-def _scaled_camera(cam, size: int):
-    """The camera at an image whose longest side is ``size`` pixels (same field of view)."""
-    from .camera import PinholeCamera
-
-    f = size / max(cam.width, cam.height)
-    if abs(f - 1.0) < 1e-9:
-        return cam
-    d = cam.to_dict()
-    w, h = max(1, round(cam.width * f)), max(1, round(cam.height * f))
-    fx, fy = w / cam.width, h / cam.height
-    d.update(width=w, height=h, fx=d["fx"] * fx, fy=d["fy"] * fy, cx=d["cx"] * fx, cy=d["cy"] * fy)
-    return PinholeCamera.from_dict(d)
-
-
 def render_frame(avatar, data: FrameData, index: int, *, device, camera=None, chunk: int = 4096) -> dict:
     """Render every pixel of frame ``index`` (optionally through another camera of the same pose).
 
@@ -927,7 +913,7 @@ class Trainer:
         from .fileio import write_png
 
         i = self.validation_frame
-        cam = _scaled_camera(self.data.cameras[i], self.config.validation_size)
+        cam = self.data.cameras[i].resized(self.config.validation_size)
         was_training = self.avatar.training
         self.avatar.eval()
         try:

@@ -11,7 +11,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-__all__ = ["shade", "render_meshes", "hstack_images"]
+__all__ = ["shade", "render_meshes", "hstack_images", "heat_colors", "signed_heat_colors", "heat_picture"]
 
 SKIN = (0.87, 0.68, 0.58)
 HAND_SKIN = (0.80, 0.60, 0.50)
@@ -48,6 +48,42 @@ def render_meshes(meshes, cameras, *, colors=(SKIN, HAND_SKIN), attributes=None)
             [c.rays(device=result.depth.device)[1].reshape(c.height, c.width, 3) for c in cameras]
         ).to(result.normal.dtype)
     return shade(result, dirs, colors)
+
+
+def heat_colors(values: np.ndarray, vmax: float) -> np.ndarray:
+    """Per-vertex values [V] → RGB [V, 3] in [0, 1] (matplotlib inferno over 0..vmax)."""
+    import matplotlib
+
+    x = np.clip(np.asarray(values, dtype=np.float64) / max(vmax, 1e-9), 0.0, 1.0)
+    return matplotlib.colormaps["inferno"](x)[:, :3].astype(np.float32)
+
+
+def signed_heat_colors(values: np.ndarray, vmax: float) -> np.ndarray:
+    """Per-vertex signed values [V] → RGB [V, 3] in [0, 1]: matplotlib RdBu reversed over
+    −vmax..vmax (blue negative, white zero, red positive; clipped beyond)."""
+    import matplotlib
+
+    x = np.clip(0.5 + 0.5 * np.asarray(values, dtype=np.float64) / max(vmax, 1e-9), 0.0, 1.0)
+    return matplotlib.colormaps["RdBu_r"](x)[:, :3].astype(np.float32)
+
+
+def heat_picture(face_v, face_f, colors, hand_v, hand_f, camera) -> np.ndarray:
+    """A mesh with per-vertex colours [V, 3] (and, unless ``hand_v`` is None, the hand in grey)
+    ray-cast through ``camera``: RGB [H, W, 3] in [0, 1]."""
+    from .ops.raycast import render
+
+    meshes = [(torch.as_tensor(face_v, dtype=torch.float32), torch.as_tensor(face_f, dtype=torch.long))]
+    # shade() takes an all-zero attribute for "no colour": keep black vertices black, not palette grey
+    attrs = [torch.as_tensor(np.maximum(colors, 1e-3), dtype=torch.float32)]
+    palette = [(0.8, 0.8, 0.8)]
+    if hand_v is not None:
+        meshes.append((torch.as_tensor(hand_v, dtype=torch.float32), torch.as_tensor(hand_f, dtype=torch.long)))
+        attrs.append(None)
+        palette.append((0.55, 0.55, 0.55))
+    with torch.no_grad():
+        r = render(meshes, [camera], attributes=attrs)
+        dirs = camera.rays()[1].reshape(1, camera.height, camera.width, 3).float()
+    return shade(r, dirs, palette)[0]
 
 
 def hstack_images(images: Sequence[np.ndarray]) -> np.ndarray:
