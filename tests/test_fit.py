@@ -448,6 +448,7 @@ def test_eval_matches_mesh_metrics_and_report_pictures(seq_dir, exported):
     assert ve["face"]["mean_mm"] == pytest.approx(ref_e[fmask.numpy()].mean(), abs=2e-3)
     assert ve["contact_region"]["rms_mm"] == pytest.approx(np.sqrt((ref_e[brute.numpy()] ** 2).mean()), abs=2e-3)
     assert ve["contact_region"]["vertices"] == int(brute.sum())
+    assert m["mean"]["contact_vertex_rms_mm"] == pytest.approx(np.mean([f["vertex_error"]["contact_region"]["rms_mm"] for f in m["frames"]]))
     import cv2
 
     picture = cv2.imread(str(out / "error" / f"{name}.png"))

@@ -31,7 +31,9 @@ Per frame (and the mean over frames), written to ``metrics.json`` and ``report.m
   surface): how many are inside and the deepest [mm].
 * **vertex error**: the signed distance [mm] of each gt face vertex to the exported face mesh
   (:func:`vertex_error_mm`: positive where the reconstruction stands outside the gt skin, negative
-  where it is sunk below it), its mean (the bias) and RMS over the face and the contact region, and
+  where it is sunk below it), its mean (the bias) and RMS over the face and the contact region
+  (the mean over frames of the latter is ``contact_vertex_rms_mm``: unlike the Chamfer mean it
+  weighs a missing or too-deep dent by its square), and
   a picture per frame, ``error/<frame>.png``: the gt face coloured by it (red outside, blue
   inside, white on the skin, clipped at ±``ERROR_HEAT_MM``; grey outside the face region) with the
   gt hand, through the frame's camera at ``ERROR_PICTURE_SIZE`` px. Where the CD says how far off,
@@ -88,6 +90,7 @@ ERROR_PICTURE_SIZE = 256  # [px] longest side of the error pictures (the sequenc
 HEADLINE_KEYS = [
     ("contact_chamfer_mm", "contact CD [mm]"),
     ("pressed_chamfer_mm", "pressed CD [mm]"),
+    ("contact_vertex_rms_mm", "contact vertex RMS [mm]"),
     ("penetration_max_mm", "penetration max [mm]"),
     ("surface_penetration_max_mm", "surface pen. max [mm]"),
     ("chamfer_mm", "CD [mm]"),
@@ -311,6 +314,8 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
     mean["contact_chamfer_mm"] = _mean([f["contact_region"]["chamfer_mm"] if f["contact_region"] else None for f in frames])
     mean["contact_fscore@5"] = _mean([f["contact_region"]["fscore@5"] if f["contact_region"] else None for f in frames])
     mean["contact_normal_consistency"] = _mean([f["contact_region"]["normal_consistency"] if f["contact_region"] else None for f in frames])
+    mean["contact_vertex_rms_mm"] = _mean([f["vertex_error"]["contact_region"]["rms_mm"] if f["vertex_error"]["contact_region"] else None
+                                           for f in frames])
     mean["pressed_chamfer_mm"] = _mean([f["pressed_region"]["chamfer_mm"] if f["pressed_region"] else None for f in frames])
     mean["penetration_max_mm"] = _mean([f["penetration"]["max_depth_mm"] if f["penetration"] else None for f in frames])
     mean["surface_penetration_max_mm"] = _mean([f["surface_penetration"]["max_depth_mm"] if f["surface_penetration"] else None

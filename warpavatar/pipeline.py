@@ -178,8 +178,8 @@ def _seed_mean(per_seed: list[dict]) -> tuple[dict, dict]:
     return mean, spread
 
 
-# what the paired comparison reports: the done-when metrics of the contact model (lower is better)
-PAIRED_KEYS = (("contact_chamfer_mm", "contact CD"), ("pressed_chamfer_mm", "pressed CD"),
+# what the paired comparison reports: the metrics of the contact model (lower is better)
+PAIRED_KEYS = (("contact_chamfer_mm", "contact CD"), ("pressed_chamfer_mm", "pressed CD"), ("contact_vertex_rms_mm", "contact vertex RMS"),
                ("penetration_max_mm", "penetration max"), ("surface_penetration_max_mm", "surface pen. max"))
 PAIRED_TIE_MM = 0.005  # |difference| below this [mm] counts as a tie (the table prints 0.01 mm)
 
