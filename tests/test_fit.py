@@ -428,6 +428,9 @@ def test_eval_matches_mesh_metrics_and_report_pictures(seq_dir, exported):
     assert m["frames"][0]["template"]["pressed_region"] is None
     assert m["mean"]["template_chamfer_mm"] == pytest.approx(np.mean([f["template"]["face"]["chamfer_mm"] for f in m["frames"]]))
     assert 0.0 < m["mean"]["template_pressed_chamfer_mm"] < float("inf")
+    ref_tv = 1000.0 * trimesh.proximity.signed_distance(trimesh.Trimesh(posed.vertices[0].detach().double().numpy(), head.faces.numpy(), process=False),
+                                                       gv.double().numpy()[brute.numpy()])
+    assert m["frames"][t]["template"]["vertex_error"]["contact_region"]["rms_mm"] == pytest.approx(np.sqrt((ref_tv ** 2).mean()), abs=0.03)
     # vertex error: the signed distance of the gt vertices to the exported mesh, against trimesh's
     # (positive inside the mesh). trimesh's nearest point lies on the mesh, so its distance bounds
     # ours from above; where the two differ most, every triangle is tried (trimesh's candidate

@@ -289,6 +289,7 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
             with torch.no_grad():
                 tv = avatar.prepare(data.batch([t], device, images=False)).head_vertices[0].cpu()
             entry["template"] = region_metrics(tv, head.faces)
+            entry["template"]["vertex_error"] = {"contact_region": _error_summary(vertex_error_mm(gv, tv, head.faces), region)}
             hand_path = export_dir / "meshes" / f"hand_{name}.ply"
             if hand_path.exists():
                 hv, hf = _load_ply(hand_path)
@@ -323,6 +324,8 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
     for key, region in (("template_chamfer_mm", "face"), ("template_contact_chamfer_mm", "contact_region"),
                         ("template_pressed_chamfer_mm", "pressed_region")):
         mean[key] = _mean([f["template"][region]["chamfer_mm"] if f["template"][region] else None for f in frames])
+    mean["template_contact_vertex_rms_mm"] = _mean([f["template"]["vertex_error"]["contact_region"]["rms_mm"]
+                                                    if f["template"]["vertex_error"]["contact_region"] else None for f in frames])
     mean["penetration_mean_mm"] = _mean([f["penetration"]["mean_depth_mm"] if f["penetration"] else None for f in frames])
     if deformation is not None:
         mean["deformation_vs_sim_rms_mm"] = deformation["vs_sim"]["near"]["rms_mm"] if "vs_sim" in deformation else None
@@ -375,7 +378,7 @@ def _report(metrics: dict, run: pathlib.Path, out: pathlib.Path, export: dict) -
     if m.get("template_chamfer_mm") is not None:
         lines += ["Template baseline (the posed head model at the fit's parameters: no learned geometry, no dent): "
                   f"CD {_fmt(m['template_chamfer_mm'])} mm, contact CD {_fmt(m.get('template_contact_chamfer_mm'))} mm, "
-                  f"pressed CD {_fmt(m.get('template_pressed_chamfer_mm'))} mm.", ""]
+                  f"pressed CD {_fmt(m.get('template_pressed_chamfer_mm'))} mm, contact vertex RMS {_fmt(m.get('template_contact_vertex_rms_mm'))} mm.", ""]
     lines += ["## Per frame", "", "| frame | CD | F5 | F10 | NC | contact CD | contact verts | pressed CD | pressed verts | pen. max | hand verts inside "
               "| surface pen. max | inside the surface | vertex err. mean / RMS | contact vertex err. mean / RMS |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
