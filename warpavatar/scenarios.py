@@ -727,8 +727,8 @@ def classify_contact(head, hand, hand_vertices, *, margin: float = 0.003, max_ga
     the palm carries ≥ half the touch, the skin there faces down (normal y < −0.3, under the
     chin) and the touching hand faces up more than sideways (the touch-weighted mean of its vertex
     normals, ``hand_facing``: an earlobe's underside also faces down, but a palm on the ear
-    presses it sideways) → chin_rest; only the index extended and it carries ≥ half → index_poke; exactly two
-    fingers extended → two_finger_press; the palm carries ≥ half → palm_cheek; the contact point
+    presses it sideways) → chin_rest; only the index extended and it carries ≥ half →
+    index_poke; exactly two fingers extended → two_finger_press; the palm carries ≥ half → palm_cheek; the contact point
     moves more than ``slide`` [m] over the frames pressed at least half as deep as the deepest →
     jaw_slide; palm and thumb carry ≥ half → palm_cheek; otherwise (the
     fingers of a flat hand) → jaw_slide.
