@@ -728,16 +728,15 @@ def classify_contact(head, hand, hand_vertices, *, margin: float = 0.003, max_ga
     chin) and the touching hand faces up more than sideways (the touch-weighted mean of its vertex
     normals, ``hand_facing``: an earlobe's underside also faces down, but a palm on the ear
     presses it sideways) → chin_rest; only the index extended and it carries ≥ half →
-    index_poke; exactly two fingers extended → two_finger_press; the palm carries ≥ half → palm_cheek; the contact point
-    moves more than ``slide`` [m] over the frames pressed at least half as deep as the deepest →
-    jaw_slide; palm and thumb carry ≥ half → palm_cheek; otherwise (the
-    fingers of a flat hand) → jaw_slide.
+    index_poke; exactly two fingers extended → two_finger_press; the palm carries ≥ half →
+    palm_cheek; the contact point moves more than ``slide`` [m] over the frames pressed at least
+    half as deep as the deepest → jaw_slide; palm and thumb carry ≥ half → palm_cheek; otherwise
+    (the fingers of a flat hand) → jaw_slide.
 
     Returns None when the hand stays farther than ``max_gap`` [m] outside the head in every
     frame, else {"kind", "frame", "depth_m", "shares" {part: share of the touch}, "extended"
     [finger names], "normal_y" (head normal at the contact vertex), "hand_facing" [3] (unit),
-    "contact_vertex",
-    "slide_m" (how far the contact vertex moves over those frames)}."""
+    "contact_vertex", "slide_m" (how far the contact vertex moves over those frames)}."""
     from .chart_prior import contact_points
     from .ops.mesh_sdf import mesh_sdf
     from .sims.tissue import vertex_normals
