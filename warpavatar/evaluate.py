@@ -83,6 +83,8 @@ CONTACT_RADIUS = 0.02  # [m] gt face vertices this close to the gt hand form the
 PRESSED_THRESHOLD = 1.0e-3  # [m] gt contact displacement that marks a vertex as pressed
 PRESSED_MARGIN = 0.01  # [m] the pressed region: gt face vertices this close to a pressed vertex
 MOVING_THRESHOLD = 1.0e-4  # [m] a reference displacement above this marks a vertex as "moving"
+# fewer gt vertices than this in a region: no metrics there (None), and the frame is left out of that region's mean
+MIN_REGION_VERTICES = 3
 # the error pictures' colour scale: fixed (not per run) so that two runs' pictures compare
 ERROR_HEAT_MM = 2.0
 ERROR_PICTURE_SIZE = 256  # [px] longest side of the error pictures (the sequences' own are often 64)
@@ -115,8 +117,10 @@ def vertex_error_mm(gt_vertices: torch.Tensor, pred_vertices: torch.Tensor, pred
 
 
 def _error_summary(err: np.ndarray, mask: torch.Tensor) -> dict | None:
+    """Mean / RMS / largest magnitude of ``err`` over ``mask`` (None for a region as small as the
+    Chamfer metrics skip, so that both means cover the same frames)."""
     e = err[mask.cpu().numpy()]
-    return None if e.size == 0 else {"mean_mm": float(e.mean()), "rms_mm": float(np.sqrt((e * e).mean())),
+    return None if e.size < MIN_REGION_VERTICES else {"mean_mm": float(e.mean()), "rms_mm": float(np.sqrt((e * e).mean())),
                                      "max_abs_mm": float(np.abs(e).max()), "vertices": int(e.size)}
 
 
@@ -272,8 +276,8 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
                 def on(mask):
                     return frame_mesh_metrics(v, f, gv, gt_faces, mask, samples=samples, seed=EVAL_SEED + t)
 
-                return {"face": on(face_mask), "contact_region": on(region) if int(region.sum()) >= 3 else None,
-                        "pressed_region": on(pressed) if int(pressed.sum()) >= 3 else None}
+                return {"face": on(face_mask), "contact_region": on(region) if int(region.sum()) >= MIN_REGION_VERTICES else None,
+                        "pressed_region": on(pressed) if int(pressed.sum()) >= MIN_REGION_VERTICES else None}
 
             entry = {"frame": name, **region_metrics(pv, pf), "contact_region_vertices": int(region.sum()),
                      "pressed_region_vertices": int(pressed.sum())}
