@@ -327,6 +327,38 @@ def _closest_point_barycentric(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
     return wp.vec3(1.0 - v - w, v, w)
 
 
+@wp.func
+def _closest_face_in_ring(
+    p: wp.vec3,
+    face: int,
+    q: wp.array(dtype=wp.vec3),
+    skin_indices: wp.array(dtype=wp.int32),
+    skin_particle: wp.array(dtype=wp.int32),
+    face_ring_start: wp.array(dtype=wp.int32),
+    face_ring: wp.array(dtype=wp.int32),
+):
+    """The face closest to ``p`` among those sharing a vertex with ``face`` (itself included),
+    the lower index on equal distance. ``face`` indexes the shared skin mesh of all copies;
+    the ring (CSR over one copy's F faces: ``face_ring[face_ring_start[f]:face_ring_start[f+1]]``)
+    is the same for every copy, offset by the copy's first face."""
+    faces_per_copy = face_ring_start.shape[0] - 1
+    base = (face // faces_per_copy) * faces_per_copy
+    local = face - base
+    best = face
+    best_d = float(1.0e30)
+    for r in range(face_ring_start[local], face_ring_start[local + 1]):
+        g = base + face_ring[r]
+        x0 = q[skin_particle[skin_indices[3 * g]]]
+        x1 = q[skin_particle[skin_indices[3 * g + 1]]]
+        x2 = q[skin_particle[skin_indices[3 * g + 2]]]
+        b = _closest_point_barycentric(p, x0, x1, x2)
+        d = wp.length_sq(p - (b[0] * x0 + b[1] * x1 + b[2] * x2))
+        if d < best_d or (d == best_d and g < best):
+            best = g
+            best_d = d
+    return best
+
+
 @wp.kernel
 def push_skin_from_hand_samples(
     skin_mesh: wp.uint64,
@@ -347,6 +379,8 @@ def push_skin_from_hand_samples(
     dt: float,
     grid: int,
     spacing: float,
+    face_ring_start: wp.array(dtype=wp.int32),
+    face_ring: wp.array(dtype=wp.int32),
     # outputs
     accumulator: wp.array2d(dtype=wp.int64),
 ):
@@ -384,9 +418,11 @@ def push_skin_from_hand_samples(
     res = wp.mesh_query_point_no_sign(skin_mesh, p, query_distance)
     if not res.result:
         return
-    # the BVH (shifted copies) only picks the triangle; the geometry is redone with the copy's
-    # own, unshifted positions, so that the shift's float rounding cannot make copies differ
-    f = res.face
+    # the BVH (shifted copies) only finds a near triangle; the closest one is chosen again among
+    # the faces that share a vertex with it, with the copy's own unshifted positions and the
+    # lower face index on a tie, so that the shift's float rounding (which flips near-ties in
+    # the BVH) cannot make a copy differ from a single-copy run
+    f = _closest_face_in_ring(p0, res.face, q, skin_indices, skin_particle, face_ring_start, face_ring)
     j0 = skin_indices[3 * f]
     j1 = skin_indices[3 * f + 1]
     j2 = skin_indices[3 * f + 2]

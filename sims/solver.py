@@ -17,9 +17,10 @@ shared skin vertices are summed with integer (fixed-point) atomics, which are ex
 independent; so results are bitwise reproducible on CPU and GPU for a given input. On CPU, where Warp runs a launch's
 threads serially, all colours go in one launch (identical result, far fewer launches); on GPU one
 launch per colour. Copies never share particles, so a batched model gives per copy the result
-of a single-copy model: exactly without hand samples; with them up to the shared skin BVH's
-choice between equidistant triangles, which the float rounding of each copy's shift can flip
-(micrometres).
+of a single-copy model, bitwise, also with hand samples: the shared skin BVH (copies shifted
+apart) only finds a near triangle, and the closest one is chosen again among its vertex
+neighbours in the copy's own unshifted coordinates. (Without that second choice the shift's
+float rounding flipped near-ties and copies drifted up to 60 µm from single runs.)
 """
 
 from __future__ import annotations
@@ -31,6 +32,26 @@ from ..kernels import pbd
 from .tissue import HandCollider, HandSurfaceSamples, TissueControl, TissueModel, TissueState, hand_surface_samples
 
 __all__ = ["SolverXPBD", "simulate_press"]
+
+
+def face_vertex_rings(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each triangle of ``faces`` [F, 3], the triangles that share a vertex with it
+    (itself included), ascending, as CSR: ``ring[start[f]:start[f + 1]]``; int32 arrays
+    [F + 1] and [sum of ring sizes]."""
+    faces = np.asarray(faces, dtype=np.int64)
+    F = len(faces)
+    corner_face = np.repeat(np.arange(F), 3)
+    corner_vertex = faces.reshape(-1)
+    # (face, vertex) incidence, then faces of each vertex, then for each face the union over its vertices
+    order = np.argsort(corner_vertex, kind="stable")
+    vertex_start = np.searchsorted(corner_vertex[order], np.arange(corner_vertex.max() + 2))
+    rings = []
+    for f in range(F):
+        near = [corner_face[order[vertex_start[v] : vertex_start[v + 1]]] for v in faces[f]]
+        rings.append(np.unique(np.concatenate(near)))
+    start = np.zeros(F + 1, dtype=np.int32)
+    start[1:] = np.cumsum([len(r) for r in rings])
+    return start, np.concatenate(rings).astype(np.int32)
 
 
 class SolverXPBD:
@@ -119,6 +140,9 @@ class SolverXPBD:
             sample_uv=wp.array(samples.uv, dtype=wp.vec2, device=dev),
             samples=samples.count,
         )
+        ring_start, ring = face_vertex_rings(m.skin_faces)
+        skin["face_ring_start"] = wp.array(ring_start, dtype=wp.int32, device=dev)
+        skin["face_ring"] = wp.array(ring, dtype=wp.int32, device=dev)
         self._gather_skin_points(m.particle_q, skin)
         skin["mesh"] = wp.Mesh(points=skin["points"], indices=skin["indices"])
         skin["active"] = None  # every (copy, collider, sample) until select_hand_samples narrows it
@@ -174,7 +198,7 @@ class SolverXPBD:
             dim=sk["active"].shape[0],
             inputs=[sk["mesh"].id, q, sk["indices"], sk["particle"], m.particle_inv_mass, control.collider_ids,
                     sk["sample_face"], sk["sample_uv"], sk["active"], sk["lo"], sk["hi"], self._q_start, self.contact_margin,
-                    self.query_distance, self.friction, dt, sk["grid"], sk["spacing"]],
+                    self.query_distance, self.friction, dt, sk["grid"], sk["spacing"], sk["face_ring_start"], sk["face_ring"]],
             outputs=[sk["accumulator"]],
             device=dev,
         )

@@ -10,7 +10,7 @@ import pytest
 import trimesh
 import warp as wp
 
-from warpavatar.sims.solver import SolverXPBD, simulate_press
+from warpavatar.sims.solver import SolverXPBD, face_vertex_rings, simulate_press
 from warpavatar.sims.tissue import HandCollider, build_tissue_model
 
 wp.config.quiet = True
@@ -284,12 +284,46 @@ def test_batched_copies_match_single_runs(small_head, finger):
     for c in range(3):
         single = simulate_press(ms, frames[:, c], finger.faces, **kw)
         assert np.linalg.norm(single[-1], axis=1).max() > 0.003
-        # equal up to the shared skin BVH's choice between equidistant triangles, which the
-        # float rounding of each copy's shift can flip (µm, amplified by friction's stick/slip)
-        np.testing.assert_allclose(batched[:, c], single, atol=1e-5)
+        # bitwise: the shared BVH's shifted copies only find a near triangle, the closest one is
+        # chosen again in unshifted coordinates (see pbd._closest_face_in_ring)
+        assert np.array_equal(batched[:, c], single), f"copy {c}: max diff {np.abs(batched[:, c] - single).max():.3g} m"
     # and a rerun is bitwise identical (integer atomics only)
     again = simulate_press(mb, frames, finger.faces, **kw)
     assert np.array_equal(again, batched)
+
+
+def test_batched_copies_comparison_catches_overlapping_copies(small_head, finger, monkeypatch):
+    # the check above must fail when batching is broken: with the copies' skins laid on top of
+    # each other in the shared BVH (spacing 0), a copy's hand finds the other copies' skin
+    presses = [(0, 0.008), (10, 0.004)]
+    frames = press_frames(small_head, finger, presses)
+    kw = dict(substeps=5, iterations=5, dt=0.01, settle_steps=10, settle_tolerance=0.0)
+    build = SolverXPBD._build_skin_surface
+
+    def overlapping(self, samples):
+        skin = build(self, samples)
+        skin["spacing"] = 0.0
+        self._gather_skin_points(self.model.particle_q, skin)
+        skin["mesh"].refit()
+        return skin
+
+    monkeypatch.setattr(SolverXPBD, "_build_skin_surface", overlapping)
+    mb = build_tissue_model(small_head.vertices, small_head.faces, thickness=THICK, layers=2, copies=2)
+    broken = simulate_press(mb, frames, finger.faces, **kw)
+    monkeypatch.setattr(SolverXPBD, "_build_skin_surface", build)
+    ms = build_tissue_model(small_head.vertices, small_head.faces, thickness=THICK, layers=2)
+    single = simulate_press(ms, frames[:, 1], finger.faces, **kw)
+    # copy 1's hand now also pushes copy 0's skin (and the reverse): 0.3 mm here, not rounding
+    assert np.abs(broken[:, 0] - simulate_press(ms, frames[:, 0], finger.faces, **kw)).max() > 1e-4
+    assert not np.array_equal(broken[:, 1], single)
+
+
+def test_face_vertex_rings_match_brute_force(small_head):
+    faces = np.asarray(small_head.faces)
+    start, ring = face_vertex_rings(faces)
+    for f in range(len(faces)):
+        expected = [g for g in range(len(faces)) if set(faces[g]) & set(faces[f])]
+        assert ring[start[f] : start[f + 1]].tolist() == expected
 
 
 def test_color_launches_match_single_launch(small_head, finger):
@@ -315,7 +349,7 @@ def test_two_way_press_on_each_device(device, small_head, finger):
     # the hand-sample contact on `device` (the int64 fixed-point atomics and the shared shifted
     # skin BVH are what differ between the CPU and CUDA paths): the finger stays out of the
     # deformed skin, a rerun is bitwise identical, and the result equals the CPU's up to the
-    # float rounding the batched-copies test allows
+    # float rounding of the two devices' arithmetic (fused multiply-adds on CUDA)
     presses = [(0, 0.008), (50, 0.006)]
     frames = press_frames(small_head, finger, presses)
     kw = dict(substeps=5, iterations=5, dt=0.01, settle_steps=10, settle_tolerance=0.0)
