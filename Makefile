@@ -1,16 +1,22 @@
-# Two set-up commands: `make demo` and `make test`. Both create .venv on first use.
+# Two set-up commands: `make demo` and `make test`. Both create .venv on first use and install
+# exactly the versions locked in constraints.txt (`make lock` regenerates it).
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
+# the one seed of the lock: torch's CPU build, which pip finds on disk here instead of a CUDA
+# build of several GB; everything else resolves from pyproject.toml
+TORCH  ?= torch==2.13.0
+LOCK_VENV := build/lock-venv
 
-.PHONY: demo test bench clean
+.PHONY: demo test bench lock clean
 
+# --no-build-isolation: the package is built with the locked setuptools in .venv, not with
+# whatever setuptools is newest on the day
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -c constraints.txt torch
-	$(PY) -m pip install -q -c constraints.txt -e '.[test]'
+	$(PY) -m pip install -q -c constraints.txt pip setuptools
+	$(PY) -m pip install -q -c constraints.txt --no-build-isolation -e '.[test]'
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -21,6 +27,22 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m warpavatar.bench ops --device cpu
+
+# Resolve pyproject.toml's dependencies (with the test extra) afresh in a scratch venv and write
+# every installed distribution's exact version to constraints.txt (local labels such as +cpu
+# dropped, so that the lock also reads on an index without them).
+lock:
+	rm -rf $(LOCK_VENV)
+	$(PYTHON) -m venv $(LOCK_VENV)
+	$(LOCK_VENV)/bin/python -m pip install -q --upgrade pip setuptools
+	$(LOCK_VENV)/bin/python -m pip install -q '$(TORCH)'
+	$(LOCK_VENV)/bin/python -m pip install -q --no-build-isolation '.[test]'
+	{ echo "# The lock of every package that make demo, make test and .ci/run install, for"; \
+	  echo "# $$($(LOCK_VENV)/bin/python -V). Regenerate with: make lock (resolves pyproject.toml afresh, seeded with $(TORCH))."; \
+	  $(LOCK_VENV)/bin/python -m pip freeze --all --exclude warpavatar | sed 's/+[a-z0-9.]*$$//'; } > constraints.txt.new
+	mv constraints.txt.new constraints.txt
+	rm -rf $(LOCK_VENV)
+	@echo "wrote constraints.txt"
 
 clean:
 	rm -rf $(VENV) runs build *.egg-info

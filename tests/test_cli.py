@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from warpavatar.cli import build_parser, main
+from warpavatar.cli import build_parser, error_line, main
 
 
 def _subcommands():
@@ -40,9 +40,26 @@ def _run(*args):
 def test_user_mistakes_are_one_line(args, needle):
     proc = _run(*args)
     assert proc.returncode == 2
-    lines = [l for l in proc.stderr.splitlines() if l.strip() and "CUDA" not in l]
+    # exactly one line: also no "could not find the CUDA driver" from Warp's native library
+    lines = [l for l in proc.stderr.splitlines() if l.strip()]
     assert len(lines) == 1, proc.stderr
     assert needle in lines[0] and "Traceback" not in proc.stderr
+
+
+def test_error_prefix_is_not_doubled(tmp_path):
+    proc = _run("run", "--out", str(tmp_path / "out"))
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == "warpavatar run: error: SEQ is required (or pass --synthetic-demo)"
+    assert not (tmp_path / "out").exists()
+
+
+def test_error_line_strips_a_repeated_command_and_folds_lines():
+    from warpavatar.errors import UserError
+
+    assert error_line(UserError("fit: --iterations: expected > 0"), "fit") == "--iterations: expected > 0"
+    assert error_line(UserError("fitting: x"), "fit") == "fitting: x"
+    assert error_line(UserError("a\n  b"), "eval") == "a b"
+    assert error_line(KeyboardInterrupt(), "eval") == "interrupted"
 
 
 def test_malformed_model_file_is_one_line(tmp_path):

@@ -782,3 +782,48 @@ def test_resume_and_eval_on_each_device(seq_dir, tmp_path, device):
     export_run(out, resolution=20, progress=False, device=device, video=False)
     m = evaluate_run(out, load_sequence(seq_dir), samples=2000, device=device, simulate=False)
     assert math.isfinite(m["mean"]["chamfer_mm"]) and m["deformation"]["learned_max_mm"] >= 0.0
+
+
+def test_resume_from_model_pt_alone_trains_no_further(fitted, tmp_path):
+    # a finished run whose checkpoints were dropped (what `run` leaves) resumes from model.pt
+    import shutil
+
+    from warpavatar.train import Trainer
+
+    full_dir, full = fitted
+    run = tmp_path / "finished"
+    shutil.copytree(full_dir, run, ignore=shutil.ignore_patterns("checkpoints"))
+    again = Trainer(full.data, _config(), run, head=full.head)
+    assert again.resume()
+    assert again.iteration == full.iteration == 6
+    assert again.fit(resume=True) == again.history and again.timings["iterations_this_call"] == 0
+    assert not (run / "checkpoints").exists()
+
+
+def test_run_chain_keeps_only_the_final_model(seq_dir, tmp_path):
+    from warpavatar.pipeline import run_chain
+
+    out = tmp_path / "chain"
+    info = run_chain(seq_dir, out, iterations=2, skip_track=True, export_resolution=24)
+    assert (out / "fit" / "model.pt").exists() and not (out / "fit" / "checkpoints").exists()
+    assert info["mean"]["template_chamfer_mm"] is not None and pathlib.Path(info["report"]).exists()
+    # a rerun resumes from model.pt: no fit steps, the same model
+    before = torch.load(out / "fit" / "model.pt", weights_only=False)
+    run_chain(seq_dir, out, iterations=2, skip_track=True, export_resolution=24)
+    after = torch.load(out / "fit" / "model.pt", weights_only=False)
+    assert after["iteration"] == before["iteration"] == 2 and len(after["history"]) == 2
+    assert all(torch.equal(before["model"][k], after["model"][k]) for k in before["model"])
+
+
+def test_against_template_table_names_the_lower():
+    from warpavatar.evaluate import format_against_template
+
+    mean = {"chamfer_mm": 1.0, "template_chamfer_mm": 2.0, "contact_chamfer_mm": 3.0, "template_contact_chamfer_mm": 2.5,
+            "pressed_chamfer_mm": None, "template_pressed_chamfer_mm": 1.0, "contact_vertex_rms_mm": 0.5, "template_contact_vertex_rms_mm": 0.5}
+    lines = format_against_template(mean).splitlines()
+    assert lines[0].split() == ["fit", "posed", "template"]
+    assert lines[1].split() == ["CD", "[mm]", "1.00", "2.00", "fit", "lower"]
+    assert lines[2].split()[-2:] == ["template", "lower"]
+    assert lines[3].split() == ["pressed", "CD", "[mm]", "–", "1.00"]
+    assert lines[4].split()[-1] == "equal"
+    assert format_against_template({"chamfer_mm": 1.0}) == ""

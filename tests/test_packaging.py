@@ -38,6 +38,10 @@ def test_wheel_contains_every_module(tmp_path):
     names = set(zipfile.ZipFile(wheels[0]).namelist())
     missing = sorted(_expected_modules() - names)
     assert not missing, f"modules missing from the wheel: {missing}"
+    assets = {f"warpavatar/assets/{p.name}" for p in (ROOT / "warpavatar" / "assets").glob("*.npz")}
+    assert assets and assets <= names, f"assets missing from the wheel: {sorted(assets - names)}"
+    # a clean build: no setuptools warning about folders missing from the packages list
+    assert "absent from the `packages` configuration" not in proc.stderr, proc.stderr[-2000:]
 
 
 def test_import_is_light():

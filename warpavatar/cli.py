@@ -11,7 +11,7 @@ import sys
 
 from .errors import UserError
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "error_line"]
 
 
 class _Parser(argparse.ArgumentParser):
@@ -76,12 +76,25 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        # Warp first, once and quietly (interop.init_warp): simulator code that allocates Warp
+        # arrays before any op would otherwise initialise it with the native library's chatter
+        from .interop import init_warp
+
+        init_warp()
         args.func(args)
     except (UserError, FileNotFoundError, KeyboardInterrupt) as exc:
-        msg = "interrupted" if isinstance(exc, KeyboardInterrupt) else str(exc)
-        print(f"warpavatar {args.command}: error: {msg}", file=sys.stderr)
+        print(f"warpavatar {args.command}: error: {error_line(exc, args.command)}", file=sys.stderr)
         return 2
     return 0
+
+
+def error_line(exc: BaseException, command: str) -> str:
+    """The one-line message for a user error: the exception's text on one line, without a
+    leading ``COMMAND:`` that would repeat the ``warpavatar COMMAND: error:`` prefix."""
+    if isinstance(exc, KeyboardInterrupt):
+        return "interrupted"
+    msg = " ".join(str(exc).split())
+    return msg[len(command) + 2 :] if msg.startswith(f"{command}: ") else msg
 
 
 if __name__ == "__main__":

@@ -74,6 +74,8 @@ __all__ = [
     "vertex_error_mm",
     "headline",
     "HEADLINE_KEYS",
+    "TEMPLATE_PAIRS",
+    "format_against_template",
 ]
 
 EXCLUDED_REGIONS = ("scalp", "neck", "ear_left", "ear_right")  # removed from the face region even where they overlap it
@@ -355,6 +357,30 @@ def _fmt(x, nd=2):
 
 def _error_cell(summary: dict | None) -> str:
     return "–" if summary is None else f"{summary['mean_mm']:+.2f} / {summary['rms_mm']:.2f}"
+
+
+# the metrics measured for both the fit and the posed template: (fit key, template key, label)
+TEMPLATE_PAIRS = (
+    ("chamfer_mm", "template_chamfer_mm", "CD [mm]"),
+    ("contact_chamfer_mm", "template_contact_chamfer_mm", "contact CD [mm]"),
+    ("pressed_chamfer_mm", "template_pressed_chamfer_mm", "pressed CD [mm]"),
+    ("contact_vertex_rms_mm", "template_contact_vertex_rms_mm", "contact vertex RMS [mm]"),
+)
+
+
+def format_against_template(mean: dict) -> str:
+    """A plain-text table of the fit's mean metrics beside the posed template's (the head model
+    at the fit's parameters, without learned geometry or dent: the baseline a fit must beat),
+    with which of the two is lower; "" when the metrics have no template baseline."""
+    if mean.get("template_chamfer_mm") is None:
+        return ""
+    rows = [("", "fit", "posed template", "")]
+    for key, tkey, label in TEMPLATE_PAIRS:
+        a, b = mean.get(key), mean.get(tkey)
+        verdict = "" if a is None or b is None else ("fit lower" if a < b else ("equal" if a == b else "template lower"))
+        rows.append((label, _fmt(a), _fmt(b), verdict))
+    widths = [max(len(r[i]) for r in rows) for i in range(4)]
+    return "\n".join(f"{r[0]:<{widths[0]}}  {r[1]:>{widths[1]}}  {r[2]:>{widths[2]}}  {r[3]}".rstrip() for r in rows)
 
 
 def _report(metrics: dict, run: pathlib.Path, out: pathlib.Path, export: dict) -> str:

@@ -23,6 +23,42 @@ _init_lock = threading.Lock()
 _initialised = False
 
 
+# What Warp's native library prints on stderr when a machine has no CUDA driver. On a CPU-only
+# machine that is the expected state, not a warning worth a line on every command; a user who
+# asks for ``--device cuda`` there gets the commands' own one-line error instead.
+_NO_DRIVER_MESSAGE = "Could not find or load the NVIDIA CUDA driver"
+
+
+@contextlib.contextmanager
+def _stderr_without(message: str):
+    """Run the body with file descriptor 2 captured (native code writes there, past Python's
+    sys.stderr), then pass on every captured line that does not contain ``message``."""
+    import os
+    import sys
+    import tempfile
+
+    try:
+        fd = sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):  # no real stderr (captured, embedded): leave it alone
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(fd)
+    with tempfile.TemporaryFile(mode="w+b") as capture:
+        os.dup2(capture.fileno(), fd)
+        try:
+            yield
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, fd)
+            os.close(saved)
+            capture.seek(0)
+            kept = [line for line in capture.read().decode(errors="replace").splitlines(True) if message not in line]
+            if kept:
+                sys.stderr.write("".join(kept))
+                sys.stderr.flush()
+
+
 def init_warp():
     """Initialise Warp once (quietly) and return the ``warp`` module."""
     global _initialised
@@ -36,7 +72,8 @@ def init_warp():
                     wp.config.log_level = wp.LOG_WARNING
                 else:
                     wp.config.quiet = True
-                wp.init()
+                with _stderr_without(_NO_DRIVER_MESSAGE):
+                    wp.init()
                 _initialised = True
     return wp
 

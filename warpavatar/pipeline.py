@@ -16,6 +16,7 @@ import dataclasses
 import json
 import os
 import pathlib
+import shutil
 import sys
 import time
 
@@ -107,7 +108,14 @@ def run_chain(sequence_path, out, *, preset: str = "tiny", iterations: int | Non
     config = FitConfig.preset_named(preset, **overrides)
     if preset == "full" and device == "cpu":
         config = dataclasses.replace(config, cpu_threads=None)
-    fit_sequence(sequence_path, out / "fit", config, tracked=tracked, sequence=seq, resume=(out / "fit" / "checkpoints").exists())
+    fit_dir = out / "fit"
+    fit_sequence(sequence_path, fit_dir, config, tracked=tracked, sequence=seq,
+                 resume=(fit_dir / "checkpoints").exists() or (fit_dir / "model.pt").exists())
+    if (fit_dir / "model.pt").exists():
+        # the finished fit's model.pt is all that export and eval read, and a rerun resumes from
+        # it; the intermediate checkpoints (two more copies of model and optimiser) only serve
+        # `fit --resume` of an unfinished fit
+        shutil.rmtree(fit_dir / "checkpoints", ignore_errors=True)
     timings["fit_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     res = export_resolution or (96 if preset == "tiny" else 256)

@@ -885,8 +885,11 @@ class Trainer:
         return path
 
     def resume(self) -> bool:
-        """Load the newest checkpoint of the run folder; False when there is none."""
+        """Load the newest checkpoint of the run folder, else its final ``model.pt`` (a finished
+        run whose checkpoints were dropped); False when there is neither."""
         ckpt = latest_checkpoint(self.out)
+        if ckpt is None and (self.out / "model.pt").exists():
+            ckpt = self.out / "model.pt"
         if ckpt is None:
             return False
         self.load_state_dict(torch.load(ckpt, map_location=self.config.device, weights_only=False))

@@ -168,9 +168,12 @@ def _cmd_eval(args: argparse.Namespace) -> None:
 
 
 def _print_mean(mean: dict) -> None:
-    from ..evaluate import HEADLINE_KEYS
+    from ..evaluate import HEADLINE_KEYS, format_against_template
 
     print(", ".join(f"{label} {'-' if mean.get(k) is None else format(mean[k], '.2f')}" for k, label in HEADLINE_KEYS))
+    table = format_against_template(mean)
+    if table:
+        print("\nmean over frames, against the baseline the fit must beat:\n" + table)
 
 
 def _cmd_run(args: argparse.Namespace) -> None:
@@ -180,19 +183,19 @@ def _cmd_run(args: argparse.Namespace) -> None:
     _check_positive(args.iterations, "--iterations")
     if args.synthetic_demo:
         if args.sequence is not None:
-            raise UserError("run: give either SEQ or --synthetic-demo, not both")
+            raise UserError("SEQ: give either SEQ or --synthetic-demo, not both")
         info = synthetic_demo(args.out, preset=args.preset, iterations=args.iterations, device=args.device, frames=args.frames,
                               resolution=args.resolution, track_iterations=args.track_iterations, export_resolution=args.export_resolution)
     else:
         if args.sequence is None:
-            raise UserError("run: SEQ is required (or pass --synthetic-demo)")
+            raise UserError("SEQ is required (or pass --synthetic-demo)")
         info = run_chain(args.sequence, args.out, preset=args.preset, iterations=args.iterations, device=args.device,
                          track_iterations=args.track_iterations, export_resolution=args.export_resolution, skip_track=args.no_track)
     t = info["timings"]
     print("timings: " + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in t.items()) + f" (load average at start {info['load_average_start']})")
     if info.get("mean"):
         _print_mean(info["mean"])
-        print(f"report: {info['report']}")
+        print(f"report (metrics, pictures, per-frame table): {info['report']}")
 
 
 def _cmd_ablation(args: argparse.Namespace) -> None:
