@@ -2,7 +2,7 @@
 
     python examples/example_chart_prior.py --device cpu --components 20
 
-Simulates one press with the validation API (``warpavatar.prior.simulate_deformation``), finds
+Simulates one press with the validation API (``warpavatar.prior.dataset.simulate_deformation``), finds
 the contact vertex of the hand, places the shipped chart prior there
 (``ChartPrior.at_vertex``) and projects the simulated dent onto its leading components, and
 onto as many components of the shipped per-vertex PCA. Prints both relative RMS errors and
@@ -18,11 +18,11 @@ import torch
 
 class Example:
     def __init__(self, *, device: str, components: int, seed: int, depth_mm: float):
-        from warpavatar.chart_prior import ChartSurface, contact_vertex, load_default_chart_prior
+        from warpavatar.prior.chart import ChartSurface, contact_vertex, load_default_chart_prior
         from warpavatar.models.procedural_hand import build_procedural_hand
         from warpavatar.models.procedural_head import build_procedural_head
-        from warpavatar.prior import load_default_prior
-        from warpavatar.scenarios import HeadSurface, sample_scenario, scenario_hand_frames
+        from warpavatar.prior.pca import load_default_prior
+        from warpavatar.prior.scenarios import HeadSurface, sample_scenario, scenario_hand_frames
 
         self.head = build_procedural_head()
         hand = build_procedural_hand()
@@ -39,7 +39,8 @@ class Example:
         self.fields = {}
 
     def step(self):
-        from warpavatar.prior import deformation_error, simulate_deformation
+        from warpavatar.prior.dataset import simulate_deformation
+        from warpavatar.prior.pca import deformation_error
 
         sim = simulate_deformation(self.surf.vertices, self.surf.faces, self.surf.regions, self.frames, self.hand_faces,
                                    device=self.device)[-1]

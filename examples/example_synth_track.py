@@ -10,11 +10,11 @@ hand-to-face translation error before and after tracking.
 import argparse
 import pathlib
 
-from warpavatar.sequence import load_sequence, save_sequence
-from warpavatar.subject import make_subject
-from warpavatar.synth import generate_sequence
-from warpavatar.tracking import config_preset
-from warpavatar.tracking_eval import track_sequence_to_folder
+from warpavatar.data.sequence import load_sequence, save_sequence
+from warpavatar.data.subject import make_subject
+from warpavatar.data.synth import generate_sequence
+from warpavatar.tracking.tracker import config_preset
+from warpavatar.tracking.outputs import track_sequence_to_folder
 
 
 class Example:

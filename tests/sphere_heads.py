@@ -3,7 +3,7 @@
 import numpy as np
 import trimesh
 
-from warpavatar.scenarios import HeadSurface
+from warpavatar.prior.scenarios import HeadSurface
 
 R = 0.09  # radius [m]
 

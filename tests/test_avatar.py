@@ -8,22 +8,7 @@ import pytest
 import torch
 import trimesh
 
-from warpavatar.avatar import (
-    LABEL_FACE,
-    LABEL_HAND,
-    AvatarConfig,
-    FrameBatch,
-    GeometryNetwork,
-    HandAvatar,
-    HeadAvatar,
-    PositionalEncoding,
-    RayBatch,
-    implicit_surface_points,
-    inverse_deform,
-    march_rays,
-    ray_sphere_interval,
-    sample_rays,
-)
+from warpavatar.avatar import LABEL_FACE, LABEL_HAND, AvatarConfig, FrameBatch, GeometryNetwork, HandAvatar, HeadAvatar, PositionalEncoding, RayBatch, implicit_surface_points, inverse_deform, march_rays, ray_sphere_interval, sample_rays
 from warpavatar.camera import PinholeCamera
 from warpavatar.errors import UserError
 from warpavatar.models.procedural_head import build_procedural_head

@@ -1,16 +1,15 @@
-"""Contact-centred chart prior (warpavatar.chart_prior) on an analytic sphere 'head'.
+"""Contact-centred chart prior (warpavatar.prior.chart) on an analytic sphere 'head'.
 
 References: Gaussian dents along the sphere's normals written in closed form, brute-force
-nearest vertices, and the per-vertex PCA (warpavatar.prior.build_pca) of the same events."""
+nearest vertices, and the per-vertex PCA (warpavatar.prior.pca.build_pca) of the same events."""
 
 import numpy as np
 import pytest
 import trimesh
 
-from warpavatar.chart_prior import (ChartPrior, ChartSurface, build_chart_prior, chart_reconstruction_by_kind, chart_reconstruction_curve,
-                                    contact_frame, contact_points, contact_vertex)
+from warpavatar.prior.chart import ChartPrior, ChartSurface, build_chart_prior, chart_reconstruction_by_kind, chart_reconstruction_curve, contact_frame, contact_points, contact_vertex
 from warpavatar.errors import UserError
-from warpavatar.prior import build_pca, reconstruction_curve
+from warpavatar.prior.pca import build_pca, reconstruction_curve
 
 R_HEAD = 0.09
 SIGMA = 0.008

@@ -13,14 +13,14 @@ import pytest
 def models():
     from warpavatar.models.procedural_hand import build_procedural_hand
     from warpavatar.models.procedural_head import build_procedural_head
-    from warpavatar.scenarios import HeadSurface
+    from warpavatar.prior.scenarios import HeadSurface
 
     head = build_procedural_head()
     return HeadSurface.from_model(head), build_procedural_hand(side="right")
 
 
 def test_library_events_are_recognised(models):
-    from warpavatar.scenarios import SCENARIO_KINDS, classify_contact, sample_scenario, scenario_hand_frames_many
+    from warpavatar.prior.scenarios import SCENARIO_KINDS, classify_contact, sample_scenario, scenario_hand_frames_many
 
     surf, hand = models
     n = 8
@@ -40,7 +40,7 @@ def test_library_events_are_recognised(models):
 
 
 def test_no_contact_and_bad_inputs(models):
-    from warpavatar.scenarios import classify_contact, sample_scenario, scenario_hand_frames
+    from warpavatar.prior.scenarios import classify_contact, sample_scenario, scenario_hand_frames
 
     surf, hand = models
     frames = scenario_hand_frames(sample_scenario("index_poke", surf, hand, 3), surf, hand)
@@ -58,7 +58,7 @@ def test_palm_events_press_the_cheek_they_name(models):
     head vertex. Without the check (PALM_ATTEMPTS = 1) 5 of these 6 draws fail: ears, scalp, brow."""
     import trimesh
 
-    from warpavatar.scenarios import sample_scenario, scenario_hand_frames_many
+    from warpavatar.prior.scenarios import sample_scenario, scenario_hand_frames_many
 
     surf, hand = models
     params = [sample_scenario("palm_cheek", surf, hand, np.random.default_rng([202, i])) for i in range(6)]
@@ -81,7 +81,7 @@ def test_a_palm_on_the_ear_is_no_chin_rest(models):
     Some of them must meet the old rule (palm-borne, contact normal down), or the test tests nothing."""
     import dataclasses
 
-    from warpavatar.scenarios import classify_contact, sample_scenario, scenario_hand_frames_many
+    from warpavatar.prior.scenarios import classify_contact, sample_scenario, scenario_hand_frames_many
 
     surf, hand = models
     params = []

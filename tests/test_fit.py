@@ -18,15 +18,15 @@ import numpy as np
 import pytest
 import torch
 
-from warpavatar.sequence import load_sequence, save_sequence
+from warpavatar.data.sequence import load_sequence, save_sequence
 
 SMALL = {"rays_per_frame": 64, "lbs_samples": 64, "contact_samples": 64, "eikonal_samples": 64, "march_steps": 16}
 
 
 @pytest.fixture(scope="module")
 def seq_dir(tmp_path_factory):
-    from warpavatar.subject import make_subject
-    from warpavatar.synth import generate_sequence
+    from warpavatar.data.subject import make_subject
+    from warpavatar.data.synth import generate_sequence
 
     root = tmp_path_factory.mktemp("fit")
     seq = generate_sequence(make_subject(0), "index_cheek", frames=3, resolution=32, seed=0)
@@ -41,8 +41,8 @@ _CHART = {}  # the module's tiny chart prior file (fixture chart_prior_file): no
 def chart_prior_file(tmp_path_factory):
     """A small chart prior built from analytic cheek dents on the procedural head (16 components,
     the tiny preset's count; 3 cm, 15 x 15 grid); every fit of this module uses it unless told otherwise."""
-    from warpavatar.chart_prior import ChartSurface, build_chart_prior
-    from warpavatar.train import build_models
+    from warpavatar.prior.chart import ChartSurface, build_chart_prior
+    from warpavatar.avatar.frames import build_models
 
     head = build_models("right")[0]
     surface = ChartSurface(head.v_template.numpy(), head.faces.numpy())
@@ -55,7 +55,7 @@ def chart_prior_file(tmp_path_factory):
 
 
 def _config(**kw):
-    from warpavatar.train import FitConfig
+    from warpavatar.avatar.fit_config import FitConfig
 
     base = dict(iterations=6, checkpoint_every=3, image_every=3, validation_size=24, progress=False, avatar_overrides=SMALL,
                 prior_kind="chart", prior_path=_CHART.get("path"), prior_warmup=0, geometry_warmup=0)
@@ -75,7 +75,8 @@ def fitted(seq_dir, tmp_path_factory):
 
 def test_resume_continues_with_identical_losses(seq_dir, fitted, tmp_path):
     from warpavatar.pipeline import fit_sequence
-    from warpavatar.train import Trainer, frame_data_from_params, latest_checkpoint, resolve_params, build_models
+    from warpavatar.avatar.trainer import Trainer, latest_checkpoint
+    from warpavatar.avatar.frames import frame_data_from_params, resolve_params, build_models
 
     full_dir, full = fitted
     seq = load_sequence(seq_dir)
@@ -128,7 +129,8 @@ def test_fit_writes_checkpoints_plot_and_images(fitted):
 
 
 def test_ablation_switches_change_the_model(seq_dir):
-    from warpavatar.train import build_avatar, build_models
+    from warpavatar.avatar.trainer import build_avatar
+    from warpavatar.avatar.frames import build_models
 
     head, hand = build_models("right")
     cfg = _config(contact_net=False, use_prior=False, contact_loss=False)
@@ -162,8 +164,9 @@ def _site_mask_reference(head, data, radius):
 
 
 def test_prior_is_localised_to_the_contact_site(seq_dir, tmp_path):
-    from warpavatar.prior import load_default_prior
-    from warpavatar.train import Trainer, build_models, frame_data_from_params, load_run, resolve_params
+    from warpavatar.prior.pca import load_default_prior
+    from warpavatar.avatar.trainer import Trainer, load_run
+    from warpavatar.avatar.frames import build_models, frame_data_from_params, resolve_params
 
     seq = load_sequence(seq_dir)
     head, hand = build_models("right")
@@ -184,7 +187,7 @@ def test_prior_is_localised_to_the_contact_site(seq_dir, tmp_path):
     assert torch.allclose(flat @ flat.T, torch.eye(k, dtype=torch.float64), atol=1e-4)
     tr.write_setup()
     info = json.loads((tmp_path / "run" / "fit_config.json").read_text())
-    from warpavatar.prior import DEFAULT_PRIOR_PATH
+    from warpavatar.prior.pca import DEFAULT_PRIOR_PATH
 
     assert info["prior"] == {"kind": "localized", "used": "localized", "source": str(DEFAULT_PRIOR_PATH), "localized": True,
                              "radius_m": radius, "vertex_count": int(ref.sum()), "components": info["prior"]["components"]}
@@ -249,11 +252,13 @@ def _contact_reference(head, data):
 
 
 def test_chart_prior_is_placed_at_the_contact_vertex(seq_dir, tmp_path, monkeypatch):
-    from warpavatar import chart_prior
-    from warpavatar.chart_prior import ChartPrior, ChartSurface
+    from warpavatar.prior import chart as chart_prior
+    from warpavatar.prior.chart import ChartPrior, ChartSurface
     from warpavatar.errors import UserError
-    from warpavatar.prior import load_default_prior
-    from warpavatar.train import FrameData, FitConfig, Trainer, build_avatar, build_models, contact_centre, frame_data_from_params, load_run, resolve_params
+    from warpavatar.prior.pca import load_default_prior
+    from warpavatar.avatar.frames import FrameData, build_models, contact_centre, frame_data_from_params, resolve_params
+    from warpavatar.avatar.fit_config import FitConfig
+    from warpavatar.avatar.trainer import Trainer, build_avatar, load_run
 
     seq = load_sequence(seq_dir)
     head, hand = build_models("right")
@@ -308,7 +313,7 @@ def test_chart_prior_is_placed_at_the_contact_vertex(seq_dir, tmp_path, monkeypa
     with pytest.raises(UserError, match="--prior-kind"):
         Trainer(data, _config(prior_kind="pca"), tmp_path / "bad", head=head)
     # a per-vertex prior given as a chart prior (and the other way round) is refused
-    from warpavatar.prior import DEFAULT_PRIOR_PATH
+    from warpavatar.prior.pca import DEFAULT_PRIOR_PATH
 
     with pytest.raises(UserError, match="not a chart prior"):
         Trainer(data, _config(prior_kind="chart", prior_path=str(DEFAULT_PRIOR_PATH)), tmp_path / "x", head=head)
@@ -318,7 +323,7 @@ def test_chart_prior_is_placed_at_the_contact_vertex(seq_dir, tmp_path, monkeypa
 
 @pytest.fixture(scope="module")
 def exported(fitted):
-    from warpavatar.export import export_run
+    from warpavatar.avatar.export import export_run
 
     out, _ = fitted
     summary = export_run(out, resolution=28, progress=False)
@@ -363,7 +368,7 @@ def test_export_meshes_near_the_head_and_pictures(seq_dir, exported):
 def test_eval_matches_mesh_metrics_and_report_pictures(seq_dir, exported):
     import trimesh
 
-    from warpavatar.evaluate import EVAL_SEED, contact_region_mask, evaluate_run, face_region_mask, pressed_region_mask
+    from warpavatar.avatar.evaluate import EVAL_SEED, contact_region_mask, evaluate_run, face_region_mask, pressed_region_mask
     from warpavatar.models.procedural_head import build_procedural_head
     from warpavatar.ops.metrics import mesh_metrics
 
@@ -415,7 +420,7 @@ def test_eval_matches_mesh_metrics_and_report_pictures(seq_dir, exported):
     assert m["mean"]["surface_penetration_max_mm"] == pytest.approx(np.mean([f["surface_penetration"]["max_depth_mm"] for f in m["frames"]]))
     # template baseline: the head model posed at the run's parameters (torch skinning, the reference
     # path) against the same gt, by mesh_metrics directly
-    from warpavatar.train import FrameData
+    from warpavatar.avatar.frames import FrameData
 
     data = FrameData.load(out / "frames.npz")
     sl = slice(t, t + 1)
@@ -436,7 +441,7 @@ def test_eval_matches_mesh_metrics_and_report_pictures(seq_dir, exported):
     # ours from above; where the two differ most, every triangle is tried (trimesh's candidate
     # search misses the nearest one by up to ~0.02 mm). Signs: winding number here, trimesh's
     # own inside test there, wherever the vertex is not on the surface
-    from warpavatar.evaluate import vertex_error_mm
+    from warpavatar.avatar.evaluate import vertex_error_mm
 
     ref_e = 1000.0 * trimesh.proximity.signed_distance(pm, gv.double().numpy())
     got_e = vertex_error_mm(gv, torch.as_tensor(pm.vertices), torch.as_tensor(pm.faces))
@@ -502,7 +507,8 @@ def test_geometry_warm_start_fits_the_template_sdf(seq_dir, tmp_path):
     the geometry network moves."""
     import trimesh
 
-    from warpavatar.train import Trainer, build_models, canonical_template, frame_data_from_params, resolve_params
+    from warpavatar.avatar.trainer import Trainer
+    from warpavatar.avatar.frames import build_models, canonical_template, frame_data_from_params, resolve_params
 
     seq = load_sequence(seq_dir)
     head, hand = build_models("right")
@@ -539,15 +545,16 @@ def test_geometry_warm_start_fits_the_template_sdf(seq_dir, tmp_path):
 def test_resume_skips_the_warm_starts_and_keeps_their_records(seq_dir, tmp_path, monkeypatch):
     import json
 
-    import warpavatar.train as train
+    import warpavatar.avatar.trainer as trainer_module
+    from warpavatar.avatar.frames import build_models, frame_data_from_params, resolve_params
     from warpavatar.pipeline import fit_sequence
 
     cfg = _config(geometry_warmup=20, prior_warmup=10, prior_warmup_samples=64)
     seq = load_sequence(seq_dir)
-    head, hand = train.build_models("right")
-    data = train.frame_data_from_params(seq, train.resolve_params(seq, "estimate"), head, hand)
+    head, hand = build_models("right")
+    data = frame_data_from_params(seq, resolve_params(seq, "estimate"), head, hand)
     run = tmp_path / "run"
-    first = train.Trainer(data, cfg, run, head=head)
+    first = trainer_module.Trainer(data, cfg, run, head=head)
     first.fit(stop_after=3)
     recorded = json.loads((run / "fit_config.json").read_text())
     assert recorded["geometry_warmup"]["steps"] == 20 and recorded["prior"]["warmup"]["steps"] == 10
@@ -555,8 +562,8 @@ def test_resume_skips_the_warm_starts_and_keeps_their_records(seq_dir, tmp_path,
     def must_not_run(*args, **kwargs):
         raise AssertionError("a warm start ran again on resume")
 
-    monkeypatch.setattr(train, "warm_start_geometry", must_not_run)
-    monkeypatch.setattr(train, "warm_start_blendshapes", must_not_run)
+    monkeypatch.setattr(trainer_module, "warm_start_geometry", must_not_run)
+    monkeypatch.setattr(trainer_module, "warm_start_blendshapes", must_not_run)
     second = fit_sequence(seq_dir, run, cfg, resume=True)
     assert second.iteration == 6
     again = json.loads((run / "fit_config.json").read_text())
@@ -564,11 +571,13 @@ def test_resume_skips_the_warm_starts_and_keeps_their_records(seq_dir, tmp_path,
     assert again["prior"]["warmup"] == recorded["prior"]["warmup"]
     # a fresh folder with resume=True has nothing to resume: the warm starts run
     with pytest.raises(AssertionError, match="warm start ran"):
-        train.Trainer(data, cfg, tmp_path / "fresh", head=head, resume=True)
+        trainer_module.Trainer(data, cfg, tmp_path / "fresh", head=head, resume=True)
 
 
 def test_warm_start_fits_the_blend_shapes_to_the_prior(seq_dir, tmp_path):
-    from warpavatar.train import Trainer, build_models, frame_data_from_params, resolve_params, warm_start_blendshapes
+    from warpavatar.avatar.trainer import Trainer
+    from warpavatar.avatar.frames import build_models, frame_data_from_params, resolve_params
+    from warpavatar.avatar.warm_start import warm_start_blendshapes
 
     seq = load_sequence(seq_dir)
     head, hand = build_models("right")
@@ -600,7 +609,8 @@ def test_warm_start_fits_the_blend_shapes_to_the_prior(seq_dir, tmp_path):
 
 
 def test_contact_delay_holds_the_contact_deformer(seq_dir, tmp_path):
-    from warpavatar.train import Trainer, build_models, frame_data_from_params, resolve_params
+    from warpavatar.avatar.trainer import Trainer
+    from warpavatar.avatar.frames import build_models, frame_data_from_params, resolve_params
 
     seq = load_sequence(seq_dir)
     head, hand = build_models("right")
@@ -623,7 +633,9 @@ def test_main_learning_rate_follows_the_cosine_schedule(seq_dir, tmp_path):
     out here, i the iterations done before the step): lr at the first step, falling towards
     f · lr (reached at i = n, after the last step); the contact group keeps its own rate; a run
     saved before the schedule reloads with f = 1 (the constant rate it was trained with)."""
-    from warpavatar.train import FitConfig, Trainer, build_models, frame_data_from_params, resolve_params
+    from warpavatar.avatar.fit_config import FitConfig
+    from warpavatar.avatar.trainer import Trainer
+    from warpavatar.avatar.frames import build_models, frame_data_from_params, resolve_params
 
     seq = load_sequence(seq_dir)
     head, hand = build_models("right")
@@ -650,9 +662,10 @@ def test_contact_gate_and_the_prior_of_the_contact_kind(seq_dir, tmp_path):
 
     import trimesh
 
-    from warpavatar.chart_prior import ChartPrior, ChartSurface, build_chart_prior
+    from warpavatar.prior.chart import ChartPrior, ChartSurface, build_chart_prior
     from warpavatar.errors import UserError
-    from warpavatar.train import Trainer, build_models, contact_gate, frame_data_from_params, resolve_params
+    from warpavatar.avatar.trainer import Trainer
+    from warpavatar.avatar.frames import build_models, contact_gate, frame_data_from_params, resolve_params
 
     seq = load_sequence(seq_dir)
     head, hand = build_models("right")
@@ -706,7 +719,7 @@ def test_fit_ablation_averages_seeds(seq_dir, tmp_path):
     """fit-ablation with two seeds: every (variant, seed) fitted into its own folder with that
     seed, the table's numbers the mean and sample standard deviation of the per-seed evaluations
     (recomputed here from each run's metrics.json)."""
-    from warpavatar.evaluate import headline
+    from warpavatar.avatar.evaluate import headline
     from warpavatar.errors import UserError
     from warpavatar.pipeline import run_fit_ablation
 
@@ -771,8 +784,8 @@ def test_resume_and_eval_on_each_device(seq_dir, tmp_path, device):
     """A checkpoint written on the device resumes there (its RNG states are host tensors even
     when torch.load maps the rest to the GPU), and an exported run evaluates there (the host-side
     metrics must not meet the avatar's device tensors)."""
-    from warpavatar.evaluate import evaluate_run
-    from warpavatar.export import export_run
+    from warpavatar.avatar.evaluate import evaluate_run
+    from warpavatar.avatar.export import export_run
     from warpavatar.pipeline import fit_sequence
 
     out = tmp_path / "run"
@@ -788,7 +801,7 @@ def test_resume_from_model_pt_alone_trains_no_further(fitted, tmp_path):
     # a finished run whose checkpoints were dropped (what `run` leaves) resumes from model.pt
     import shutil
 
-    from warpavatar.train import Trainer
+    from warpavatar.avatar.trainer import Trainer
 
     full_dir, full = fitted
     run = tmp_path / "finished"
@@ -816,7 +829,7 @@ def test_run_chain_keeps_only_the_final_model(seq_dir, tmp_path):
 
 
 def test_against_template_table_names_the_lower():
-    from warpavatar.evaluate import format_against_template
+    from warpavatar.avatar.evaluate import format_against_template
 
     mean = {"chamfer_mm": 1.0, "template_chamfer_mm": 2.0, "contact_chamfer_mm": 3.0, "template_contact_chamfer_mm": 2.5,
             "pressed_chamfer_mm": None, "template_pressed_chamfer_mm": 1.0, "contact_vertex_rms_mm": 0.5, "template_contact_vertex_rms_mm": 0.5}
@@ -827,3 +840,5 @@ def test_against_template_table_names_the_lower():
     assert lines[3].split() == ["pressed", "CD", "[mm]", "–", "1.00"]
     assert lines[4].split()[-1] == "equal"
     assert format_against_template({"chamfer_mm": 1.0}) == ""
+    # equal at the printed precision reads "equal", not a lead the numbers do not show
+    assert format_against_template({"chamfer_mm": 6.851, "template_chamfer_mm": 6.849}).splitlines()[1].split()[-1] == "equal"

@@ -5,12 +5,7 @@ import pytest
 import torch
 import trimesh
 
-from warpavatar.ops.contact import (
-    contact_violation_loss,
-    fingertip_contact_loss,
-    interpenetration,
-    region_nearest_vertices,
-)
+from warpavatar.ops.contact import contact_violation_loss, fingertip_contact_loss, interpenetration, region_nearest_vertices
 
 
 def _reference_contact(hand, face, region, k, radius=None, weights=None):

@@ -16,11 +16,10 @@ import warp as wp
 
 from warpavatar.errors import UserError
 from warpavatar.models.procedural_hand import build_procedural_hand
-from warpavatar.prior import (
-    PcaPrior, SimSettings, build_pca, deformation_error, event_sites, generate_prior_dataset, import_decaf_deforms,
-    reconstruction_curve, simulate_deformation, site_reconstruction_curve,
-)
-from warpavatar.scenarios import SCENARIO_KINDS, HeadSurface, sample_scenario, scenario_hand_frames
+from warpavatar.prior.pca import PcaPrior, build_pca, event_sites, import_decaf_deforms, reconstruction_curve, site_reconstruction_curve
+from warpavatar.prior.dataset import SimSettings, generate_prior_dataset, simulate_deformation
+from warpavatar.prior.pca import deformation_error
+from warpavatar.prior.scenarios import SCENARIO_KINDS, HeadSurface, sample_scenario, scenario_hand_frames
 from warpavatar.sims.head_tissue import head_tissue_thickness, mesh_edges
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
@@ -273,7 +272,7 @@ def test_cli_sim_prior_end_to_end(tmp_path):
     assert np.all(ds["contact_vertex"] >= 0) and np.abs(ds["displacements"]).max() > 1e-3
     report = (tmp_path / "p_report.md").read_text()
     assert "Held-out reconstruction" in report and "per site" in report and "chart prior" in report
-    from warpavatar.chart_prior import ChartPrior
+    from warpavatar.prior.chart import ChartPrior
 
     chart = ChartPrior.load(tmp_path / "p_chart.npz")
     assert chart.resolution == 21 and chart.radius == 0.05 and chart.n_components >= 1
@@ -290,7 +289,7 @@ def test_cli_sim_prior_end_to_end(tmp_path):
 
 
 def test_shipped_prior_loads():
-    from warpavatar.prior import DEFAULT_PRIOR_PATH, load_default_prior
+    from warpavatar.prior.pca import DEFAULT_PRIOR_PATH, load_default_prior
 
     p = load_default_prior()
     assert p.vertex_count == 8666 and p.basis.dtype == np.float32
@@ -300,7 +299,7 @@ def test_shipped_prior_loads():
 
 
 def test_shipped_chart_prior_loads_and_places():
-    from warpavatar.chart_prior import DEFAULT_CHART_PRIOR_PATH, ChartSurface, load_default_chart_prior
+    from warpavatar.prior.chart import DEFAULT_CHART_PRIOR_PATH, ChartSurface, load_default_chart_prior
     from warpavatar.models.procedural_head import build_procedural_head
 
     chart = load_default_chart_prior()
@@ -322,8 +321,8 @@ def test_shipped_chart_priors_per_kind():
     # a companion per scenario kind beside the pooled asset (what the fit picks from the tracked
     # contact); the fingertip kind's leading components sit closer to the contact than the pooled
     # prior's, which the wide palm and jaw fields dominate
-    from warpavatar.chart_prior import DEFAULT_CHART_PRIOR_PATH, ChartPrior, load_default_chart_prior
-    from warpavatar.scenarios import SCENARIO_KINDS
+    from warpavatar.prior.chart import DEFAULT_CHART_PRIOR_PATH, ChartPrior, load_default_chart_prior
+    from warpavatar.prior.scenarios import SCENARIO_KINDS
 
     def spread(p, k=4):
         G = p.resolution
@@ -348,7 +347,7 @@ def test_prior_build_reports_a_prior_per_kind(tmp_path):
     # gives the per-kind chart-prior table, each kind better served by its own prior than the
     # mixture by one
     from warpavatar.models.procedural_head import build_procedural_head
-    from warpavatar.prior import PriorDataset
+    from warpavatar.prior.dataset import PriorDataset
 
     head = build_procedural_head()
     v = head.v_template.numpy().astype(np.float64)
@@ -382,7 +381,7 @@ def test_prior_build_reports_a_prior_per_kind(tmp_path):
     assert pooled < mixed
     # one chart prior per kind beside the pooled one, from that kind's events: the fingertip
     # kind's leading component is as narrow as its dents (σ 6 mm), the palm's as wide (σ 20 mm)
-    from warpavatar.chart_prior import ChartPrior
+    from warpavatar.prior.chart import ChartPrior
 
     width = {}
     for kind in ("index_poke", "palm_cheek"):

@@ -8,15 +8,7 @@ import pytest
 import torch
 import trimesh
 
-from warpavatar.models.procedural_hand import (
-    MANO_JOINT_NAMES,
-    buried_vertex_fraction,
-    build_procedural_hand,
-    extended_pose,
-    fist_pose,
-    sample_hand_pose,
-    vertex_normals,
-)
+from warpavatar.models.procedural_hand import MANO_JOINT_NAMES, buried_vertex_fraction, build_procedural_hand, extended_pose, fist_pose, sample_hand_pose, vertex_normals
 
 MANO_PARENTS = [-1, 0, 1, 2, 0, 4, 5, 0, 7, 8, 0, 10, 11, 0, 13, 14]
 FIRST_JOINT = {"thumb": 13, "index": 1, "middle": 4, "ring": 10, "pinky": 7}

@@ -13,13 +13,10 @@ import torch
 import trimesh
 import warp as wp
 
-from warpavatar import scenarios
+from warpavatar.prior import scenarios
 from warpavatar.models.procedural_hand import build_procedural_hand
 from warpavatar.ops.mesh_sdf import MeshSequence
-from warpavatar.scenarios import (
-    SCENARIO_KINDS, offset_for_depth, offsets_for_depth, sample_scenario, scenario_hand_frames,
-    scenario_hand_frames_many,
-)
+from warpavatar.prior.scenarios import SCENARIO_KINDS, offset_for_depth, offsets_for_depth, sample_scenario, scenario_hand_frames, scenario_hand_frames_many
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from sphere_heads import R, sphere_head  # noqa: E402

@@ -1,4 +1,4 @@
-"""Sequence folder format (warpavatar.sequence) and the IMavatar importer (warpavatar.importers).
+"""Sequence folder format (warpavatar.data.sequence) and the IMavatar importer (warpavatar.data.importers).
 
 Small hand-made sequences (random arrays, trimesh icospheres as meshes), saved, loaded and
 compared field by field; malformed folders must fail with a UserError naming the file or field.
@@ -18,8 +18,8 @@ import trimesh
 
 from warpavatar.camera import PinholeCamera
 from warpavatar.errors import UserError
-from warpavatar.importers import import_imavatar
-from warpavatar.sequence import GroundTruth, Sequence, load_sequence, save_sequence
+from warpavatar.data.importers import import_imavatar
+from warpavatar.data.sequence import GroundTruth, Sequence, load_sequence, save_sequence
 
 T, H, W = 2, 8, 10
 

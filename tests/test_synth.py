@@ -1,4 +1,4 @@
-"""Synthetic benchmark (warpavatar.subject / synth / commands.synth) against independent references.
+"""Synthetic benchmark (warpavatar.data.subject / synth / commands.synth) against independent references.
 
 References: a brute-force numpy Möller–Trumbore ray cast of the saved ground-truth meshes through
 the saved camera (not the Warp renderer), trimesh closest points for landmarks on the meshes, an
@@ -15,9 +15,9 @@ import trimesh
 
 from warpavatar.cli import main
 from warpavatar.ops.contact import interpenetration
-from warpavatar.sequence import load_sequence
-from warpavatar.subject import make_subject
-from warpavatar.synth import NOISE, generate_sequence
+from warpavatar.data.sequence import load_sequence
+from warpavatar.data.subject import make_subject
+from warpavatar.data.synth import NOISE, generate_sequence
 
 SUBJECT = 1
 RES = 64
@@ -246,7 +246,7 @@ def test_cli_user_errors(tmp_path, capsys):
 
 
 def test_sequence_json_separates_estimate_and_ground_truth(tmp_path, cli_sequence):
-    from warpavatar.sequence import save_sequence
+    from warpavatar.data.sequence import save_sequence
 
     save_sequence(cli_sequence, tmp_path / "s", contact_sheet=False)
     data = json.loads((tmp_path / "s" / "sequence.json").read_text())

@@ -2,24 +2,12 @@
 synthetic sequence, and the CLI."""
 
 import json
-import pathlib
 
 import numpy as np
 import pytest
 import torch
 
-from warpavatar.camera import PinholeCamera
-from warpavatar.tracking import (
-    HandFaceTracker,
-    config_preset,
-    calibrate_depth_estimate,
-    contact_evidence,
-    evaluate_tracking,
-    landmark_loss,
-    penetration_loss,
-    smoothness_loss,
-    TrackingConfig,
-)
+from warpavatar.tracking.tracker import HandFaceTracker, config_preset, calibrate_depth_estimate, contact_evidence, evaluate_tracking, landmark_loss, penetration_loss, smoothness_loss, TrackingConfig
 
 
 # ------------------------------------------------------------------------------------------
@@ -134,8 +122,8 @@ def test_calibrate_depth_estimate_recovers_the_affine_map():
 
 @pytest.fixture(scope="module")
 def tiny_sequence():
-    from warpavatar.subject import make_subject
-    from warpavatar.synth import generate_sequence
+    from warpavatar.data.subject import make_subject
+    from warpavatar.data.synth import generate_sequence
 
     return generate_sequence(make_subject(3), "index_cheek", frames=4, resolution=64, seed=1)
 
@@ -199,13 +187,13 @@ def test_full_method_beats_landmarks_only(tiny_runs):
 
 
 def _save(seq, path):
-    from warpavatar.sequence import save_sequence
+    from warpavatar.data.sequence import save_sequence
 
     save_sequence(seq, path, contact_sheet=False)
 
 
 def test_sequence_round_trip_keeps_hidden_landmarks(tiny_sequence, tmp_path):
-    from warpavatar.sequence import load_sequence
+    from warpavatar.data.sequence import load_sequence
 
     seq = tiny_sequence
     hidden_face = ~np.isfinite(seq.landmarks_face).all(-1)
@@ -249,7 +237,7 @@ def test_cli_track_writes_documented_files(tiny_sequence, tmp_path, capsys):
     for name in ("tracked_params.json", "loss_curve.png", "overlay.mp4", "metrics.json"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     assert sorted(p.name for p in (out / "overlays").iterdir()) == [f"{n}.png" for n in tiny_sequence.frame_names]
-    from warpavatar.tracking_eval import load_tracked_params
+    from warpavatar.tracking.outputs import load_tracked_params
 
     tp = load_tracked_params(out / "tracked_params.json")
     assert tp["face"]["pose"].shape == (4, 15) and tp["hand"]["pose"].shape == (4, 45)

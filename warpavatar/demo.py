@@ -13,7 +13,6 @@ from __future__ import annotations
 import pathlib
 import time
 
-import numpy as np
 import torch
 
 __all__ = ["run_demo", "place_hand_on_cheek"]
@@ -38,7 +37,7 @@ def place_hand_on_cheek(
     Returns (R, t, hand_vertices [V_h, 3]).
     """
     from .ops.mesh_sdf import MeshSequence
-    from .scenarios import offset_for_depth
+    from .prior.scenarios import offset_for_depth
 
     ids = head.region(region)
     centre = head_vertices[ids].mean(0)

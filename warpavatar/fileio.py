@@ -15,7 +15,7 @@ import tempfile
 
 import numpy as np
 
-__all__ = ["atomic_path", "write_json", "write_png", "write_mesh_ply"]
+__all__ = ["atomic_path", "read_json", "write_json", "write_png", "write_mesh_ply", "write_video"]
 
 
 @contextlib.contextmanager
@@ -36,6 +36,21 @@ def atomic_path(path: str | os.PathLike):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def read_json(path, *, missing: str = ""):
+    """The JSON document in ``path``; a one-line :class:`~warpavatar.errors.UserError` naming
+    the file when it is missing (followed by ``missing``, e.g. what folder should hold it) or not
+    valid JSON."""
+    from .errors import UserError
+
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: missing" + (f" ({missing})" if missing else ""))
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise UserError(f"{path}: not valid JSON ({exc})") from None
 
 
 def write_json(path, data) -> None:
@@ -66,3 +81,27 @@ def write_mesh_ply(path, vertices: np.ndarray, faces: np.ndarray, *, vertex_colo
         mesh.visual.vertex_colors = np.asarray(vertex_colors)
     with atomic_path(path) as tmp:
         mesh.export(str(tmp), file_type="ply")
+
+
+def write_video(path, frames: list[np.ndarray], *, fps: int = 8) -> None:
+    """An mp4 ('mp4v') of RGB frames, written under a temporary name and renamed into place."""
+    import cv2
+
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    H, W = frames[0].shape[:2]
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp.mp4", dir=path.parent)
+    os.close(fd)
+    try:
+        writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), fps, (W, H))
+        if not writer.isOpened():
+            raise OSError(f"{path}: could not open an mp4v video writer")
+        for f in frames:
+            writer.write(cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2BGR))
+        writer.release()
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+

@@ -17,6 +17,7 @@ __all__ = [
     "torch_stream",
     "to_warp",
     "WarpMesh",
+    "cpu_threads",
 ]
 
 _init_lock = threading.Lock()
@@ -154,3 +155,18 @@ class WarpMesh:
         with torch_stream(self.device):
             wp.copy(self._points, src)
             self.mesh.refit()
+
+
+@contextlib.contextmanager
+def cpu_threads(count: int | None, device: str):
+    """Temporarily set torch's intra-op thread count (CPU only); restored afterwards."""
+    if count is None or not str(device).startswith("cpu"):
+        yield
+        return
+    old = torch.get_num_threads()
+    torch.set_num_threads(int(count))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+

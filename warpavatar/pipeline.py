@@ -5,7 +5,7 @@ network on one sequence, one table).
 Folder layout of ``run`` (OUT)::
 
     OUT/track/      warpavatar track output (tracked_params.json, overlays, ...)
-    OUT/fit/        the fit run (see warpavatar.train), with export/ and, with ground truth,
+    OUT/fit/        the fit run (see warpavatar.avatar.trainer), with export/ and, with ground truth,
                     report.md + metrics.json
     OUT/run.json    the steps' wall times and the load average when the chain started
 """
@@ -38,7 +38,7 @@ DEMO = {"subject": 0, "sequence": "index_cheek", "frames": 4, "resolution": 64, 
 
 
 def _load_sequence(path):
-    from .sequence import load_sequence
+    from .data.sequence import load_sequence
 
     p = pathlib.Path(path)
     if not p.exists():
@@ -49,7 +49,8 @@ def _load_sequence(path):
 def fit_sequence(sequence_path, out, config, *, tracked=None, gt_params: bool = False, resume: bool = False, sequence=None):
     """Fit the avatar to a sequence folder. Parameters: ``tracked`` (folder / json) if given,
     the ground truth with ``gt_params``, else the sequence's initial estimates. Returns the Trainer."""
-    from .train import Trainer, build_models, frame_data_from_params, resolve_params
+    from .avatar.trainer import Trainer
+    from .avatar.frames import build_models, frame_data_from_params, resolve_params
 
     seq = sequence if sequence is not None else _load_sequence(sequence_path)
     if tracked is not None and gt_params:
@@ -60,7 +61,7 @@ def fit_sequence(sequence_path, out, config, *, tracked=None, gt_params: bool = 
     if not resume and (out / "checkpoints").exists() and any((out / "checkpoints").glob("ckpt_*.pt")):
         raise UserError(f"--out: {out} already holds checkpoints (pass --resume to continue, or pick another folder)")
     params = resolve_params(seq, source, tracked)
-    from .tracking import hand_side_of
+    from .tracking.tracker import hand_side_of
 
     head, hand = build_models(hand_side_of(seq))
     data = frame_data_from_params(seq, params, head, hand)
@@ -81,10 +82,10 @@ def run_chain(sequence_path, out, *, preset: str = "tiny", iterations: int | Non
               track_iterations: int | None = None, export_resolution: int | None = None, skip_track: bool = False,
               extra_timings: dict | None = None) -> dict:
     """track → fit → export → eval (eval when the sequence has ground truth). Returns run.json."""
-    from .evaluate import evaluate_run
-    from .export import export_run
+    from .avatar.evaluate import evaluate_run
+    from .avatar.export import export_run
     from .fileio import write_json
-    from .train import FitConfig
+    from .avatar.fit_config import FitConfig
 
     out = pathlib.Path(out)
     seq = _load_sequence(sequence_path)
@@ -94,7 +95,7 @@ def run_chain(sequence_path, out, *, preset: str = "tiny", iterations: int | Non
     tracked = None
     if not skip_track:
         from .commands.track import _config
-        from .tracking_eval import track_sequence_to_folder
+        from .tracking.outputs import track_sequence_to_folder
 
         t0 = time.perf_counter()
         cfg = _config("full", track_iterations)
@@ -136,9 +137,9 @@ def run_chain(sequence_path, out, *, preset: str = "tiny", iterations: int | Non
 def synthetic_demo(out, *, preset: str = "tiny", iterations: int | None = None, device: str = "cpu", frames: int | None = None,
                    resolution: int | None = None, track_iterations: int | None = None, export_resolution: int | None = None) -> dict:
     """synth (small defaults, ``DEMO``) into OUT/sequence, then :func:`run_chain` on it."""
-    from .sequence import save_sequence
-    from .subject import make_subject
-    from .synth import generate_sequence
+    from .data.sequence import save_sequence
+    from .data.subject import make_subject
+    from .data.synth import generate_sequence
 
     out = pathlib.Path(out)
     seq_dir = out / "sequence"
@@ -161,7 +162,7 @@ def synthetic_demo(out, *, preset: str = "tiny", iterations: int | None = None, 
 def format_ablation_table(rows: list[dict]) -> str:
     """One Markdown row per variant: its headline metrics (mean ± standard deviation over seeds
     where a row has ``spread``)."""
-    from .evaluate import HEADLINE_KEYS
+    from .avatar.evaluate import HEADLINE_KEYS
 
     head = "| variant | " + " | ".join(label for _, label in HEADLINE_KEYS) + " |"
     sep = "|---" * (len(HEADLINE_KEYS) + 1) + "|"
@@ -259,10 +260,10 @@ def run_fit_ablation(sequence_path, out, *, preset: str = "tiny", iterations: in
     (FitConfig.seed; default [0]) into OUT/<variant> (one seed) or OUT/<variant>_seed<S>; a row
     then holds the mean of its seeds' metrics, their standard deviation (``spread``) and each
     seed's (``per_seed``). ``simulate``: the evaluation's PBD re-simulation (B_N vs PBD)."""
-    from .evaluate import evaluate_run, headline
-    from .export import export_run
+    from .avatar.evaluate import evaluate_run, headline
+    from .avatar.export import export_run
     from .fileio import atomic_path, write_json
-    from .train import FitConfig
+    from .avatar.fit_config import FitConfig
 
     out = pathlib.Path(out)
     seq = _load_sequence(sequence_path)
@@ -272,7 +273,7 @@ def run_fit_ablation(sequence_path, out, *, preset: str = "tiny", iterations: in
     load0 = _loadavg()
     if tracked is None and not gt_params:
         from .commands.track import _config
-        from .tracking_eval import track_sequence_to_folder
+        from .tracking.outputs import track_sequence_to_folder
 
         if not (out / "track" / "tracked_params.json").exists():
             track_sequence_to_folder(seq, out / "track", config=_config("full", track_iterations), device=device,

@@ -11,7 +11,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-__all__ = ["shade", "render_meshes", "hstack_images", "heat_colors", "signed_heat_colors", "heat_picture"]
+__all__ = ["plot_loss_curve", "shade", "render_meshes", "hstack_images", "heat_colors", "signed_heat_colors", "heat_picture"]
 
 SKIN = (0.87, 0.68, 0.58)
 HAND_SKIN = (0.80, 0.60, 0.50)
@@ -111,3 +111,43 @@ def orbit_cameras(vertices: torch.Tensor, *, yaws_deg=(0.0, 35.0), width: int = 
         eye = centre + distance * torch.tensor([np.sin(a), 0.0, np.cos(a)], dtype=torch.float64)
         cameras.append(PinholeCamera.look_at(eye, centre, (0.0, 1.0, 0.0), width=width, height=height, fx=focal))
     return cameras
+
+
+def plot_loss_curve(path, series: dict, *, iterations=None, title: str | None = None, smooth: bool = False) -> None:
+    """A PNG of loss terms against the iteration, log scale (non-positive values left out).
+
+    ``series``: name -> values [n] (``"total"`` drawn thicker); ``iterations``: the x values [n]
+    (default 0 … n−1); ``smooth``: a running mean over about a fiftieth of the curve (noisy
+    per-step losses of a fit)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .fileio import atomic_path
+
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+    drawn = 0
+    for name, values in series.items():
+        y = np.asarray(values, dtype=np.float64)
+        if not (np.isfinite(y) & (y > 0)).any():
+            continue
+        x = np.arange(len(y)) if iterations is None else np.asarray(iterations)
+        w = max(1, len(y) // 50) if smooth else 1
+        if w > 1:
+            y = np.convolve(np.nan_to_num(y), np.ones(w) / w, mode="same")
+        ax.plot(x, np.where(y > 0, y, np.nan), label=name, lw=2.0 if name == "total" else 1.0)
+        drawn += 1
+    if drawn:
+        ax.set_yscale("log")
+        ax.legend(fontsize=7, ncol=2)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("weighted loss")
+    ax.grid(alpha=0.3)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+

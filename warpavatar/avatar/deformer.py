@@ -196,7 +196,7 @@ class ContactDeformer(nn.Module):
     ``frame_gate`` [frame_count] (buffer, 1 by default, not saved: the fit sets it from its frames)
     is g_f: 0 for a frame where the hand does not touch, so that frame carries no contact
     deformation whatever its latent (a per-frame latent alone let a hovering frame share the
-    pressing frames' dent: docs/fit.md, "Contact gate").
+    pressing frames' dent: docs/fit_prior.md, "Contact gate").
     """
 
     def __init__(self, *, frame_count: int, latent_dim: int, components: int, width: int, depth: int,

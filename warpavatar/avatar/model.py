@@ -31,15 +31,7 @@ from ..ops.raycast import render
 from ..ops.sampling import interpolate_surface, sample_surface
 from . import losses as L
 from .config import AvatarConfig
-from .deformer import (
-    ContactDeformer,
-    FrameBatch,
-    FrameState,
-    blend_offsets,
-    blended_rotation,
-    inverse_deform,
-    prepare_frame_state,
-)
+from .deformer import ContactDeformer, FrameBatch, FrameState, blend_offsets, blended_rotation, inverse_deform, prepare_frame_state
 from .marching import implicit_surface_points, march_rays, ray_sphere_interval
 from .networks import DeformationNetwork, GeometryNetwork, HandTextureNetwork, RenderingNetwork
 
@@ -182,7 +174,7 @@ class HeadAvatar(nn.Module):
             template defines the canonical space; it supervises E, P, W).
         config: :class:`AvatarConfig`.
         prior: contact-deformation PCA prior (anything with ``basis`` [K, V, 3], e.g.
-            :class:`warpavatar.prior.PcaPrior`) with V the head model's vertex count, or None
+            :class:`warpavatar.prior.pca.PcaPrior`) with V the head model's vertex count, or None
             (then the N-vs-basis term is off). Its first ``config.contact_components`` vectors
             are used.
         hand: a :class:`HandAvatar`, or None for sequences without a hand.

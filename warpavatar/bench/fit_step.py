@@ -131,9 +131,11 @@ def _phases(trainer, device: str) -> dict:
 
 
 def _trainer(device: str, rays: int, resolution: int):
-    from ..subject import make_subject
-    from ..synth import generate_sequence
-    from ..train import FitConfig, Trainer, build_models, frame_data_from_params, resolve_params
+    from ..data.subject import make_subject
+    from ..data.synth import generate_sequence
+    from ..avatar.fit_config import FitConfig
+    from ..avatar.trainer import Trainer
+    from ..avatar.frames import build_models, frame_data_from_params, resolve_params
 
     torch.manual_seed(0)
     seq = generate_sequence(make_subject(0), "index_cheek", frames=3, resolution=resolution, seed=0)

@@ -86,7 +86,7 @@ def _prior_args(p) -> None:
                    help="prior of the contact blend shapes: chart (default; placed at the contact vertex), "
                         "localized (per-vertex PCA cut to 3 cm of the hand) or global (per-vertex PCA)")
     p.add_argument("--prior-path", default=None, help="the prior file of that kind (default: the shipped asset)")
-    from ..scenarios import SCENARIO_KINDS
+    from ..prior.scenarios import SCENARIO_KINDS
 
     p.add_argument("--prior-contact-kind", default=None, choices=["auto", "pooled", *SCENARIO_KINDS],
                    help="chart prior: the events it is built from: auto (default: the kind the tracked contact resembles, "
@@ -103,7 +103,7 @@ def _check_positive(value, name):
 def _cmd_fit(args: argparse.Namespace) -> None:
     from ..errors import UserError
     from ..pipeline import fit_sequence
-    from ..train import FitConfig
+    from ..avatar.fit_config import FitConfig
 
     for v, n in ((args.iterations, "--iterations"), (args.checkpoint_every, "--checkpoint-every"), (args.image_every, "--image-every")):
         _check_positive(v, n)
@@ -142,7 +142,7 @@ def _cmd_fit(args: argparse.Namespace) -> None:
 
 
 def _cmd_export(args: argparse.Namespace) -> None:
-    from ..export import export_run
+    from ..avatar.export import export_run
 
     s = export_run(args.run, resolution=args.resolution, frames=args.frames, device=args.device, video=not args.no_video)
     print(f"wrote {args.run}/export: {len(s['frames'])} frames, " + ", ".join(s["files"]) + f" ({s['seconds']:.1f} s)")
@@ -152,8 +152,8 @@ def _cmd_eval(args: argparse.Namespace) -> None:
     import pathlib
 
     from ..errors import UserError
-    from ..evaluate import evaluate_run
-    from ..sequence import load_sequence
+    from ..avatar.evaluate import evaluate_run
+    from ..data.sequence import load_sequence
 
     run = pathlib.Path(args.run)
     if not run.is_dir():
@@ -168,7 +168,7 @@ def _cmd_eval(args: argparse.Namespace) -> None:
 
 
 def _print_mean(mean: dict) -> None:
-    from ..evaluate import HEADLINE_KEYS, format_against_template
+    from ..avatar.evaluate import HEADLINE_KEYS, format_against_template
 
     print(", ".join(f"{label} {'-' if mean.get(k) is None else format(mean[k], '.2f')}" for k, label in HEADLINE_KEYS))
     table = format_against_template(mean)

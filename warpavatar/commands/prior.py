@@ -76,7 +76,7 @@ def _cmd_sim_prior(args) -> None:
     if args.batch < 1:
         raise UserError(f"--batch: expected >= 1, got {args.batch}")
     _check_prior_options(args)
-    from ..scenarios import SCENARIO_KINDS
+    from ..prior.scenarios import SCENARIO_KINDS
 
     if args.kinds:
         bad = [k for k in args.kinds if k not in SCENARIO_KINDS]
@@ -93,7 +93,7 @@ def _cmd_sim_prior(args) -> None:
 
     from ..models.procedural_hand import build_procedural_hand
     from ..models.procedural_head import build_procedural_head
-    from ..prior import generate_prior_dataset
+    from ..prior.dataset import generate_prior_dataset
 
     head = build_procedural_head()
     hand = build_procedural_hand(side="right")
@@ -117,7 +117,7 @@ def _cmd_prior_build(args) -> None:
 
     from ..errors import UserError
     from ..models.procedural_head import build_procedural_head
-    from ..prior import load_dataset
+    from ..prior.dataset import load_dataset
 
     _check_prior_options(args)
     ds = load_dataset(args.dataset)
@@ -142,10 +142,9 @@ def _write_priors(ds, head, stem, pca_out, args, *, header: list, seed: int | No
 
     import numpy as np
 
-    from ..chart_prior import ChartSurface, build_chart_prior, chart_reconstruction_by_kind, chart_reconstruction_curve
+    from ..prior.chart import ChartSurface, build_chart_prior, chart_reconstruction_by_kind, chart_reconstruction_curve
     from ..fileio import atomic_path
-    from ..prior import (build_pca, event_sites, plot_components, plot_explained_variance, reconstruction_curve,
-                         site_reconstruction_curve)
+    from ..prior.pca import build_pca, event_sites, plot_components, plot_explained_variance, reconstruction_curve, site_reconstruction_curve
 
     seed = args.seed if seed is None else seed
     source = f"warpavatar sim-prior --events {ds.event_count} --seed {seed}"
@@ -232,7 +231,7 @@ def _write_priors(ds, head, stem, pca_out, args, *, header: list, seed: int | No
 
 def _cmd_from_decaf(args) -> None:
     from ..errors import UserError
-    from ..prior import build_pca, import_decaf_deforms
+    from ..prior.pca import build_pca, import_decaf_deforms
 
     if args.components < 1:
         raise UserError(f"--components: expected >= 1, got {args.components}")

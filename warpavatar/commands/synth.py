@@ -44,9 +44,9 @@ def _run(args: argparse.Namespace) -> None:
     if out.exists() and not out.is_dir():
         raise UserError(f"--out: {out} exists and is not a folder")
 
-    from ..sequence import save_sequence
-    from ..subject import make_subject
-    from ..synth import generate_sequence
+    from ..data.sequence import save_sequence
+    from ..data.subject import make_subject
+    from ..data.synth import generate_sequence
 
     t0 = time.perf_counter()
 

@@ -29,7 +29,7 @@ def register(subparsers) -> None:
 
 def _config(preset: str, iterations: int | None):
     from ..errors import UserError
-    from ..tracking import config_preset
+    from ..tracking.tracker import config_preset
 
     overrides = {}
     if iterations is not None:
@@ -40,8 +40,8 @@ def _config(preset: str, iterations: int | None):
 
 
 def _cmd_track(args: argparse.Namespace) -> None:
-    from ..sequence import load_sequence
-    from ..tracking_eval import track_sequence_to_folder
+    from ..data.sequence import load_sequence
+    from ..tracking.outputs import track_sequence_to_folder
 
     config = _config(args.config_preset, args.iterations)
     seq = load_sequence(args.sequence)
@@ -56,7 +56,7 @@ def _cmd_track(args: argparse.Namespace) -> None:
 
 
 def _cmd_ablation(args: argparse.Namespace) -> None:
-    from ..tracking_eval import run_ablation
+    from ..tracking.ablation import run_ablation
 
     config_overrides = {}
     if args.iterations is not None:

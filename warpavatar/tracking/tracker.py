@@ -39,32 +39,16 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
-from .errors import UserError
+from ..errors import UserError
+from ..progress import ProgressBar
 
-__all__ = [
-    "TrackingConfig",
-    "TrackingResult",
-    "HandFaceTracker",
-    "PRESETS",
-    "config_preset",
-    "pose_models",
-    "contact_evidence",
-    "calibrate_depth_estimate",
-    "landmark_loss",
-    "smoothness_loss",
-    "penetration_loss",
-    "evaluate_tracking",
-    "evaluate_params",
-    "initial_params",
-    "ProgressBar",
-]
+__all__ = ["TrackingConfig", "TrackingResult", "HandFaceTracker", "PRESETS", "config_preset", "pose_models", "contact_evidence", "calibrate_depth_estimate", "landmark_loss", "smoothness_loss", "penetration_loss", "evaluate_tracking", "evaluate_params", "initial_params", "hand_side_of", "ABLATION"]
 
 TIP_LANDMARKS = (4, 8, 12, 16, 20)  # OpenPose fingertips: thumb, index, middle, ring, pinky
 
@@ -181,7 +165,7 @@ class TrackingResult:
 
 
 def _axis_angle_matrix(aa: torch.Tensor) -> torch.Tensor:
-    from .models.lbs import axis_angle_to_matrix
+    from ..models.lbs import axis_angle_to_matrix
 
     return axis_angle_to_matrix(aa)
 
@@ -271,7 +255,7 @@ def smoothness_loss(*series: torch.Tensor) -> torch.Tensor:
 
 def penetration_loss(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor, *, meshes=None, max_distance: float = 0.05) -> torch.Tensor:
     """mean over frames of Σ_points relu(−sdf)² [m²]: hand points [T, N, 3] against face meshes [T, V, 3]."""
-    from .ops.mesh_sdf import mesh_sdf
+    from ..ops.mesh_sdf import mesh_sdf
 
     sdf = mesh_sdf(points, vertices, faces, meshes=meshes, max_distance=max_distance).sdf
     return torch.relu(-sdf).square().sum(-1).mean()
@@ -343,28 +327,6 @@ def calibrate_depth_estimate(face_render, estimate: torch.Tensor, face_pixels: t
 # ------------------------------------------------------------------------------------------
 
 
-class ProgressBar:
-    """A one-line progress bar on stderr: ``label [#####.....] i/n loss``."""
-
-    def __init__(self, total: int, label: str = "track", stream=None, width: int = 30):
-        self.total, self.label, self.width = max(1, int(total)), label, width
-        self.stream = sys.stderr if stream is None else stream
-        self._last = -1.0
-
-    def update(self, i: int, text: str = "") -> None:
-        now = time.perf_counter()
-        if i < self.total and now - self._last < 0.2:
-            return
-        self._last = now
-        filled = int(self.width * min(i, self.total) / self.total)
-        self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (self.width - filled)}] {i}/{self.total} {text}   ")
-        self.stream.flush()
-
-    def close(self) -> None:
-        self.stream.write("\n")
-        self.stream.flush()
-
-
 class HandFaceTracker:
     """Joint hand-face tracker over all frames of a sequence.
 
@@ -390,8 +352,8 @@ class HandFaceTracker:
     # --------------------------------------------------------------------------------------
     def track(self, sequence) -> TrackingResult:
         """Optimise all frames of ``sequence`` from its initial estimates; see the module docstring."""
-        from .ops.mesh_sdf import MeshSequence
-        from .ops.raycast import BVHCache, render
+        from ..ops.mesh_sdf import MeshSequence
+        from ..ops.raycast import BVHCache, render
 
         cfg, dev = self.config, self.device
         f32 = torch.float32
@@ -525,12 +487,12 @@ class HandFaceTracker:
                 fv = face["vertices"] if cfg.hand_face_terms_move_face else face["vertices"].detach()
                 hv = hand["vertices"]
                 if cfg.contact_weight > 0 and gate_w is not None and bool(gate_w.any()):
-                    from .ops.contact import fingertip_contact_loss
+                    from ..ops.contact import fingertip_contact_loss
 
                     terms["contact"] = cfg.contact_weight * fingertip_contact_loss(
                         hv[:, tips], fv, region=self.contact_region.to(dev), k=cfg.contact_k, weights=gate_w)
                 if cfg.depth_order_weight > 0 and have_depth and cfg.depth_pairs > 0:
-                    from .ops.depth_order import depth_order_loss, sample_depth_pairs
+                    from ..ops.depth_order import depth_order_loss, sample_depth_pairs
 
                     hp, fp = sample_depth_pairs(hand_masks_t, face_masks_t, cfg.depth_pairs, band=band, generator=gen)
                     if hp.shape[0]:
@@ -588,7 +550,7 @@ class HandFaceTracker:
                     history[k].append(float(terms[k].detach()) if k in terms else float("nan"))
                 it += 1
                 if bar:
-                    bar.update(it, f"stage {stage} loss {float(terms['total'].detach()):.3e}")
+                    bar.update(it, float(terms["total"].detach()), text=f"stage {stage}")
         if bar:
             bar.close()
 
@@ -620,7 +582,7 @@ class HandFaceTracker:
         )
 
     def _gate(self, sequence, forward, cameras, cache, tips) -> np.ndarray:
-        from .ops.raycast import render
+        from ..ops.raycast import render
 
         if self.config.contact_weight <= 0:
             return np.zeros((sequence.frame_count, 5), dtype=bool)
@@ -647,8 +609,8 @@ def _head_frame_position(face: dict, face_params: dict, points: torch.Tensor) ->
 
 def evaluate_params(params: dict, sequence, head, hand, *, contact_mm: float = 3.0) -> dict:
     """Metrics of a params dict against the sequence's ground truth (see :func:`evaluate_tracking`)."""
-    from .ops.contact import interpenetration
-    from .ops.mesh_sdf import mesh_sdf
+    from ..ops.contact import interpenetration
+    from ..ops.mesh_sdf import mesh_sdf
 
     gt = sequence.ground_truth
     if gt is None:
@@ -713,8 +675,8 @@ def evaluate_tracking(result: TrackingResult, sequence, head=None, hand=None, *,
     exact ground-truth projections). ``summary`` holds medians and pooled P/R; ``initial`` the same
     metrics for the initial estimate.
     """
-    from .models.procedural_hand import build_procedural_hand
-    from .models.procedural_head import build_procedural_head
+    from ..models.procedural_hand import build_procedural_hand
+    from ..models.procedural_head import build_procedural_head
 
     head = head if head is not None else build_procedural_head()
     hand = hand if hand is not None else build_procedural_hand(side=result.params["hand"].get("side", "right"))

@@ -28,8 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .models.base import ParametricModel
-from .models.procedural_head import _smoothstep, _vertex_normals, _window  # the head model's own helpers
+from ..models.base import ParametricModel
+from ..models.procedural_head import _smoothstep, _vertex_normals, _window  # the head model's own helpers
 
 __all__ = ["Subject", "make_subject", "SKIN_TONES", "HAIR_COLOURS"]
 
@@ -183,8 +183,8 @@ def make_subject(seed: int, *, hand_side: str = "right", shape_scale: float = 0.
     Returns:
         a :class:`Subject` (CPU tensors, float32 models).
     """
-    from .models.procedural_hand import build_procedural_hand
-    from .models.procedural_head import build_procedural_head
+    from ..models.procedural_hand import build_procedural_hand
+    from ..models.procedural_head import build_procedural_head
 
     rng = np.random.default_rng([int(seed), 7321])
     base = build_procedural_head()

@@ -27,7 +27,7 @@ import time
 import numpy as np
 import torch
 
-from .errors import UserError
+from ..errors import UserError
 
 __all__ = ["extract_face_mesh", "export_run", "face_grid"]
 
@@ -103,10 +103,12 @@ def export_run(run, *, resolution: int = 96, frames=None, device: str = "cpu", o
                progress: bool = True) -> dict:
     """Export a fit run (see the module docstring). ``frames``: frame indices or names (None: all).
     Returns the export.json content (with "files")."""
-    from .fileio import write_json, write_mesh_ply, write_png
-    from .tracking_eval import write_video
-    from .train import cpu_threads, load_run, normal_image, render_frame
-    from .viz import heat_colors, heat_picture
+    from ..fileio import write_json, write_mesh_ply, write_png
+    from ..fileio import write_video
+    from ..interop import cpu_threads
+    from .trainer import load_run
+    from .render import normal_image, render_frame
+    from ..viz import heat_colors, heat_picture
 
     if resolution < 8 or resolution > 1024:
         raise UserError(f"--resolution: expected 8..1024 cells, got {resolution}")

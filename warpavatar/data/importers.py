@@ -1,4 +1,4 @@
-"""Importers from other pipelines' data layouts into a :class:`~warpavatar.sequence.Sequence`.
+"""Importers from other pipelines' data layouts into a :class:`~warpavatar.data.sequence.Sequence`.
 
 IMavatar / HandHeadAvatar layout (one capture folder)::
 
@@ -26,13 +26,13 @@ sequence's *estimate*; there is no ground truth.
 
 from __future__ import annotations
 
-import json
 import pathlib
 
 import numpy as np
 
-from .camera import PinholeCamera
-from .errors import UserError
+from ..camera import PinholeCamera
+from ..errors import UserError
+from ..fileio import read_json
 from .sequence import Sequence
 
 __all__ = ["import_imavatar"]
@@ -81,12 +81,7 @@ def import_imavatar(path, *, json_name: str = "flame_params.json", world_scale: 
     """
     root = pathlib.Path(path)
     jpath = root / json_name
-    if not jpath.is_file():
-        raise UserError(f"{jpath}: missing (an IMavatar folder holds {json_name})")
-    try:
-        data = json.loads(jpath.read_text())
-    except json.JSONDecodeError as exc:
-        raise UserError(f"{jpath}: not valid JSON ({exc})") from None
+    data = read_json(jpath, missing=f"an IMavatar folder holds {json_name}")
     for key in ("frames", "intrinsics", "shape_params"):
         if key not in data:
             raise UserError(f"{jpath}: missing field {key!r}")

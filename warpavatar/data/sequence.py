@@ -23,7 +23,6 @@ was expected.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import pathlib
@@ -33,8 +32,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .camera import PinholeCamera
-from .errors import UserError
+from ..camera import PinholeCamera
+from ..errors import UserError
+from ..fileio import read_json
 
 __all__ = ["Sequence", "GroundTruth", "load_sequence", "save_sequence", "write_contact_sheet", "FORMAT", "VERSION"]
 
@@ -298,7 +298,7 @@ def save_sequence(seq: Sequence, path, *, overwrite: bool = False, contact_sheet
     ``overwrite`` replaces an existing folder (it is removed only after the new one is complete);
     without it an existing ``path`` is a :class:`UserError`.
     """
-    from .fileio import write_json, write_mesh_ply, write_png
+    from ..fileio import write_json, write_mesh_ply, write_png
 
     _check_before_save(seq)
     path = pathlib.Path(path)
@@ -352,7 +352,7 @@ def write_contact_sheet(seq: Sequence, path, *, max_frames: int = 8, tile: int =
     """A grid PNG: one row per sampled frame; columns RGB, face mask, hand mask, depth, depth estimate."""
     import cv2
 
-    from .fileio import write_png
+    from ..fileio import write_png
 
     T = seq.frame_count
     picks = np.unique(np.linspace(0, T - 1, min(T, max_frames)).round().astype(int))
@@ -458,12 +458,7 @@ def load_sequence(path) -> Sequence:
     jpath = root / "sequence.json"
     if not root.is_dir():
         raise UserError(f"{root}: not a sequence folder (no such directory)")
-    if not jpath.is_file():
-        raise UserError(f"{jpath}: missing (a sequence folder holds one sequence.json)")
-    try:
-        data = json.loads(jpath.read_text())
-    except json.JSONDecodeError as exc:
-        raise UserError(f"{jpath}: not valid JSON ({exc})") from None
+    data = read_json(jpath, missing="a sequence folder holds one sequence.json")
     where = str(jpath)
     fmt = _field(data, "format", where)
     if fmt != FORMAT:

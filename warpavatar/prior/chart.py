@@ -23,7 +23,7 @@ contact. So each event's displacement is resampled into a chart around its conta
 The PCA of the charts (:class:`ChartPrior`) is placed back on a head at any contact vertex by
 :meth:`ChartPrior.at_vertex`: every chart vertex of the head (|u|, |v| ≤ R) takes the bilinear
 grid value at its uv, rotated back from its frame to the head frame; the result is a
-per-vertex :class:`~warpavatar.prior.PcaPrior` for that contact site (what the avatar's
+per-vertex :class:`~warpavatar.prior.pca.PcaPrior` for that contact site (what the avatar's
 contact blend shapes are supervised with). Vertices outside the chart get zero. Saved priors
 carry ``parametrisation = "dem"``; one without it (the earlier ray-cast height-field charts)
 is refused with a message to rebuild it.
@@ -39,11 +39,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .errors import UserError
-from .fileio import atomic_path
+from ..errors import UserError
+from ..fileio import atomic_path
 
 if TYPE_CHECKING:  # prior imports this module lazily; at run time the PCA class is imported where used
-    from .prior import PcaPrior
+    from .pca import PcaPrior
 
 __all__ = [
     "ChartSurface",
@@ -61,7 +61,7 @@ __all__ = [
     "discrete_exponential_map",
 ]
 
-DEFAULT_CHART_PRIOR_PATH = pathlib.Path(__file__).parent / "assets" / "contact_chart_prior_procedural.npz"
+DEFAULT_CHART_PRIOR_PATH = pathlib.Path(__file__).parents[1] / "assets" / "contact_chart_prior_procedural.npz"
 
 # how charts are built; a saved prior of any other parametrisation decodes wrongly and is refused
 PARAMETRISATION = "dem"
@@ -95,7 +95,7 @@ def contact_points(head_vertices, head_faces, hand_vertices) -> tuple[np.ndarray
     hand_vertices [T, Vh, 3] m in the head's frame. Returns (vertex ids int64 [T], depth [T])."""
     import torch
 
-    from .ops.mesh_sdf import mesh_sdf
+    from ..ops.mesh_sdf import mesh_sdf
 
     hv = np.asarray(head_vertices, dtype=np.float64)
     faces = np.asarray(head_faces, dtype=np.int64)
@@ -127,7 +127,7 @@ class ChartSurface:
     with numpy on the host."""
 
     def __init__(self, vertices, faces):
-        from .sims.head_tissue import mesh_edges, smoothed_vertex_normals
+        from ..sims.head_tissue import mesh_edges, smoothed_vertex_normals
 
         self.vertices = np.asarray(vertices, dtype=np.float64)
         self.faces = np.asarray(faces, dtype=np.int64)
@@ -401,7 +401,7 @@ class ContactChart:
 
 @dataclass
 class ChartPrior:
-    """PCA of contact charts: ``pca`` a :class:`~warpavatar.prior.PcaPrior` whose "vertices" are
+    """PCA of contact charts: ``pca`` a :class:`~warpavatar.prior.pca.PcaPrior` whose "vertices" are
     the G·G grid points (mean [G², 3] m, basis [K, G², 3] orthonormal as K vectors of length
     3G²), with the chart ``radius`` [m] and ``resolution`` G. ``mean`` / ``basis`` read it as grids
     ([G, G, 3], [K, G, G, 3])."""
@@ -434,10 +434,10 @@ class ChartPrior:
 
     def at_vertex(self, surface: ChartSurface, centre: int, n_components: int | None = None):
         """The prior placed at contact vertex ``centre`` of ``surface``: a per-vertex
-        :class:`~warpavatar.prior.PcaPrior` (mean and basis decoded from the chart, basis
+        :class:`~warpavatar.prior.pca.PcaPrior` (mean and basis decoded from the chart, basis
         re-orthonormalised over the head's vertices with the chart variances carried over, as in
-        :meth:`~warpavatar.prior.PcaPrior.localized`)."""
-        from .prior import PcaPrior, pca_of_linear_image
+        :meth:`~warpavatar.prior.pca.PcaPrior.localized`)."""
+        from .pca import PcaPrior, pca_of_linear_image
 
         k = self.n_components if n_components is None else min(int(n_components), self.n_components)
         chart = surface.chart(centre, self.radius, self.resolution)
@@ -450,7 +450,7 @@ class ChartPrior:
                                         self.pca.n_samples, f"{self.pca.source} (chart prior at vertex {centre})")
 
     def save(self, path) -> None:
-        """.npz: the PCA's fields (:meth:`~warpavatar.prior.PcaPrior.npz_fields`) with mean
+        """.npz: the PCA's fields (:meth:`~warpavatar.prior.pca.PcaPrior.npz_fields`) with mean
         [G, G, 3] and basis [K, G, G, 3], radius and resolution (scalars), kind = "chart",
         parametrisation = "dem" (how the charts were built: :data:`PARAMETRISATION`)."""
         fields = dict(self.pca.npz_fields(), mean=self.mean.astype(np.float32), basis=self.basis.astype(np.float32))
@@ -461,7 +461,7 @@ class ChartPrior:
 
     @classmethod
     def load(cls, path) -> "ChartPrior":
-        from .prior import PcaPrior
+        from .pca import PcaPrior
 
         path = pathlib.Path(path)
         if not path.exists():
@@ -485,7 +485,7 @@ class ChartPrior:
 def build_chart_prior(displacements, centres, surface: ChartSurface, *, n_components: int, radius: float = 0.06,
                       resolution: int = 61, source: str = "") -> ChartPrior:
     """PCA of events [N, V, 3] (head frame) charted at their contact vertices ``centres`` [N]."""
-    from .prior import build_pca
+    from .pca import build_pca
 
     d = np.asarray(displacements)
     centres = np.asarray(centres, dtype=np.int64)
@@ -503,7 +503,7 @@ def chart_reconstruction_curve(train, train_centres, test, test_centres, surface
     """Held-out error of the chart prior, measured on the PER-VERTEX fields: each test event is
     charted at its contact vertex, projected onto the leading k components, decoded back to the
     head's vertices and compared with its own per-vertex displacement (so the chart's sampling
-    loss counts as error). Rows as in :func:`warpavatar.prior.reconstruction_curve`, plus
+    loss counts as error). Rows as in :func:`warpavatar.prior.pca.reconstruction_curve`, plus
     ``chart_only`` (the error of the chart round trip without any PCA truncation)."""
     test = np.asarray(test, dtype=np.float64)
     V = test.shape[1]

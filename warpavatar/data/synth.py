@@ -1,13 +1,13 @@
 """The synthetic hand-face interaction benchmark: sequences with exact ground truth.
 
-:func:`generate_sequence` renders a subject (:func:`warpavatar.subject.make_subject`) touching its
+:func:`generate_sequence` renders a subject (:func:`warpavatar.data.subject.make_subject`) touching its
 face with its hand, and emulates what an upstream pipeline (DECA / HaMeR fits, a landmark
 detector, a monocular depth network) would hand the tracker. Steps:
 
-1. The hand trajectory in the head (canonical) frame comes from :mod:`warpavatar.scenarios`
+1. The hand trajectory in the head (canonical) frame comes from :mod:`warpavatar.prior.scenarios`
    (hover → press → slide/hold), placed on the subject's neutral canonical head.
 2. The skin response is simulated by the PBD tissue simulator on that canonical head
-   (:func:`warpavatar.prior.simulate_deformation`): a displacement field [T, V, 3] in the head
+   (:func:`warpavatar.prior.dataset.simulate_deformation`): a displacement field [T, V, 3] in the head
    frame, then cleaned (:func:`_despike`: lone vertices trapped between fingers) and made
    triangle-exact (:func:`_conform_to_hand`: skin triangles still cutting the hand pushed out).
 3. Expressions: smooth random coefficients over the components that do not move the contact
@@ -35,9 +35,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .camera import PinholeCamera
-from .errors import UserError
-from .models.procedural_hand import vertex_normals
+from ..camera import PinholeCamera
+from ..errors import UserError
+from ..models.procedural_hand import vertex_normals
 from .sequence import GroundTruth, Sequence
 
 __all__ = [
@@ -48,7 +48,7 @@ __all__ = [
     "depth_estimate_from_depth",
 ]
 
-# CLI / benchmark names → scenario kinds of warpavatar.scenarios
+# CLI / benchmark names → scenario kinds of warpavatar.prior.scenarios
 SEQUENCE_TYPES = {
     "index_cheek": "index_poke",
     "palm_cheek": "palm_cheek",
@@ -91,7 +91,7 @@ NOISE = {
 
 @dataclass
 class SyntheticSequence(Sequence):
-    """A :class:`~warpavatar.sequence.Sequence` with its ground truth, plus what made it
+    """A :class:`~warpavatar.data.sequence.Sequence` with its ground truth, plus what made it
     (``subject``, ``scenario`` parameters; not saved) and ``timings`` [s] per stage."""
 
     subject: object = None
@@ -154,7 +154,7 @@ def _smooth_path(rng, T: int, dims: int, *, keys: int = 3) -> np.ndarray:
 
 def _scenario(kind: str, head_model, hand_model, neutral: np.ndarray, frames: int, rng):
     """(params, hand vertices in the head frame [T, Vh, 3], hand rotation R_h [3, 3])."""
-    from . import scenarios
+    from ..prior import scenarios
 
     approach = max(1, frames // 3)
     slide = max(0, frames - approach - 2) if kind == "jaw_slide" else 0
@@ -177,7 +177,7 @@ def _scenario(kind: str, head_model, hand_model, neutral: np.ndarray, frames: in
 
 def _simulate(vertices, faces, regions, hand_frames, hand_faces, device):
     """Contact displacement [T, V, 3] m in the head frame (PBD tissue simulator)."""
-    from .prior import simulate_deformation
+    from ..prior.dataset import simulate_deformation
 
     d = simulate_deformation(vertices, faces, regions, hand_frames, hand_faces, device=str(device))
     return np.asarray(d, dtype=np.float64), "prior.simulate_deformation"
@@ -195,7 +195,7 @@ def _despike(displacement, faces, *, threshold=0.004, passes=2):
     """Replace isolated spikes of a displacement field [T, V, 3]: vertices whose displacement
     differs from their neighbours' mean by more than ``threshold`` [m] take that mean. (The
     simulator can trap a lone skin vertex between two fingers and drag it a centimetre.)"""
-    from .sims.head_tissue import mesh_edges
+    from ..sims.head_tissue import mesh_edges
 
     e = mesh_edges(faces)
     deg = np.bincount(e[:, 0], minlength=displacement.shape[1]).astype(np.float64)
@@ -223,7 +223,7 @@ def _conform_to_hand(vertices, faces, hand_frames, hand_faces, displacement, *, 
     triangle's corners (barycentric-weighted mean) along the hand's outward SDF gradient by its
     depth + ``margin``; a few passes settle. The result is what the ground truth calls the
     contact field (it only widens the simulated dent around the hand)."""
-    from .ops.mesh_sdf import mesh_sdf
+    from ..ops.mesh_sdf import mesh_sdf
 
     out = np.array(displacement, dtype=np.float64)
     hf = torch.as_tensor(np.asarray(hand_faces), dtype=torch.int64)
@@ -407,9 +407,9 @@ def generate_sequence(
     """Render one synthetic hand-face interaction sequence with ground truth.
 
     Args:
-        subject: a :class:`~warpavatar.subject.Subject`.
+        subject: a :class:`~warpavatar.data.subject.Subject`.
         kind: ``index_cheek``, ``palm_cheek``, ``chin_rest``, ``jaw_slide`` (or
-            ``two_finger_press``), or a scenario kind of :mod:`warpavatar.scenarios`.
+            ``two_finger_press``), or a scenario kind of :mod:`warpavatar.prior.scenarios`.
         frames: T ≥ 3 frames (frame 0 has the hand hovering just off the skin).
         resolution: image side R [pixels] (R x R images).
         seed: randomness of the scenario, motion, expressions and estimates.
@@ -419,8 +419,8 @@ def generate_sequence(
     Returns:
         a :class:`SyntheticSequence` (all arrays numpy on the host).
     """
-    from . import scenarios
-    from .ops.raycast import BVHCache, render
+    from ..prior import scenarios
+    from ..ops.raycast import BVHCache, render
 
     kinds = dict(SEQUENCE_TYPES)
     kinds.update({k: k for k in scenarios.SCENARIO_KINDS})

@@ -18,7 +18,7 @@ Per frame (and the mean over frames), written to ``metrics.json`` and ``report.m
   (1 cm) of a vertex that the frame's ground-truth contact field moves by more than
   ``PRESSED_THRESHOLD`` (1 mm) (``None`` where the field moves none). Why beside the contact
   region: most of the skin within 2 cm of a hand is skin the hand does not move, so there a
-  perfect dent and no dent at all score almost alike (docs/fit.md, "Which region measures the
+  perfect dent and no dent at all score almost alike (docs/eval.md, "Which region measures the
   dent"); the pressed region is the dent and a rim where a too-wide dent shows.
 * **penetration**: :func:`warpavatar.ops.contact.interpenetration` of the hand the avatar was
   trained with (the tracked hand, ``export/meshes/hand_<name>.ply``) against the reconstructed
@@ -40,11 +40,11 @@ Per frame (and the mean over frames), written to ``metrics.json`` and ``report.m
   the picture says where and which way.
 * **deformation**: the learned contact offsets B_N at the canonical head vertices (the head
   model's template + shape blend of the fit's shape), ``HeadAvatar.contact_offsets``, against
-  (a) the PBD tissue simulator (:func:`warpavatar.prior.simulate_deformation`) re-run on that
+  (a) the PBD tissue simulator (:func:`warpavatar.prior.dataset.simulate_deformation`) re-run on that
   canonical head with the *same* hand the avatar saw, carried into the head frame (the neck
   joint's transform, as the synthetic generator defines it), and (b) the ground-truth contact
   field stored in the sequence (``contact/<name>.npy``). Both via
-  :func:`warpavatar.prior.deformation_error` (RMS / max of the error vector length [mm]) over the
+  :func:`warpavatar.prior.pca.deformation_error` (RMS / max of the error vector length [mm]) over the
   vertices where the reference moves more than 0.1 mm in some frame, or within 2 cm of the hand
   ("near"), and over all vertices ("all").
 """
@@ -61,7 +61,7 @@ import time
 import numpy as np
 import torch
 
-from .errors import UserError
+from ..errors import UserError
 
 __all__ = [
     "FACE_REGIONS",
@@ -110,7 +110,7 @@ def vertex_error_mm(gt_vertices: torch.Tensor, pred_vertices: torch.Tensor, pred
     """Signed distance [mm] of each gt vertex [V, 3] to the reconstructed mesh: positive where the
     gt vertex lies inside the reconstruction (the reconstruction stands proud of the skin),
     negative where it lies outside (the reconstruction is sunk). Sign by winding number."""
-    from .ops.mesh_sdf import mesh_sdf
+    from ..ops.mesh_sdf import mesh_sdf
 
     with torch.no_grad():
         sdf = mesh_sdf(torch.as_tensor(gt_vertices, dtype=torch.float32)[None], torch.as_tensor(pred_vertices, dtype=torch.float32),
@@ -142,7 +142,7 @@ def face_region_mask(head_model, vertex_count: int) -> torch.Tensor:
 
 def contact_region_mask(gt_face_vertices: torch.Tensor, gt_hand_vertices: torch.Tensor, *, radius: float = CONTACT_RADIUS) -> torch.Tensor:
     """bool [V]: gt face vertices [V, 3] within ``radius`` m of a gt hand vertex [Vh, 3]."""
-    from .ops.metrics import nearest_points
+    from ..ops.metrics import nearest_points
 
     _, d = nearest_points(gt_face_vertices.float(), gt_hand_vertices.float())
     return d < radius
@@ -152,7 +152,7 @@ def pressed_region_mask(gt_face_vertices: torch.Tensor, gt_contact: torch.Tensor
                         margin: float = PRESSED_MARGIN) -> torch.Tensor:
     """bool [V]: gt face vertices [V, 3] within ``margin`` m of a vertex whose gt contact
     displacement (``gt_contact`` [V, 3] m, same vertex order) is longer than ``threshold`` m."""
-    from .ops.metrics import nearest_points
+    from ..ops.metrics import nearest_points
 
     pressed = gt_contact.norm(dim=-1) > threshold
     if not bool(pressed.any()):
@@ -163,7 +163,7 @@ def pressed_region_mask(gt_face_vertices: torch.Tensor, gt_contact: torch.Tensor
 
 def frame_mesh_metrics(pred_v, pred_f, gt_v, gt_f, region: torch.Tensor, *, samples: int, seed: int) -> dict:
     """mesh_metrics restricted to ``region`` with a seeded generator (what evaluate_run calls)."""
-    from .ops.metrics import mesh_metrics
+    from ..ops.metrics import mesh_metrics
 
     gen = torch.Generator(device="cpu")
     gen.manual_seed(int(seed))
@@ -183,8 +183,9 @@ def _load_ply(path):
 
 def deformation_comparison(avatar, data, head, gt_contact=None, *, device="cpu", simulate: bool = True) -> dict:
     """Learned B_N at the canonical head vertices vs the PBD simulator (same hand) and the gt field."""
-    from .prior import deformation_error, simulate_deformation
-    from .train import canonical_template
+    from ..prior.dataset import simulate_deformation
+    from ..prior.pca import deformation_error
+    from .frames import canonical_template
 
     canon = canonical_template(head, data, "cpu")
     T = data.frame_count
@@ -193,10 +194,10 @@ def deformation_comparison(avatar, data, head, gt_contact=None, *, device="cpu",
         learned = avatar.contact_offsets(canon.to(device), frame).cpu().double().numpy()  # [T, V, 3] m
     out = {"learned_rms_mm": float(np.sqrt((np.linalg.norm(learned, axis=-1) ** 2).mean()) * 1000.0),
            "learned_max_mm": float(np.linalg.norm(learned, axis=-1).max() * 1000.0)}
-    from .train import hand_in_head_frame
+    from .frames import hand_in_head_frame
 
     hand_head = hand_in_head_frame(head, data)
-    from .ops.metrics import nearest_points
+    from ..ops.metrics import nearest_points
 
     _, d = nearest_points(canon, torch.as_tensor(hand_head.reshape(-1, 3), dtype=torch.float32))
     near = (d < CONTACT_RADIUS).numpy()
@@ -232,10 +233,11 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
                  sequence_path=None) -> dict:
     """Evaluate ``run`` (exported) against ``gt_sequence`` (a Sequence with ground truth).
     Writes ``metrics.json`` and ``report.md`` into ``out`` (default: RUN). Returns the metrics."""
-    from .fileio import atomic_path, write_json, write_png
-    from .ops.contact import interpenetration
-    from .train import cpu_threads, load_run
-    from .viz import heat_picture, signed_heat_colors
+    from ..fileio import atomic_path, write_json, write_png
+    from ..ops.contact import interpenetration
+    from ..interop import cpu_threads
+    from .trainer import load_run
+    from ..viz import heat_picture, signed_heat_colors
 
     run = pathlib.Path(run)
     gt = gt_sequence.ground_truth
@@ -377,7 +379,8 @@ def format_against_template(mean: dict) -> str:
     rows = [("", "fit", "posed template", "")]
     for key, tkey, label in TEMPLATE_PAIRS:
         a, b = mean.get(key), mean.get(tkey)
-        verdict = "" if a is None or b is None else ("fit lower" if a < b else ("equal" if a == b else "template lower"))
+        # judged at the printed precision, so that the verdict never contradicts the two numbers
+        verdict = "" if a is None or b is None else {-1: "fit lower", 0: "equal", 1: "template lower"}[int(np.sign(round(a, 2) - round(b, 2)))]
         rows.append((label, _fmt(a), _fmt(b), verdict))
     widths = [max(len(r[i]) for r in rows) for i in range(4)]
     return "\n".join(f"{r[0]:<{widths[0]}}  {r[1]:>{widths[1]}}  {r[2]:>{widths[2]}}  {r[3]}".rstrip() for r in rows)

@@ -27,19 +27,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
-__all__ = [
-    "SCENARIO_KINDS",
-    "ScenarioParams",
-    "HeadSurface",
-    "sample_scenario",
-    "pressed_vertex",
-    "presses_target",
-    "scenario_hand_frames",
-    "scenario_hand_frames_many",
-    "offset_for_depth",
-    "offsets_for_depth",
-    "hand_penetration_depth",
-]
+__all__ = ["SCENARIO_KINDS", "ScenarioParams", "HeadSurface", "sample_scenario", "pressed_vertex", "presses_target", "scenario_hand_frames", "scenario_hand_frames_many", "offset_for_depth", "offsets_for_depth", "hand_penetration_depth", "classify_contact"]
 
 SCENARIO_KINDS = ("index_poke", "two_finger_press", "palm_cheek", "chin_rest", "jaw_slide")
 
@@ -109,7 +97,7 @@ class HeadSurface:
     def normals(self) -> np.ndarray:
         """Smoothed vertex normals [V, 3] (computed once: sampling thousands of events read them
         per event, and recomputing them was most of the time of planning a prior run)."""
-        from .sims.head_tissue import smoothed_vertex_normals
+        from ..sims.head_tissue import smoothed_vertex_normals
 
         return smoothed_vertex_normals(self.vertices, self.faces)
 
@@ -157,7 +145,7 @@ _FINGER_JOINTS = {"index": (1, 2, 3), "middle": (4, 5, 6), "pinky": (7, 8, 9), "
 
 
 def _base_pose(kind: str, hand) -> np.ndarray:
-    from .models.procedural_hand import fist_pose
+    from ..models.procedural_hand import fist_pose
 
     curl = {"index_poke": 0.9, "two_finger_press": 0.9, "palm_cheek": 0.08, "chin_rest": 0.35, "jaw_slide": 0.08}[kind]
     pose = fist_pose(hand, amount=curl)[0].numpy().astype(np.float64)
@@ -249,7 +237,7 @@ def sample_scenario(
     on a lateral cheek reaches the ear, the scalp or the brow before the cheek (about half of the
     draws without this), and such an event presses skin that is not the cheek it names. Where no
     draw does, the first one is returned with a warning."""
-    from .errors import UserError
+    from ..errors import UserError
 
     if kind not in SCENARIO_KINDS:
         raise UserError(f"kind: unknown scenario {kind!r}; known: {', '.join(SCENARIO_KINDS)}")
@@ -314,8 +302,8 @@ def _draw_event(kind, surf, hand, g, options, named, seed, *, depth_range, max_t
 
 def pressed_vertex(params: ScenarioParams, head, hand) -> int:
     """The head vertex the event presses deepest at its press frame
-    (:func:`warpavatar.chart_prior.contact_points` of the placed hand on the rest head)."""
-    from .chart_prior import contact_points
+    (:func:`warpavatar.prior.chart.contact_points` of the placed hand on the rest head)."""
+    from .chart import contact_points
 
     surf = _surface(head)
     frames = scenario_hand_frames_many([params], surf, hand)[0]
@@ -351,7 +339,7 @@ def _signed_distance(points: torch.Tensor, V_t, faces, meshes, max_distance: flo
     """Signed distance [m] [S, N] float64 (negative inside) of points [S, N, 3] (any float dtype,
     on the meshes' device) to the head held by ``meshes``, in launches of at most
     ``_QUERY_POINTS`` points."""
-    from .ops.mesh_sdf import mesh_sdf
+    from ..ops.mesh_sdf import mesh_sdf
 
     per = max(1, _QUERY_POINTS // max(1, int(points.shape[1])))
     out = []
@@ -370,7 +358,7 @@ def _penetration(points: torch.Tensor, V_t, faces, meshes, max_distance: float) 
 def hand_penetration_depth(hand_points, head_vertices, head_faces, *, meshes=None) -> np.ndarray:
     """Deepest penetration [m] of points into the (rest) head, per frame: max over points of
     −signed distance (negative: the points are that far outside). ``hand_points`` [K, N, 3]."""
-    from .ops.mesh_sdf import MeshSequence
+    from ..ops.mesh_sdf import MeshSequence
 
     pts = torch.as_tensor(np.asarray(hand_points), dtype=torch.float32)
     if pts.ndim == 2:
@@ -640,7 +628,7 @@ def scenario_hand_frames_many(params_list, head, hand, head_vertices=None, *, de
     and BVH once, one batched hand forward, one mesh query for all coarse scans, then one per
     bisection step). Returns a list (and with ``return_info`` a list of info dicts as well).
     Raises ValueError naming the event and the depth when an event cannot be placed."""
-    from .ops.mesh_sdf import MeshSequence
+    from ..ops.mesh_sdf import MeshSequence
 
     params_list = list(params_list)
     if not params_list:
@@ -737,9 +725,9 @@ def classify_contact(head, hand, hand_vertices, *, margin: float = 0.003, max_ga
     frame, else {"kind", "frame", "depth_m", "shares" {part: share of the touch}, "extended"
     [finger names], "normal_y" (head normal at the contact vertex), "hand_facing" [3] (unit),
     "contact_vertex", "slide_m" (how far the contact vertex moves over those frames)}."""
-    from .chart_prior import contact_points
-    from .ops.mesh_sdf import mesh_sdf
-    from .sims.tissue import vertex_normals
+    from .chart import contact_points
+    from ..ops.mesh_sdf import mesh_sdf
+    from ..sims.tissue import vertex_normals
 
     surf = _surface(head)
     hv = np.asarray(hand_vertices, dtype=np.float64)
