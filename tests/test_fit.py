@@ -99,8 +99,8 @@ def test_resume_continues_with_identical_losses(seq_dir, fitted, tmp_path):
     # one refits them, which can flip exact edge ties of a few ray / SDF queries (seen: 1e-6)
     assert np.allclose(a, b, rtol=1e-4, atol=0.0), (a, b)
     # and the parameters end equal
-    sa = torch.load(full_dir / "model.pt", weights_only=False)["model"]
-    sb = torch.load(part / "model.pt", weights_only=False)["model"]
+    sa = torch.load(full_dir / "model.pt", weights_only=True)["model"]
+    sb = torch.load(part / "model.pt", weights_only=True)["model"]
     for k in sa:
         assert torch.allclose(sa[k], sb[k], rtol=1e-4, atol=1e-6), k
     # refusing to overwrite a run that holds checkpoints without --resume
@@ -115,7 +115,7 @@ def test_fit_writes_checkpoints_plot_and_images(fitted):
     ckpts = sorted((out / "checkpoints").glob("ckpt_*.pt"))
     assert [c.name for c in ckpts] == ["ckpt_000003.pt", "ckpt_000006.pt"]
     assert not list((out / "checkpoints").glob(".*tmp*"))  # no temporary left behind
-    state = torch.load(ckpts[-1], weights_only=False)
+    state = torch.load(ckpts[-1], weights_only=True)
     assert state["iteration"] == 6 and len(state["optimizers"]) == 2 and len(state["history"]) == 6
     import cv2
 
@@ -821,9 +821,9 @@ def test_run_chain_keeps_only_the_final_model(seq_dir, tmp_path):
     assert (out / "fit" / "model.pt").exists() and not (out / "fit" / "checkpoints").exists()
     assert info["mean"]["template_chamfer_mm"] is not None and pathlib.Path(info["report"]).exists()
     # a rerun resumes from model.pt: no fit steps, the same model
-    before = torch.load(out / "fit" / "model.pt", weights_only=False)
+    before = torch.load(out / "fit" / "model.pt", weights_only=True)
     run_chain(seq_dir, out, iterations=2, skip_track=True, export_resolution=24)
-    after = torch.load(out / "fit" / "model.pt", weights_only=False)
+    after = torch.load(out / "fit" / "model.pt", weights_only=True)
     assert after["iteration"] == before["iteration"] == 2 and len(after["history"]) == 2
     assert all(torch.equal(before["model"][k], after["model"][k]) for k in before["model"])
 

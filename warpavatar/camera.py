@@ -12,6 +12,7 @@ Batches of cameras (one per frame) are plain Python lists of :class:`PinholeCame
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Sequence
 
@@ -66,10 +67,15 @@ class PinholeCamera:
         if int(self.width) != self.width or int(self.height) != self.height or self.width <= 0 or self.height <= 0:
             raise ValueError(f"width, height: expected positive integers, got {self.width}, {self.height}")
         self.width, self.height = int(self.width), int(self.height)
+        if not all(math.isfinite(v) for v in (self.fx, self.fy, self.cx, self.cy)):
+            raise ValueError(f"fx, fy, cx, cy: expected finite numbers, got {self.fx}, {self.fy}, {self.cx}, {self.cy}")
+        # a negative focal length is a mirrored image axis (the IMavatar importer's x), zero is no camera
         if self.fx == 0.0 or self.fy == 0.0:
             raise ValueError(f"fx, fy: expected non-zero focal lengths, got {self.fx}, {self.fy}")
         self.R = _as_tensor(self.R, (3, 3), "R")
         self.t = _as_tensor(self.t, (3,), "t")
+        if not (bool(torch.isfinite(self.R).all()) and bool(torch.isfinite(self.t).all())):
+            raise ValueError("R, t: expected finite numbers (got NaN or Inf)")
 
     # ---- constructors -------------------------------------------------------------------------
 

@@ -1,7 +1,8 @@
 """The ``warpavatar`` command. Each subcommand is a small function over the library API.
 
-User mistakes raise :class:`warpavatar.errors.UserError` (or ``FileNotFoundError``); they are
-printed as one line on stderr with exit status 2. Anything else is a bug and keeps its traceback.
+User mistakes raise :class:`warpavatar.errors.UserError`, and the operating system's refusals
+(missing file, not a folder, no permission, disk full) an ``OSError``; both are printed as one
+line on stderr with exit status 2. Anything else is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -82,7 +83,9 @@ def main(argv: list[str] | None = None) -> int:
 
         init_warp()
         args.func(args)
-    except (UserError, FileNotFoundError, KeyboardInterrupt) as exc:
+    except (UserError, OSError, KeyboardInterrupt) as exc:
+        # OSError: the machine's answer about a path the user named (missing, not a folder, no
+        # permission, disk full, name too long), not a bug of ours
         print(f"warpavatar {args.command}: error: {error_line(exc, args.command)}", file=sys.stderr)
         return 2
     return 0
@@ -93,6 +96,9 @@ def error_line(exc: BaseException, command: str) -> str:
     leading ``COMMAND:`` that would repeat the ``warpavatar COMMAND: error:`` prefix."""
     if isinstance(exc, KeyboardInterrupt):
         return "interrupted"
+    if isinstance(exc, OSError) and not isinstance(exc, UserError) and exc.strerror:
+        where = exc.filename if exc.filename is not None else ""
+        return f"{where}: {exc.strerror}" if where else exc.strerror
     msg = " ".join(str(exc).split())
     return msg[len(command) + 2 :] if msg.startswith(f"{command}: ") else msg
 

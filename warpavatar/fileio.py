@@ -11,11 +11,12 @@ import contextlib
 import json
 import os
 import pathlib
+import re
 import tempfile
 
 import numpy as np
 
-__all__ = ["atomic_path", "read_json", "write_json", "write_png", "write_mesh_ply", "write_video"]
+__all__ = ["atomic_path", "read_json", "remove_stale_temporaries", "write_json", "write_png", "write_mesh_ply", "write_video"]
 
 
 @contextlib.contextmanager
@@ -36,6 +37,26 @@ def atomic_path(path: str | os.PathLike):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+# the names atomic_path gives its temporaries: ".<stem>.<8 random characters>.tmp<suffix>"
+_TEMPORARY_NAME = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.tmp(\.[A-Za-z0-9]+)?$")
+
+
+def remove_stale_temporaries(folder) -> list[pathlib.Path]:
+    """Delete the temporaries that :func:`atomic_path` left in ``folder`` when its process was
+    killed before the rename (a fit's are 10-15 MB each); returns what was removed. Only names of
+    that exact pattern are touched."""
+    folder = pathlib.Path(folder)
+    if not folder.is_dir():
+        return []
+    removed = []
+    for f in folder.iterdir():
+        if f.is_file() and _TEMPORARY_NAME.match(f.name):
+            with contextlib.suppress(FileNotFoundError):
+                f.unlink()
+                removed.append(f)
+    return removed
 
 
 def read_json(path, *, missing: str = ""):

@@ -46,9 +46,12 @@ def _load_sequence(path):
     return load_sequence(p)
 
 
-def fit_sequence(sequence_path, out, config, *, tracked=None, gt_params: bool = False, resume: bool = False, sequence=None):
+def fit_sequence(sequence_path, out, config, *, tracked=None, gt_params: bool = False, resume: bool = False, sequence=None,
+                 force: bool = False):
     """Fit the avatar to a sequence folder. Parameters: ``tracked`` (folder / json) if given,
-    the ground truth with ``gt_params``, else the sequence's initial estimates. Returns the Trainer."""
+    the ground truth with ``gt_params``, else the sequence's initial estimates. Returns the Trainer.
+    ``force``: go on where the inputs do not match what the run or the tracked file record
+    (:mod:`warpavatar.avatar.provenance`)."""
     from .avatar.trainer import Trainer
     from .avatar.frames import build_models, frame_data_from_params, resolve_params
 
@@ -58,15 +61,24 @@ def fit_sequence(sequence_path, out, config, *, tracked=None, gt_params: bool = 
     source = "tracked" if tracked is not None else ("ground_truth" if gt_params else "estimate")
     config = dataclasses.replace(config, params_source=source)
     out = pathlib.Path(out)
-    if not resume and (out / "checkpoints").exists() and any((out / "checkpoints").glob("ckpt_*.pt")):
-        raise UserError(f"--out: {out} already holds checkpoints (pass --resume to continue, or pick another folder)")
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out: {out} is a file, not a folder")
+    if not resume and ((out / "model.pt").exists() or (out / "fit_config.json").exists()
+                       or ((out / "checkpoints").exists() and any((out / "checkpoints").glob("ckpt_*.pt")))):
+        raise UserError(f"--out: {out} already holds a fit run (pass --resume to continue it, or pick another folder)")
     params = resolve_params(seq, source, tracked)
+    tracked_file = None
+    if tracked is not None:
+        from .avatar.provenance import check_tracked_sequence
+
+        tracked_file = pathlib.Path(tracked) / "tracked_params.json" if pathlib.Path(tracked).is_dir() else pathlib.Path(tracked)
+        check_tracked_sequence(tracked_file, params, sequence_path, force=force)
     from .tracking.tracker import hand_side_of
 
     head, hand = build_models(hand_side_of(seq))
     data = frame_data_from_params(seq, params, head, hand)
     trainer = Trainer(data, config, out, sequence_path=None if sequence_path is None else pathlib.Path(sequence_path).resolve(), head=head,
-                      resume=resume)
+                      resume=resume, tracked_path=tracked_file, force=force)
     trainer.fit(resume=resume)
     return trainer
 
@@ -80,8 +92,10 @@ def _loadavg() -> list[float] | None:
 
 def run_chain(sequence_path, out, *, preset: str = "tiny", iterations: int | None = None, device: str = "cpu",
               track_iterations: int | None = None, export_resolution: int | None = None, skip_track: bool = False,
-              extra_timings: dict | None = None) -> dict:
-    """track → fit → export → eval (eval when the sequence has ground truth). Returns run.json."""
+              extra_timings: dict | None = None, force: bool = False) -> dict:
+    """track → fit → export → eval (eval when the sequence has ground truth). Returns run.json.
+    A fit already in OUT/fit is resumed only when it was made from the same sequence and settings,
+    unless ``force`` (:mod:`warpavatar.avatar.provenance`)."""
     from .avatar.evaluate import evaluate_run
     from .avatar.export import export_run
     from .fileio import write_json
@@ -111,7 +125,7 @@ def run_chain(sequence_path, out, *, preset: str = "tiny", iterations: int | Non
         config = dataclasses.replace(config, cpu_threads=None)
     fit_dir = out / "fit"
     fit_sequence(sequence_path, fit_dir, config, tracked=tracked, sequence=seq,
-                 resume=(fit_dir / "checkpoints").exists() or (fit_dir / "model.pt").exists())
+                 resume=(fit_dir / "checkpoints").exists() or (fit_dir / "model.pt").exists(), force=force)
     if (fit_dir / "model.pt").exists():
         # the finished fit's model.pt is all that export and eval read, and a rerun resumes from
         # it; the intermediate checkpoints (two more copies of model and optimiser) only serve
@@ -120,12 +134,12 @@ def run_chain(sequence_path, out, *, preset: str = "tiny", iterations: int | Non
     timings["fit_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     res = export_resolution or (96 if preset == "tiny" else 256)
-    export_run(out / "fit", resolution=res, device=device)
+    export_run(out / "fit", resolution=res, device=device, force=force)
     timings["export_s"] = time.perf_counter() - t0
     metrics = None
     if seq.ground_truth is not None:
         t0 = time.perf_counter()
-        metrics = evaluate_run(out / "fit", seq, device=device, sequence_path=sequence_path)
+        metrics = evaluate_run(out / "fit", seq, device=device, sequence_path=sequence_path, force=force)
         timings["eval_s"] = time.perf_counter() - t0
     timings["total_s"] = sum(v for k, v in timings.items() if k.endswith("_s") and k != "total_s")
     info.update(timings=timings, load_average_end=_loadavg(), report=str(out / "fit" / "report.md") if metrics else None,

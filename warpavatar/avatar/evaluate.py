@@ -230,12 +230,15 @@ def headline(metrics: dict) -> dict:
 
 
 def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: str = "cpu", simulate: bool = True,
-                 sequence_path=None) -> dict:
-    """Evaluate ``run`` (exported) against ``gt_sequence`` (a Sequence with ground truth).
-    Writes ``metrics.json`` and ``report.md`` into ``out`` (default: RUN). Returns the metrics."""
+                 sequence_path=None, force: bool = False) -> dict:
+    """Evaluate ``run`` (exported) against ``gt_sequence`` (a Sequence with ground truth), loaded
+    from ``sequence_path``: a run made from another sequence is refused unless ``force``
+    (:mod:`warpavatar.avatar.provenance`). Writes ``metrics.json`` and ``report.md`` into ``out``
+    (default: RUN). Returns the metrics."""
     from ..fileio import atomic_path, write_json, write_png
     from ..ops.contact import interpenetration
     from ..interop import cpu_threads
+    from .provenance import check_sequence
     from .trainer import load_run
     from ..viz import heat_picture, signed_heat_colors
 
@@ -243,7 +246,10 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
     gt = gt_sequence.ground_truth
     if gt is None:
         raise UserError("--gt: the sequence has no ground truth (sequence.json 'ground_truth' and meshes/)")
-    avatar, data, info = load_run(run, device=device)
+    avatar, data, info = load_run(run, device=device, force=force)
+    check_sequence(info.get("sequence_fingerprint"), sequence_path, subject=f"RUN {run}", force=force)
+    if not np.all(np.isfinite(gt.face_vertices)) or not np.all(np.isfinite(gt.hand_vertices)):
+        raise UserError("--gt: the ground-truth meshes hold NaN or Inf vertices")
     export_dir = run / "export"
     if not (export_dir / "export.json").exists():
         raise UserError(f"RUN: {run} has no export/export.json (run `warpavatar export {run}` first)")

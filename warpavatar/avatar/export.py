@@ -100,8 +100,9 @@ def _contact_magnitude_mm(avatar, state, verts: np.ndarray) -> np.ndarray:
 
 
 def export_run(run, *, resolution: int = 96, frames=None, device: str = "cpu", out=None, video: bool = True,
-               progress: bool = True) -> dict:
+               progress: bool = True, force: bool = False) -> dict:
     """Export a fit run (see the module docstring). ``frames``: frame indices or names (None: all).
+    ``force``: export a model file that another run wrote (:mod:`warpavatar.avatar.provenance`).
     Returns the export.json content (with "files")."""
     from ..fileio import write_json, write_mesh_ply, write_png
     from ..fileio import write_video
@@ -112,7 +113,7 @@ def export_run(run, *, resolution: int = 96, frames=None, device: str = "cpu", o
 
     if resolution < 8 or resolution > 1024:
         raise UserError(f"--resolution: expected 8..1024 cells, got {resolution}")
-    avatar, data, info = load_run(run, device=device)
+    avatar, data, info = load_run(run, device=device, force=force)
     out = pathlib.Path(out) if out is not None else pathlib.Path(run) / "export"
     indices = _select_frames(frames, data.names)
     t0 = time.perf_counter()

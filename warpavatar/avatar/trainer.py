@@ -26,22 +26,59 @@ import math
 import pathlib
 import sys
 import time
+import uuid
 
 import numpy as np
 import torch
 
 from ..errors import UserError
-from ..fileio import read_json
+from ..data.sequence import sequence_fingerprint
+from ..fileio import read_json, remove_stale_temporaries
 from ..interop import cpu_threads
 from ..progress import ProgressBar
 from ..viz import plot_loss_curve
 from .fit_config import FitConfig
 from .frames import FrameData, build_models, contact_gate
 from .prior_choice import fit_prior
+from .provenance import check_model_belongs, check_resume, file_sha256
 from .render import normal_image, render_frame
 from .warm_start import warm_start_blendshapes, warm_start_geometry
 
-__all__ = ["build_avatar", "make_optimizers", "latest_checkpoint", "Trainer", "load_run"]
+__all__ = ["build_avatar", "make_optimizers", "latest_checkpoint", "read_checkpoint", "CHECKPOINT_FORMAT", "Trainer", "load_run"]
+
+
+CHECKPOINT_FORMAT = "warpavatar.fit_checkpoint"
+
+
+def _numpy_rng_to_plain(state: tuple) -> dict:
+    """numpy's legacy RNG state as plain data (its key as a tensor), which torch's
+    ``weights_only`` loader accepts, unlike a numpy array."""
+    name, key, pos, has_gauss, cached = state
+    return {"bit_generator": str(name), "key": torch.from_numpy(np.asarray(key, dtype=np.int64)), "pos": int(pos),
+            "has_gauss": int(has_gauss), "cached_gaussian": float(cached)}
+
+
+def _numpy_rng_from_plain(state: dict) -> tuple:
+    return (state["bit_generator"], state["key"].cpu().numpy().astype(np.uint32), state["pos"], state["has_gauss"],
+            state["cached_gaussian"])
+
+
+def read_checkpoint(path, *, device="cpu") -> dict:
+    """A fit checkpoint (``ckpt_NNNNNN.pt`` or ``model.pt``) read with torch's ``weights_only``
+    loader: tensors and plain containers only, so a planted file cannot run code. Raises a
+    one-line :class:`UserError` naming the file when it is unreadable, truncated, of another
+    format, or from a version that stored numpy objects."""
+    path = pathlib.Path(path)
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except FileNotFoundError:
+        raise UserError(f"{path}: missing") from None
+    except Exception as exc:  # truncated zip, foreign pickle, forbidden global: all the file's fault
+        reason = " ".join(str(exc).split())[:160]
+        raise UserError(f"{path}: not a readable warpavatar checkpoint ({type(exc).__name__}: {reason})") from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise UserError(f"{path}: not a warpavatar fit checkpoint (format: expected {CHECKPOINT_FORMAT!r})")
+    return state
 
 
 def build_avatar(config: FitConfig, frame_count: int, head, hand_faces, hand_canonical, *, data: "FrameData | None" = None):
@@ -120,7 +157,8 @@ class Trainer:
             starts are skipped (the checkpoint's weights replace theirs).
     """
 
-    def __init__(self, data: FrameData, config: FitConfig, out, *, sequence_path=None, head=None, resume: bool = False):
+    def __init__(self, data: FrameData, config: FitConfig, out, *, sequence_path=None, head=None, resume: bool = False,
+                 tracked_path=None, force: bool = False):
         if config.device.startswith("cuda") and not torch.cuda.is_available():
             raise UserError("--device: cuda requested but no CUDA device is available")
         if config.iterations < 1:
@@ -129,6 +167,14 @@ class Trainer:
         self.config = config
         self.out = pathlib.Path(out)
         self.sequence_path = None if sequence_path is None else str(sequence_path)
+        # provenance (avatar.provenance): what this run is made from, compared on resume, export, eval
+        self.force = bool(force)
+        self.sequence_fingerprint = (sequence_fingerprint(sequence_path)
+                                     if sequence_path is not None and pathlib.Path(sequence_path).is_dir() else None)
+        self.tracked = None if tracked_path is None else {"path": str(pathlib.Path(tracked_path).resolve()),
+                                                          "sha256": file_sha256(tracked_path)}
+        saved_setup = self._saved_setup() if resume else None
+        self.run_id = (saved_setup or {}).get("run_id") or uuid.uuid4().hex
         self.head = head if head is not None else build_models(data.hand_side)[0]
         self.avatar = build_avatar(config, data.frame_count, self.head, data.hand_faces, data.hand_canonical, data=data)
         self.geometry_warmup_info = None
@@ -163,21 +209,22 @@ class Trainer:
     # ---- state --------------------------------------------------------------------------------
     def state_dict(self) -> dict:
         return {
-            "format": "warpavatar.fit_checkpoint",
+            "format": CHECKPOINT_FORMAT,
+            "run_id": self.run_id,
             "iteration": self.iteration,
             "model": self.avatar.state_dict(),
             "optimizers": [o.state_dict() for o in self.optimizers],
             "generator": self.generator.get_state(),
             "torch_rng": torch.get_rng_state(),
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
-            "numpy_rng": np.random.get_state(),
+            "numpy_rng": _numpy_rng_to_plain(np.random.get_state()),
             "history": self.history,
             "fit_config": self.config.to_dict(),
             "avatar_config": dataclasses.asdict(self.avatar.config),
         }
 
     def load_state_dict(self, state: dict) -> None:
-        if state.get("format") != "warpavatar.fit_checkpoint":
+        if state.get("format") != CHECKPOINT_FORMAT:
             raise UserError("checkpoint: not a warpavatar fit checkpoint")
         self.avatar.load_state_dict(state["model"])
         if len(state["optimizers"]) != len(self.optimizers):
@@ -189,7 +236,7 @@ class Trainer:
         torch.set_rng_state(state["torch_rng"].cpu())
         if state.get("cuda_rng") is not None and torch.cuda.is_available():
             torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda_rng"]])
-        np.random.set_state(state["numpy_rng"])
+        np.random.set_state(_numpy_rng_from_plain(state["numpy_rng"]))
         self.iteration = int(state["iteration"])
         self.history = list(state["history"])
 
@@ -205,15 +252,36 @@ class Trainer:
         return path
 
     def resume(self) -> bool:
-        """Load the newest checkpoint of the run folder, else its final ``model.pt`` (a finished
-        run whose checkpoints were dropped); False when there is neither."""
-        ckpt = latest_checkpoint(self.out)
-        if ckpt is None and (self.out / "model.pt").exists():
-            ckpt = self.out / "model.pt"
-        if ckpt is None:
+        """Load the newest readable checkpoint of the run folder, else its final ``model.pt`` (a
+        finished run whose checkpoints were dropped); False when there is neither. An unreadable
+        (truncated, garbage) checkpoint is reported and the previous one is tried."""
+        candidates = sorted((self.out / "checkpoints").glob("ckpt_[0-9][0-9][0-9][0-9][0-9][0-9].pt"), reverse=True)
+        if (self.out / "model.pt").exists():
+            candidates.append(self.out / "model.pt")
+        if not candidates:
             return False
-        self.load_state_dict(torch.load(ckpt, map_location=self.config.device, weights_only=False))
-        return True
+        problems = []
+        for ckpt in candidates:
+            try:
+                state = read_checkpoint(ckpt, device=self.config.device)
+            except UserError as exc:
+                problems.append(str(exc))
+                print(f"fit: skipping {exc}", file=sys.stderr)
+                continue
+            self.load_state_dict(state)
+            return True
+        raise UserError(f"--resume: no readable checkpoint in {self.out} ({len(problems)} tried; newest: {problems[0]})")
+
+    def _saved_setup(self) -> dict | None:
+        """The run folder's fit_config.json from an earlier call (None: none, or unreadable)."""
+        path = self.out / "fit_config.json"
+        if not path.is_file():
+            return None
+        try:
+            saved = read_json(path)
+        except UserError:
+            return None
+        return saved if isinstance(saved, dict) else None
 
     # ---- outputs ------------------------------------------------------------------------------
     def write_setup(self) -> None:
@@ -222,7 +290,8 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         self.data.save(self.out / "frames.npz")
         write_json(self.out / "fit_config.json", {
-            "format": "warpavatar.fit_run", "version": 1, "sequence": self.sequence_path,
+            "format": "warpavatar.fit_run", "version": 1, "run_id": self.run_id, "sequence": self.sequence_path,
+            "sequence_fingerprint": self.sequence_fingerprint, "tracked": self.tracked,
             "fit": self.config.to_dict(), "avatar": dataclasses.asdict(self.avatar.config),
             "frame_count": self.data.frame_count, "frame_names": list(self.data.names),
             "validation_frame": self.validation_frame, "prior": self.avatar.prior_info, "geometry_warmup": self.geometry_warmup_info,
@@ -333,6 +402,12 @@ class Trainer:
         """
         cfg = self.config
         with cpu_threads(cfg.cpu_threads, cfg.device):
+            for folder in (self.out, self.out / "checkpoints"):  # left by a fit that was killed mid-write
+                remove_stale_temporaries(folder)
+            saved = self._saved_setup() if resume else None
+            if saved is not None:
+                check_resume(saved, self.out, fit=self.config.to_dict(), sequence_fingerprint=self.sequence_fingerprint,
+                             tracked=self.tracked, force=self.force)
             self.write_setup()
             if resume and not self.resume():
                 print(f"fit: no checkpoint in {self.out / 'checkpoints'}; starting from iteration 0", file=sys.stderr)
@@ -371,7 +446,7 @@ class Trainer:
 # reading a run back
 
 
-def load_run(run, *, device: str = "cpu", checkpoint=None):
+def load_run(run, *, device: str = "cpu", checkpoint=None, force: bool = False):
     """(avatar in eval mode, FrameData, run info dict) of a finished (or checkpointed) run folder."""
     run = pathlib.Path(run)
     if not run.is_dir():
@@ -405,7 +480,8 @@ def load_run(run, *, device: str = "cpu", checkpoint=None):
         config = dataclasses.replace(config, avatar_overrides=fields)
     head = build_models(data.hand_side)[0]
     avatar = build_avatar(config, data.frame_count, head, data.hand_faces, data.hand_canonical, data=data)
-    state = torch.load(ckpt, map_location=device, weights_only=False)
+    state = read_checkpoint(ckpt, device=device)
+    check_model_belongs(state, info, ckpt, run, force=force)
     avatar.load_state_dict(state["model"])
     avatar.eval()
     info["checkpoint"] = str(ckpt)

@@ -161,7 +161,7 @@ def _snapshot(trainer) -> bytes:
 
 
 def _restore(trainer, blob: bytes) -> None:
-    trainer.load_state_dict(torch.load(io.BytesIO(blob), map_location=trainer.config.device, weights_only=False))
+    trainer.load_state_dict(torch.load(io.BytesIO(blob), map_location=trainer.config.device, weights_only=True))
 
 
 def cases(device: str, quick: bool) -> list[BenchRow]:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from . import finite_float
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("fit", help="fit the head avatar to a sequence (checkpoints, resume, loss curve, validation renders)")
@@ -22,15 +24,16 @@ def register(subparsers) -> None:
     p.add_argument("--checkpoint-every", type=int, default=None, help="checkpoint every K iterations")
     p.add_argument("--image-every", type=int, default=None, help="validation picture every K iterations")
     p.add_argument("--seed", type=int, default=0, help="seed of the initialisation and random draws (default 0)")
-    p.add_argument("--anchor-weight", type=float, default=None,
+    p.add_argument("--anchor-weight", type=finite_float, default=None,
                    help="template anchor weight (preset default: tiny 5, full 1; 0: off, the paper's losses only)")
     p.add_argument("--geometry-warmup", type=int, default=None,
                    help="steps of the geometry warm start on the template's SDF (preset default: tiny 1000, full 0; 0: off)")
-    p.add_argument("--main-lr-final", type=float, default=None,
+    p.add_argument("--main-lr-final", type=finite_float, default=None,
                    help="the main learning rate's cosine decay ends at this fraction of it (default 0.05; 1: constant)")
     p.add_argument("--no-contact-gate", action="store_true",
                    help="let every frame deform (default: frames whose hand stays over 2 mm off the head get no contact deformation)")
     _prior_args(p)
+    _force_arg(p)
     p.set_defaults(func=_cmd_fit)
 
     p = subparsers.add_parser("export", help="export a fit run: per-frame meshes (marching cubes), renders, normals, contact heat maps, video")
@@ -39,6 +42,7 @@ def register(subparsers) -> None:
     p.add_argument("--frames", nargs="*", default=None, help="frame indices or names (default: all)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch/Warp device")
     p.add_argument("--no-video", action="store_true", help="skip video.mp4")
+    _force_arg(p)
     p.set_defaults(func=_cmd_export)
 
     p = subparsers.add_parser("eval", help="evaluate an exported fit run against a synthetic sequence's ground truth (report.md, metrics.json)")
@@ -48,6 +52,7 @@ def register(subparsers) -> None:
     p.add_argument("--samples", type=int, default=20000, help="surface samples per mesh for the metrics (default 20000)")
     p.add_argument("--no-sim", action="store_true", help="skip the PBD re-simulation of the learned deformation")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch/Warp device")
+    _force_arg(p)
     p.set_defaults(func=_cmd_eval)
 
     p = subparsers.add_parser("run", help="track -> fit -> export -> eval a sequence (or --synthetic-demo: synth first)")
@@ -62,6 +67,7 @@ def register(subparsers) -> None:
     p.add_argument("--frames", type=int, default=None, help="--synthetic-demo: frames (default 4)")
     p.add_argument("--resolution", type=int, default=None, help="--synthetic-demo: image side [px] (default 64)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch/Warp device")
+    _force_arg(p)
     p.set_defaults(func=_cmd_run)
 
     p = subparsers.add_parser("fit-ablation", help="fit full / no PCA prior / no contact loss / no contact network on one sequence, evaluate, print a table")
@@ -79,6 +85,12 @@ def register(subparsers) -> None:
     p.add_argument("--export-resolution", type=int, default=None, help="marching-cubes resolution")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch/Warp device")
     p.set_defaults(func=_cmd_ablation)
+
+
+def _force_arg(p) -> None:
+    p.add_argument("--force", action="store_true",
+                   help="go on where the inputs differ from what the run or tracked file records (another sequence, "
+                        "tracked parameters, settings or model file); default: stop with one line naming both")
 
 
 def _prior_args(p) -> None:
@@ -135,7 +147,8 @@ def _cmd_fit(args: argparse.Namespace) -> None:
         if v is not None:
             overrides[key] = v
     config = FitConfig.preset_named(args.preset, **overrides)
-    trainer = fit_sequence(args.sequence, args.out, config, tracked=args.tracked, gt_params=args.gt_params, resume=args.resume)
+    trainer = fit_sequence(args.sequence, args.out, config, tracked=args.tracked, gt_params=args.gt_params, resume=args.resume,
+                           force=args.force)
     last = trainer.history[-1] if trainer.history else {}
     print(f"wrote {args.out}: model.pt, checkpoints/, loss_curve.png, val/ ({trainer.iteration} iterations, "
           f"final loss {last.get('total', float('nan')):.4g}, {trainer.timings.get('fit_s', 0.0):.1f} s)")
@@ -144,7 +157,7 @@ def _cmd_fit(args: argparse.Namespace) -> None:
 def _cmd_export(args: argparse.Namespace) -> None:
     from ..avatar.export import export_run
 
-    s = export_run(args.run, resolution=args.resolution, frames=args.frames, device=args.device, video=not args.no_video)
+    s = export_run(args.run, resolution=args.resolution, frames=args.frames, device=args.device, video=not args.no_video, force=args.force)
     print(f"wrote {args.run}/export: {len(s['frames'])} frames, " + ", ".join(s["files"]) + f" ({s['seconds']:.1f} s)")
 
 
@@ -162,7 +175,8 @@ def _cmd_eval(args: argparse.Namespace) -> None:
         raise UserError(f"--gt: {args.gt} does not exist")
     _check_positive(args.samples, "--samples")
     seq = load_sequence(args.gt)
-    m = evaluate_run(run, seq, out=args.out, samples=args.samples, device=args.device, simulate=not args.no_sim, sequence_path=args.gt)
+    m = evaluate_run(run, seq, out=args.out, samples=args.samples, device=args.device, simulate=not args.no_sim, sequence_path=args.gt,
+                     force=args.force)
     _print_mean(m["mean"])
     print(f"wrote {args.out or run}/report.md, metrics.json")
 
@@ -190,7 +204,8 @@ def _cmd_run(args: argparse.Namespace) -> None:
         if args.sequence is None:
             raise UserError("SEQ is required (or pass --synthetic-demo)")
         info = run_chain(args.sequence, args.out, preset=args.preset, iterations=args.iterations, device=args.device,
-                         track_iterations=args.track_iterations, export_resolution=args.export_resolution, skip_track=args.no_track)
+                         track_iterations=args.track_iterations, export_resolution=args.export_resolution, skip_track=args.no_track,
+                         force=args.force)
     t = info["timings"]
     print("timings: " + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in t.items()) + f" (load average at start {info['load_average_start']})")
     if info.get("mean"):

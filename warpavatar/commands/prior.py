@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from . import finite_float
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("sim-prior", help="simulate hand-press events on the procedural head and build the contact PCA prior")
@@ -34,9 +36,9 @@ def register(subparsers) -> None:
 
 
 def _chart_and_holdout_options(p) -> None:
-    p.add_argument("--chart-radius", type=float, default=0.1, help="half-width [m] of the contact chart of the chart prior (default 0.1: a palm dents more than 7 cm around its centre)")
+    p.add_argument("--chart-radius", type=finite_float, default=0.1, help="half-width [m] of the contact chart of the chart prior (default 0.1: a palm dents more than 7 cm around its centre)")
     p.add_argument("--chart-resolution", type=int, default=81, help="grid points per side of the contact chart (default 81: 2.5 mm)")
-    p.add_argument("--holdout", type=float, default=0.2, help="fraction of events held out for the reconstruction report (default 0.2)")
+    p.add_argument("--holdout", type=finite_float, default=0.2, help="fraction of events held out for the reconstruction report (default 0.2)")
     p.add_argument("--kind-components", type=int, default=20,
                    help="components of each per-kind chart prior OUT_chart_<kind>.npz (default 20; the full avatar uses 20)")
 

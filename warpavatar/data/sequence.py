@@ -24,6 +24,8 @@ was expected.
 from __future__ import annotations
 
 import math
+import hashlib
+import json
 import os
 import pathlib
 import shutil
@@ -36,7 +38,7 @@ from ..camera import PinholeCamera
 from ..errors import UserError
 from ..fileio import read_json
 
-__all__ = ["Sequence", "GroundTruth", "load_sequence", "save_sequence", "write_contact_sheet", "FORMAT", "VERSION"]
+__all__ = ["Sequence", "GroundTruth", "load_sequence", "save_sequence", "sequence_fingerprint", "write_contact_sheet", "FORMAT", "VERSION"]
 
 FORMAT = "warpavatar.sequence"
 VERSION = 1
@@ -160,8 +162,9 @@ def _points(value, count: int, where: str) -> np.ndarray:
         # an undetected point is null; [null, null] (written by older saves) means the same
         if p is None or (isinstance(p, list) and len(p) == 2 and all(c is None for c in p)):
             continue
-        if not isinstance(p, list) or len(p) != 2 or not all(isinstance(c, (int, float)) for c in p):
-            raise UserError(f"{where}[{i}]: expected [u, v] or null, got {p!r}")
+        if not isinstance(p, list) or len(p) != 2 or not all(isinstance(c, (int, float)) and math.isfinite(c) for c in p):
+            # NaN / Infinity (which JSON readers accept) is no position: an undetected point is null
+            raise UserError(f"{where}[{i}]: expected [u, v] of finite numbers, or null, got {p!r}")
         out[i] = p
     return out
 
@@ -170,6 +173,17 @@ def _describe(value) -> str:
     if isinstance(value, list):
         return f"a list of {len(value)}"
     return type(value).__name__
+
+
+MAX_NAME = 200  # characters of a frame name: it becomes file names (<name>.png, face_<name>.ply), and 255 bytes is the usual limit
+
+
+def _meta(value, where: str) -> dict:
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise UserError(f"{where}: meta: expected an object, got {_describe(value)}")
+    return dict(value)
 
 
 def _field(d: dict, key: str, where: str):
@@ -188,6 +202,8 @@ def _array(value, shape: tuple, where: str, dtype=np.float64) -> np.ndarray:
         raise UserError(f"{where}: expected numbers of shape {_shape_str(shape)}, got {_describe(value)}") from None
     if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape)):
         raise UserError(f"{where}: expected shape {_shape_str(shape)}, got {list(a.shape)}")
+    if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+        raise UserError(f"{where}: expected finite numbers, got NaN or Inf")
     return a
 
 
@@ -291,6 +307,32 @@ def _check_before_save(seq: Sequence) -> None:
         raise ValueError("frame_names: expected T distinct plain file stems")
 
 
+def _is_sequence_folder(path: pathlib.Path) -> bool:
+    try:
+        return path.is_dir() and json.loads((path / "sequence.json").read_text()).get("format") == FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def sequence_fingerprint(path) -> str:
+    """SHA-256 (hex) of a sequence folder's content: ``sequence.json`` and every file below the
+    folder except hidden ones and the contact sheet (a picture of the rest), in path order. Runs
+    and tracked parameters record it, so that a later step can tell whether it is handed the
+    sequence they were made from."""
+    root = pathlib.Path(path)
+    digest = hashlib.sha256()
+    for f in sorted(p for p in root.rglob("*") if p.is_file()):
+        rel = f.relative_to(root).as_posix()
+        if rel == "contact_sheet.png" or any(part.startswith(".") for part in f.relative_to(root).parts):
+            continue
+        digest.update(rel.encode() + b"\0")
+        with open(f, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                digest.update(block)
+        digest.update(b"\0")
+    return digest.hexdigest()
+
+
 def save_sequence(seq: Sequence, path, *, overwrite: bool = False, contact_sheet: bool = True) -> pathlib.Path:
     """Write ``seq`` as the folder ``path`` (see the module docstring); returns the path.
 
@@ -304,6 +346,10 @@ def save_sequence(seq: Sequence, path, *, overwrite: bool = False, contact_sheet
     path = pathlib.Path(path)
     if path.exists() and not overwrite:
         raise UserError(f"{path}: already exists (pass overwrite / --overwrite to replace it)")
+    if path.exists() and not _is_sequence_folder(path):
+        # --overwrite replaces only what warpavatar wrote: a folder with its sequence.json
+        raise UserError(f"{path}: exists and is not a warpavatar sequence folder (no sequence.json of format {FORMAT!r}); "
+                        "refusing to replace it")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
@@ -479,8 +525,9 @@ def load_sequence(path) -> Sequence:
     names, cameras = [], []
     for t, fr in enumerate(frames):
         name = _field(fr, "name", f"{where}: frames[{t}]")
-        if not isinstance(name, str) or not name or "/" in name or name.startswith("."):
-            raise UserError(f"{where}: frames[{t}].name: expected a plain file stem, got {name!r}")
+        if not isinstance(name, str) or not name or "/" in name or "\\" in name or name.startswith(".") or len(name) > MAX_NAME:
+            raise UserError(f"{where}: frames[{t}].name: expected a plain file stem of at most {MAX_NAME} characters, "
+                            f"got {_describe(name) if not isinstance(name, str) else repr(name[:40]) + ('…' if len(name) > 40 else '')}")
         names.append(name)
         try:
             cam = PinholeCamera.from_dict(_field(fr, "camera", f"{where}: frames[{t}]"))
@@ -584,5 +631,5 @@ def load_sequence(path) -> Sequence:
         images=images, face_masks=face_masks, cameras=cameras, frame_names=names, hand_masks=hand_masks,
         depth=arrays["depth"], depth_estimate=arrays["depth_estimate"], normals=arrays["normals"],
         landmarks_face=landmarks_face, landmarks_hand=landmarks_hand, estimate=estimate, ground_truth=gt,
-        meta=dict(data.get("meta") or {}),
+        meta=_meta(data.get("meta"), where),
     )

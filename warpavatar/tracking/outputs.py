@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from ..errors import UserError
+from ..data.sequence import sequence_fingerprint
 from ..fileio import read_json, write_video
 from ..viz import plot_loss_curve
 
@@ -28,10 +29,18 @@ def write_tracked_params(path, result, sequence, *, source: str | None = None, m
     from ..fileio import write_json
 
     f, h = result.params["face"], result.params["hand"]
+    for part, params in (("face", f), ("hand", h)):
+        for key, value in params.items():
+            if key != "side" and not np.all(np.isfinite(np.asarray(value, dtype=np.float64))):
+                # a diverged optimisation: nothing is written, so no later step reads NaN parameters
+                raise UserError(f"{path}: not written: the tracked {part}.{key} holds NaN or Inf (the optimisation diverged; "
+                                "check the sequence's estimates and landmarks)")
     data = {
         "format": TRACKED_FORMAT,
         "version": 1,
         "source_sequence": source,
+        # content of the sequence tracked: a fit refuses these parameters for another sequence
+        "sequence_fingerprint": sequence_fingerprint(source) if source is not None and pathlib.Path(source).is_dir() else None,
         "frame_count": sequence.frame_count,
         "frame_names": list(sequence.frame_names),
         "face": {"model": "procedural_head", "shape": _lists(f["shape"]), "scale": float(f["scale"]),
@@ -47,6 +56,17 @@ def write_tracked_params(path, result, sequence, *, source: str | None = None, m
     write_json(path, data)
 
 
+def _finite(value, where: str) -> np.ndarray:
+    """``value`` as float64 numbers, all finite; one-line UserError naming ``where``."""
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise UserError(f"{where}: expected numbers, got {type(value).__name__}") from None
+    if not np.all(np.isfinite(a)):
+        raise UserError(f"{where}: expected finite numbers, got NaN or Inf")
+    return a
+
+
 def load_tracked_params(path) -> dict:
     """Read ``tracked_params.json`` into a params dict (numpy arrays) plus ``frame_names``, ``contact_gate``.
 
@@ -57,15 +77,20 @@ def load_tracked_params(path) -> dict:
     if not isinstance(data, dict) or data.get("format") != TRACKED_FORMAT:
         raise UserError(f"{path}: format: expected {TRACKED_FORMAT!r}")
     T = data.get("frame_count")
-    out = {"frame_names": data.get("frame_names"), "contact_gate": np.asarray(data.get("contact_gate"), dtype=bool)}
+    out = {"frame_names": data.get("frame_names"), "contact_gate": np.asarray(data.get("contact_gate"), dtype=bool),
+           "sequence_fingerprint": data.get("sequence_fingerprint")}
     shapes = {"face": {"expression": None, "pose": 15, "translation": 3}, "hand": {"rotation": 3, "pose": 45, "translation": 3}}
     for part, keys in shapes.items():
         if part not in data:
             raise UserError(f"{path}: missing field {part!r}")
         d = data[part]
-        p = {"shape": np.asarray(d.get("shape"), dtype=np.float64), "scale": float(d.get("scale", 1.0))}
+        if not isinstance(d, dict):
+            raise UserError(f"{path}: {part}: expected an object, got {type(d).__name__}")
+        p = {"shape": _finite(d.get("shape"), f"{path}: {part}.shape"), "scale": float(_finite(d.get("scale", 1.0), f"{path}: {part}.scale"))}
+        if p["scale"] <= 0.0:
+            raise UserError(f"{path}: {part}.scale: expected > 0, got {p['scale']}")
         for k, n in keys.items():
-            a = np.asarray(d.get(k), dtype=np.float64)
+            a = _finite(d.get(k), f"{path}: {part}.{k}")
             if a.ndim != 2 or a.shape[0] != T or (n is not None and a.shape[1] != n):
                 raise UserError(f"{path}: {part}.{k}: expected shape [{T}, {n or '*'}], got {list(a.shape)}")
             p[k] = a
