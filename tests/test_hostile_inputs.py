@@ -294,3 +294,17 @@ def test_stale_temporaries_of_a_killed_fit_are_cleaned_on_start(world, tmp_path)
     removed = remove_stale_temporaries(run) + remove_stale_temporaries(run / "checkpoints")
     assert sorted(removed) == sorted(stale)
     assert all(f.exists() for f in keep)
+
+
+def test_a_hand_far_from_the_head_is_no_contact_not_an_error():
+    import trimesh
+
+    from warpavatar.prior.chart import contact_points
+
+    head = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
+    finger = trimesh.creation.icosphere(subdivisions=1, radius=0.01).vertices
+    near = finger + np.array([0.0, 0.0, 0.115])  # its lowest point 5 mm off the surface at +z
+    far = finger + np.array([3.0, 0.0, 0.0])  # beyond the 1 m reach of the query
+    vertex, depth = contact_points(head.vertices, head.faces, np.stack([near, far]))
+    assert vertex[1] == -1 and depth[1] == -np.inf
+    assert head.vertices[vertex[0]][2] > 0.09 and np.isclose(depth[0], -0.005, atol=1e-3)

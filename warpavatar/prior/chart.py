@@ -92,7 +92,9 @@ def contact_points(head_vertices, head_faces, hand_vertices) -> tuple[np.ndarray
     vertex's depth [m] (> 0 inside, < 0 a gap).
 
     head_vertices [V, 3] (one head for every frame) or [T, V, 3] m; head_faces [F, 3];
-    hand_vertices [T, Vh, 3] m in the head's frame. Returns (vertex ids int64 [T], depth [T])."""
+    hand_vertices [T, Vh, 3] m in the head's frame. Returns (vertex ids int64 [T], depth [T]);
+    a frame whose hand is farther than 1 m from every head triangle gets vertex −1 and depth −inf
+    (no contact: a far hand is a gap, not an error)."""
     import torch
 
     from ..ops.mesh_sdf import mesh_sdf
@@ -104,15 +106,17 @@ def contact_points(head_vertices, head_faces, hand_vertices) -> tuple[np.ndarray
     deepest = torch.argmin(res.sdf, dim=1)  # [T]
     rows = torch.arange(len(deepest))
     face = res.face_id[rows, deepest].numpy()
-    if np.any(face < 0):
-        raise ValueError("hand_vertices: no head surface within 1 m of the hand")
+    far = face < 0
     closest = res.closest[rows, deepest].double().numpy()  # [T, 3]
-    corners = faces[face]  # [T, 3]
+    corners = faces[np.where(far, 0, face)]  # [T, 3]
     head = hv if hv.ndim == 3 else np.broadcast_to(hv, (len(face),) + hv.shape)
     corner_points = head[np.arange(len(face))[:, None], corners]  # [T, 3, 3]
     pick = np.argmin(np.linalg.norm(corner_points - closest[:, None], axis=2), axis=1)
     depth = -res.sdf[rows, deepest].double().numpy()
-    return corners[np.arange(len(face)), pick], depth
+    vertex = corners[np.arange(len(face)), pick]
+    vertex[far] = -1
+    depth[far] = -np.inf
+    return vertex, depth
 
 
 def contact_vertex(head_vertices, head_faces, hand_vertices) -> int:
