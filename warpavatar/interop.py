@@ -18,6 +18,8 @@ __all__ = [
     "to_warp",
     "WarpMesh",
     "cpu_threads",
+    "native_stderr_without",
+    "native_stderr_filtered",
 ]
 
 _init_lock = threading.Lock()
@@ -31,9 +33,9 @@ _NO_DRIVER_MESSAGE = "Could not find or load the NVIDIA CUDA driver"
 
 
 @contextlib.contextmanager
-def _stderr_without(message: str):
+def native_stderr_filtered(drop):
     """Run the body with file descriptor 2 captured (native code writes there, past Python's
-    sys.stderr), then pass on every captured line that does not contain ``message``."""
+    sys.stderr), then pass on every captured line for which ``drop(line)`` is false."""
     import os
     import sys
     import tempfile
@@ -54,10 +56,15 @@ def _stderr_without(message: str):
             os.dup2(saved, fd)
             os.close(saved)
             capture.seek(0)
-            kept = [line for line in capture.read().decode(errors="replace").splitlines(True) if message not in line]
+            kept = [line for line in capture.read().decode(errors="replace").splitlines(True) if not drop(line)]
             if kept:
                 sys.stderr.write("".join(kept))
                 sys.stderr.flush()
+
+
+def native_stderr_without(*messages: str):
+    """:func:`native_stderr_filtered` dropping the lines that contain any of ``messages``."""
+    return native_stderr_filtered(lambda line: any(m in line for m in messages))
 
 
 def init_warp():
@@ -73,7 +80,7 @@ def init_warp():
                     wp.config.log_level = wp.LOG_WARNING
                 else:
                     wp.config.quiet = True
-                with _stderr_without(_NO_DRIVER_MESSAGE):
+                with native_stderr_without(_NO_DRIVER_MESSAGE):
                     wp.init()
                 _initialised = True
     return wp

@@ -56,7 +56,8 @@ def register(subparsers) -> None:
     p.set_defaults(func=_cmd_eval)
 
     p = subparsers.add_parser("run", help="track -> fit -> export -> eval a sequence (or --synthetic-demo: synth first)")
-    p.add_argument("sequence", nargs="?", default=None, help="sequence folder (omit with --synthetic-demo)")
+    p.add_argument("sequence", nargs="?", default=None, help="sequence folder, or a video / image folder to preprocess into "
+                   "OUT/sequence first (omit with --synthetic-demo)")
     p.add_argument("--out", required=True, help="output folder (track/, fit/, run.json)")
     p.add_argument("--synthetic-demo", action="store_true", help="first synthesise a small sequence into OUT/sequence (4 frames, 64 px)")
     p.add_argument("--preset", default="tiny", choices=["tiny", "full"], help="fit preset (default tiny)")
@@ -203,6 +204,19 @@ def _cmd_run(args: argparse.Namespace) -> None:
     else:
         if args.sequence is None:
             raise UserError("SEQ is required (or pass --synthetic-demo)")
+        import pathlib
+
+        from ..data.video import is_video_input
+
+        given = pathlib.Path(args.sequence)
+        if is_video_input(given) or (given.is_dir() and not (given / "sequence.json").exists()):
+            # a video or a folder of images: preprocess it into OUT/sequence first (once)
+            from ..data.preprocess import preprocess
+
+            seq_dir = pathlib.Path(args.out) / "sequence"
+            if not (seq_dir / "sequence.json").exists():
+                preprocess(given, seq_dir)
+            args.sequence = str(seq_dir)
         info = run_chain(args.sequence, args.out, preset=args.preset, iterations=args.iterations, device=args.device,
                          track_iterations=args.track_iterations, export_resolution=args.export_resolution, skip_track=args.no_track,
                          force=args.force)

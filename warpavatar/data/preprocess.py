@@ -1,0 +1,293 @@
+"""``warpavatar preprocess``: a phone video (or a folder of images) into a sequence folder.
+
+Per frame, in order:
+
+1. the frames are read (:func:`warpavatar.data.video.read_frames`: range, stride, cap);
+2. MediaPipe's face landmarker finds the face in the full frame; a square crop around it
+   (``crop_scale`` × the landmarks' extent), smoothed over time by a centred moving median and
+   mean so that the crop follows the head without jitter, is resized to ``resolution``; frames
+   without a face take the crop interpolated from their neighbours;
+3. in the crop, the face (478 points, mapped to iBUG-68) and the hand (21 OpenPose points) are
+   detected again at the working resolution;
+4. masks: the face mask is the head's silhouette by GrabCut seeded from the face-oval polygon,
+   the hand the filled convex hull of its 21 points grown by a fifth of the palm's width
+   (fingers have width); hand pixels are removed from the face mask;
+5. cameras: OpenCV pinhole with ``focal`` [px of the full frame], or ``fov`` [deg, horizontal],
+   else an estimate (a horizontal field of view of 60°, a phone camera's typical one), recorded
+   in ``meta.intrinsics``; each frame's crop shifts and scales the principal point and focal;
+   the world frame is the camera's (R = I, t = 0);
+6. initial estimates: the head model's pose by PnP of its iBUG-68 landmarks (without the jaw
+   contour, whose iBUG points follow the silhouette) on the detected ones; the hand's global
+   rotation and translation by PnP of its palm keypoints (wrist, the five finger bases) with the
+   articulation at rest. Frames without a detection take the nearest detected frame's estimate.
+   Shape and expression start at zero. These are what ``warpavatar track`` refines.
+
+Not yet here (issue 22): a fitted head over the whole video (shared shape, per-frame
+expression), keypoint inverse kinematics of the hand's articulation, a segmentation model for
+the masks, and depth; the sequence has no depth estimate, so tracking's depth terms have nothing to use.
+"""
+
+from __future__ import annotations
+
+import math
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+from ..errors import UserError
+
+__all__ = ["preprocess", "ESTIMATED_FOV_DEG"]
+
+ESTIMATED_FOV_DEG = 60.0  # horizontal field of view assumed when neither focal nor fov is given
+JAW = slice(0, 17)  # iBUG-68 contour points, left out of the head's PnP
+PALM = (0, 1, 5, 9, 13, 17)  # OpenPose wrist, thumb CMC, index / middle / ring / pinky bases
+
+
+def _smooth(values: np.ndarray, valid: np.ndarray, window: int) -> np.ndarray:
+    """[T, D] values filled where ``valid`` is False by linear interpolation (nearest at the
+    ends), then a centred running median and mean over ``window`` frames."""
+    T = len(values)
+    idx = np.arange(T)
+    out = np.empty_like(values, dtype=np.float64)
+    for d in range(values.shape[1]):
+        out[:, d] = np.interp(idx, idx[valid], values[valid, d])
+    if window <= 1 or T < 3:
+        return out
+    half = window // 2
+    med = np.stack([np.median(out[max(0, t - half): t + half + 1], axis=0) for t in range(T)])
+    return np.stack([med[max(0, t - half): t + half + 1].mean(axis=0) for t in range(T)])
+
+
+def _crop_boxes(faces: list, size_hw, crop_scale: float, window: int) -> np.ndarray:
+    """[T, 3] (centre u, centre v, side) in full-frame pixels."""
+    T = len(faces)
+    boxes = np.zeros((T, 3))
+    valid = np.array([f is not None for f in faces])
+    for t, f in enumerate(faces):
+        if f is not None:
+            lo, hi = f.min(0), f.max(0)
+            boxes[t] = [(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, max(hi - lo) * crop_scale]
+    boxes = _smooth(boxes, valid, window)
+    boxes[:, 2] = np.maximum(boxes[:, 2], 16.0)
+    return boxes
+
+
+def _crop(image: np.ndarray, box, resolution: int) -> tuple[np.ndarray, float, float, float]:
+    """The square ``box`` of ``image`` resized to ``resolution`` (outside the frame: black), and
+    (scale, u0, v0): crop position = (full position − (u0, v0)) · scale, in the continuous image
+    frame of the cameras (pixel (col, row) covers [col, col + 1) × [row, row + 1))."""
+    import cv2
+
+    cu, cv, side = box
+    u0, v0 = cu - side / 2, cv - side / 2
+    s = resolution / side
+    # one affine warp does the crop, the padding and the resize; OpenCV's warp works on pixel
+    # indices (centres at integers), hence the half-pixel terms: index' = s (index + 0.5 − u0) − 0.5
+    A = np.array([[s, 0.0, (0.5 - u0) * s - 0.5], [0.0, s, (0.5 - v0) * s - 0.5]])
+    out = cv2.warpAffine(image, A, (resolution, resolution), flags=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+    return out, s, u0, v0
+
+
+def _head_mask(image: np.ndarray, oval: np.ndarray) -> np.ndarray:
+    """The head's silhouette (face, hair, ears, neck: what the avatar's mask loss compares its
+    own silhouette with) by GrabCut, seeded from the face-oval polygon: inside 0.85 × the oval
+    (about its centroid) certainly head, out to 1.25 × probably head, out to 1.8 × probably
+    background, beyond that background. Measured on synthetic 256 px frames against the true
+    silhouette: IoU 0.91-0.98, where the oval polygon alone scores 0.54-0.61."""
+    import cv2
+
+    centre = oval.mean(axis=0)
+    seeds = np.full(image.shape[:2], cv2.GC_BGD, np.uint8)
+    for factor, label in ((1.8, cv2.GC_PR_BGD), (1.25, cv2.GC_PR_FGD), (0.85, cv2.GC_FGD)):
+        cv2.fillPoly(seeds, [np.round(centre + factor * (oval - centre)).astype(np.int32)], label)
+    background, foreground = np.zeros((1, 65)), np.zeros((1, 65))
+    try:
+        cv2.grabCut(np.ascontiguousarray(image[..., ::-1]), seeds, None, background, foreground, 5, cv2.GC_INIT_WITH_MASK)
+    except cv2.error:  # a degenerate colour model (e.g. a flat image): the seeds' head region stands
+        pass
+    return (seeds == cv2.GC_FGD) | (seeds == cv2.GC_PR_FGD)
+
+
+def _masks(lm, image: np.ndarray):
+    """(face mask, hand mask) [H, W] bool of one crop: the head silhouette by :func:`_head_mask`
+    and the hand's convex hull grown by a fifth of the palm's width (fingers have width); hand
+    pixels are removed from the face mask."""
+    import cv2
+
+    from .detect import FACE_OVAL
+
+    H, W = image.shape[:2]
+    face = np.zeros((H, W), bool)
+    hand = np.zeros((H, W), np.uint8)
+    if lm.face is not None:
+        face = _head_mask(image, lm.face[list(FACE_OVAL)])
+    if lm.hand is not None:
+        hull = cv2.convexHull(np.round(lm.hand).astype(np.float32)).astype(np.int32)
+        cv2.fillPoly(hand, [hull], 1)
+        palm = float(np.linalg.norm(lm.hand[5] - lm.hand[17]))  # index base to pinky base
+        grow = max(1, int(round(0.2 * palm)))
+        hand = cv2.dilate(hand, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1)))
+    hand = hand.astype(bool)
+    return face & ~hand, hand
+
+
+def _pnp(model_points: np.ndarray, image_points: np.ndarray, K: np.ndarray):
+    """(rotation vector, translation) of the model frame in the camera frame, or None."""
+    import cv2
+
+    ok_rows = np.all(np.isfinite(image_points), axis=1)
+    if ok_rows.sum() < 6:
+        return None
+    obj, img = model_points[ok_rows].astype(np.float64), image_points[ok_rows].astype(np.float64)
+    ok, rvec, tvec = cv2.solvePnP(obj, img, K, None, flags=cv2.SOLVEPNP_EPNP)
+    if not ok:
+        return None
+    ok, rvec, tvec = cv2.solvePnP(obj, img, K, None, rvec, tvec, useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok or tvec[2, 0] <= 0:
+        return None
+    return rvec[:, 0], tvec[:, 0]
+
+
+def _rest_points(head, hand):
+    """The head's 68 landmarks and the hand's 21 keypoints at rest (zero parameters) [m], and
+    their root joints [3]."""
+    import torch
+
+    with torch.no_grad():
+        f = head(shape=torch.zeros(1, head.shape_count), expression=torch.zeros(1, head.expression_count), pose=torch.zeros(1, 15),
+                 skinning="torch")
+        h = hand(shape=torch.zeros(1, hand.shape_count), pose=torch.zeros(1, 48), skinning="torch")
+    return (f.landmarks[0].double().numpy(), f.joints[0, 0].double().numpy(), h.landmarks[0].double().numpy(),
+            h.joints[0, 0].double().numpy())
+
+
+def _translation_for(rvec, tvec, root):
+    """The params translation t that puts a model posed with global rotation ``rvec`` about its
+    root joint where PnP put it: R (x − J0) + J0 + t = R x + tvec, so t = tvec − J0 + R J0."""
+    import cv2
+
+    R = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64))[0]
+    return np.asarray(tvec) - root + R @ root
+
+
+def _fill_nearest(values: list, default: np.ndarray) -> np.ndarray:
+    """[T, D]: each None replaced by the nearest frame's value (``default`` when none has one)."""
+    have = [t for t, v in enumerate(values) if v is not None]
+    if not have:
+        return np.tile(default, (len(values), 1))
+    return np.stack([values[min(have, key=lambda h: abs(h - t))] for t in range(len(values))])
+
+
+def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: int | None = None, stride: int = 1,
+               max_frames: int | None = None, focal: float | None = None, fov: float | None = None, models_dir=None,
+               crop_scale: float = 1.6, smooth_window: int = 5, overwrite: bool = False, progress: bool = True) -> pathlib.Path:
+    """Turn ``input_path`` (video file or image folder) into the sequence folder ``out``.
+
+    ``resolution``: side of the square frames [px]; ``focal`` [px] / ``fov`` [deg]: the camera's
+    horizontal focal length or field of view, when known; ``crop_scale``: the crop's side over the
+    face landmarks' extent. Returns ``out``."""
+    from ..camera import PinholeCamera
+    from ..models.procedural_hand import build_procedural_hand
+    from ..models.procedural_head import build_procedural_head
+    from ..progress import ProgressBar
+    from .detect import LandmarkDetector
+    from .sequence import Sequence, save_sequence
+    from .video import read_frames
+
+    if not 32 <= int(resolution) <= 2048:
+        raise UserError(f"--resolution: expected 32..2048 pixels, got {resolution}")
+    if focal is not None and fov is not None:
+        raise UserError("--focal and --fov: give at most one")
+    if focal is not None and not (math.isfinite(focal) and focal > 0):
+        raise UserError(f"--focal: expected a positive number of pixels, got {focal}")
+    if fov is not None and not (math.isfinite(fov) and 1.0 <= fov <= 170.0):
+        raise UserError(f"--fov: expected 1..170 degrees, got {fov}")
+    out = pathlib.Path(out)
+    if out.exists() and not overwrite:
+        raise UserError(f"--out: {out} already exists (pass --overwrite to replace it)")
+    t0 = time.perf_counter()
+    frames = read_frames(input_path, start=start, stop=stop, stride=stride, max_frames=max_frames)
+    T = len(frames.images)
+    H, W = frames.images[0].shape[:2]
+    if focal is not None:
+        f_full, intrinsics = float(focal), "given (--focal)"
+    elif fov is not None:
+        f_full, intrinsics = W / (2.0 * math.tan(math.radians(fov) / 2.0)), "given (--fov)"
+    else:
+        f_full, intrinsics = W / (2.0 * math.tan(math.radians(ESTIMATED_FOV_DEG) / 2.0)), f"estimated ({ESTIMATED_FOV_DEG:g} deg horizontal)"
+    cx_full, cy_full = W / 2.0, H / 2.0  # principal point at the image centre
+
+    bar = ProgressBar(2 * T, label="preprocess", enabled=progress)
+    with LandmarkDetector(models_dir=models_dir) as detector:
+        full_faces = []
+        for t, img in enumerate(frames.images):
+            full_faces.append(detector.detect(img).face)
+            bar.update(t + 1, text="finding the face")
+        if all(f is None for f in full_faces):
+            raise UserError(f"{input_path}: no face found in any of the {T} frames")
+        boxes = _crop_boxes(full_faces, (H, W), crop_scale, smooth_window)
+        images, face_masks, hand_masks, lm_face, lm_hand, cameras, sides = [], [], [], [], [], [], []
+        found = {"face": 0, "hand": 0}
+        for t, img in enumerate(frames.images):
+            crop, s, u0, v0 = _crop(img, boxes[t], resolution)
+            lm = detector.detect(crop)
+            fm, hm = _masks(lm, crop)
+            images.append(crop)
+            face_masks.append(fm)
+            hand_masks.append(hm)
+            lm_face.append(lm.face68())
+            lm_hand.append(lm.hand if lm.hand is not None else np.full((21, 2), np.nan))
+            sides.append(lm.handedness)
+            found["face"] += lm.face is not None
+            found["hand"] += lm.hand is not None
+            cameras.append(PinholeCamera(fx=f_full * s, fy=f_full * s, cx=(cx_full - u0) * s, cy=(cy_full - v0) * s,
+                                         width=resolution, height=resolution, R=np.eye(3), t=np.zeros(3)))
+            bar.update(T + t + 1, text=f"landmarks (face {found['face']}, hand {found['hand']})")
+    bar.close()
+
+    side = max(("right", "left"), key=lambda x: sides.count(x)) if any(sides) else "right"
+    head, hand = build_procedural_head(), build_procedural_hand(side=side)
+    head_lmk, head_root, hand_kp, hand_root = _rest_points(head, hand)
+    inner = np.arange(68) >= JAW.stop
+    face_poses, hand_poses = [], []
+    for t in range(T):
+        c = cameras[t]
+        K = np.array([[c.fx, 0.0, c.cx], [0.0, c.fy, c.cy], [0.0, 0.0, 1.0]])
+        fp = _pnp(head_lmk[inner], lm_face[t][inner], K)
+        face_poses.append(None if fp is None else np.concatenate([fp[0], _translation_for(fp[0], fp[1], head_root)]))
+        hp = _pnp(hand_kp[list(PALM)], lm_hand[t][list(PALM)], K) if np.isfinite(lm_hand[t]).all() else None
+        hand_poses.append(None if hp is None else np.concatenate([hp[0], _translation_for(hp[0], hp[1], hand_root)]))
+    if all(p is None for p in face_poses):
+        raise UserError(f"{input_path}: the head model could not be placed in any frame (too few face landmarks)")
+    face_fill = _fill_nearest(face_poses, np.zeros(6))
+    # without any hand detection the hand waits beside the head, out of contact (recorded in meta)
+    beside = face_fill[0, 3:] + np.array([0.25, 0.0, 0.0])
+    hand_fill = _fill_nearest(hand_poses, np.concatenate([np.zeros(3), beside]))
+    face_pose = np.zeros((T, 15))
+    face_pose[:, :3] = face_fill[:, :3]
+    estimate = {
+        "face": {"shape": np.zeros(head.shape_count), "expression": np.zeros((T, head.expression_count)), "pose": face_pose,
+                 "translation": face_fill[:, 3:]},
+        "hand": {"shape": np.zeros(hand.shape_count), "rotation": hand_fill[:, :3], "pose": np.zeros((T, 45)),
+                 "translation": hand_fill[:, 3:]},
+    }
+    meta = {
+        "name": pathlib.Path(str(input_path)).stem, "source": "warpavatar.preprocess", "input": str(input_path),
+        "input_frames": frames.indices, "input_size": [W, H], "fps": frames.fps, "intrinsics": intrinsics,
+        "focal_full_frame_px": f_full, "crop_boxes": boxes.round(3).tolist(), "hand_side": side,
+        "landmarks": {"face": "ibug68 (MediaPipe face landmarker, mapped)", "hand": "openpose21 (MediaPipe hand landmarker)"},
+        "detected": {"face_frames": found["face"], "hand_frames": found["hand"], "frames": T},
+        "estimated": {"face_frames": sum(p is not None for p in face_poses), "hand_frames": sum(p is not None for p in hand_poses)},
+        "models": detector.model_files,
+    }
+    seq = Sequence(images=np.stack(images), face_masks=np.stack(face_masks), hand_masks=np.stack(hand_masks), cameras=cameras,
+                   frame_names=list(frames.names), landmarks_face=np.stack(lm_face), landmarks_hand=np.stack(lm_hand),
+                   estimate=estimate, meta=meta)
+    save_sequence(seq, out, overwrite=overwrite)
+    if progress:
+        print(f"preprocess: {T} frames in {time.perf_counter() - t0:.1f} s; face in {found['face']}, hand in {found['hand']}; "
+              f"intrinsics {intrinsics}", file=sys.stderr)
+    return out
