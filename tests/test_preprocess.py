@@ -189,8 +189,8 @@ def test_preprocess_a_photograph(tmp_path):
     assert seq.frame_count == 1 and seq.width == seq.height == 256
     assert seq.meta["intrinsics"].startswith("estimated") and seq.meta["detected"] == {"face_frames": 1, "hand_frames": 0, "frames": 1}
     assert seq.face_masks[0].mean() > 0.2 and not seq.hand_masks[0].any()
-    # the rigidly placed head model projects onto MediaPipe's inner landmarks within 6 % of the
-    # face width (measured 4.2 %; the fitted shape and expression of issue 22 are to take it lower)
+    # the fitted head model projects onto MediaPipe's landmarks within 2 % of the face width
+    # (measured: inner points 1.1 %, all 68 1.45 %; PnP alone left the inner points at 4.2 %)
     head, hand = build_models(hand_side_of(seq))
     with torch.no_grad():
         f, _ = pose_models(head, hand, initial_params(seq), dtype=torch.float64)
@@ -199,7 +199,9 @@ def test_preprocess_a_photograph(tmp_path):
     uv = np.stack([cam.fx * X[:, 0] / X[:, 2] + cam.cx, cam.fy * X[:, 1] / X[:, 2] + cam.cy], 1)
     det = seq.landmarks_face[0]
     width = np.ptp(det[:, 0])
-    assert np.median(np.linalg.norm(uv - det, axis=1)[17:]) < 0.06 * width
+    error = np.linalg.norm(uv - det, axis=1)
+    assert np.median(error[17:]) < 0.02 * width and np.median(error) < 0.02 * width
+    assert abs(seq.meta["face_fit_residual_px"][0] - np.median(error)) < 0.2  # recorded: the same median (torch's lower middle, float32 posing here)
     # refusals: the output exists; --focal and --fov together
     _one_line_error(_cli("preprocess", video, "--out", tmp_path / "seq", cwd=cwd), "already exists")
     _one_line_error(_cli("preprocess", video, "--out", tmp_path / "s2", "--focal", 500, "--fov", 60, cwd=cwd), "at most one")
@@ -237,3 +239,73 @@ def test_head_mask_follows_the_silhouette(synthetic_256):
             iou = (mask & truth).sum() / (mask | truth).sum()
             iou_polygon = (polygon & truth).sum() / (polygon | truth).sum()
             assert iou > 0.85 and iou > iou_polygon + 0.2, (t, iou, iou_polygon)
+
+
+# ---- the head fitted to landmarks ----------------------------------------------------------------
+def _known_head_landmarks(seed=0, frames=2):
+    """Landmarks [T, 68, 2] of the procedural head posed with known random parameters, the
+    cameras, the parameters, and the PnP start of each frame."""
+    from warpavatar.camera import PinholeCamera
+    from warpavatar.data.preprocess import JAW, _pnp, _rest_points, _translation_for
+    from warpavatar.models.procedural_hand import build_procedural_hand
+    from warpavatar.models.procedural_head import build_procedural_head
+
+    head = build_procedural_head()
+    rng = np.random.default_rng(seed)
+    shape = 0.7 * rng.standard_normal(head.shape_count)
+    expression = 0.5 * rng.standard_normal((frames, head.expression_count))
+    pose = np.zeros((frames, 15))
+    pose[:, :3] = np.array([np.pi, 0.0, 0.0]) + 0.15 * rng.standard_normal((frames, 3))
+    pose[:, 6] = 0.1 * rng.random(frames)  # jaw opening
+    translation = np.array([0.0, 0.0, 0.55]) + 0.02 * rng.standard_normal((frames, 3))
+    with torch.no_grad():
+        out = head(shape=torch.tensor(shape)[None].expand(frames, -1).float(), expression=torch.tensor(expression).float(),
+                   pose=torch.tensor(pose).float(), skinning="torch")
+    points = out.landmarks.double().numpy() + translation[:, None]
+    cams = [PinholeCamera(fx=420.0, fy=420.0, cx=128.0, cy=128.0, width=256, height=256, R=np.eye(3), t=np.zeros(3)) for _ in range(frames)]
+    uv = np.stack([points[..., 0] / points[..., 2] * 420.0 + 128.0, points[..., 1] / points[..., 2] * 420.0 + 128.0], -1)
+    head_lmk, head_root, _, _ = _rest_points(head, build_procedural_hand())
+    K = np.array([[420.0, 0, 128], [0, 420.0, 128], [0, 0, 1]])
+    starts = []
+    for t in range(frames):
+        rv, tv = _pnp(head_lmk[JAW.stop:], uv[t, JAW.stop:], K)
+        starts.append(np.concatenate([rv, _translation_for(rv, tv, head_root)]))
+    return head, uv, cams, {"shape": shape, "expression": expression, "pose": pose, "translation": translation}, np.stack(starts)
+
+
+def test_head_fit_recovers_known_landmarks_from_the_pnp_start():
+    from warpavatar.data.face_fit import fit_head_to_landmarks
+
+    head, uv, cams, truth, start = _known_head_landmarks(seed=1)
+    noisy = uv + np.random.default_rng(2).normal(0, 0.3, uv.shape)
+    fit = fit_head_to_landmarks(head, noisy, cams, start[:, :3], start[:, 3:])
+    with torch.no_grad():
+        out = head(shape=torch.tensor(fit["shape"])[None].expand(2, -1).float(), expression=torch.tensor(fit["expression"]).float(),
+                   pose=torch.tensor(fit["pose"]).float(), skinning="torch")
+    p = out.landmarks.double().numpy() + fit["translation"][:, None]
+    got = np.stack([p[..., 0] / p[..., 2] * 420.0 + 128.0, p[..., 1] / p[..., 2] * 420.0 + 128.0], -1)
+    start_error = np.median(np.abs(start[:, :3] - truth["pose"][:, :3]))
+    # on the clean landmarks (not the noisy targets): inner points within a pixel, the face's
+    # rotation closer to the truth than PnP's start
+    assert np.median(np.linalg.norm(got - uv, axis=-1)[:, 17:]) < 1.0
+    assert np.median(np.abs(fit["pose"][:, :3] - truth["pose"][:, :3])) <= start_error + 1e-3
+    assert np.all(fit["residual_px"] < 1.5)
+
+
+def test_head_fit_is_not_pulled_by_landmarks_the_hand_displaces():
+    from warpavatar.data.face_fit import fit_head_to_landmarks
+
+    head, uv, cams, _, start = _known_head_landmarks(seed=3, frames=1)
+    moved = uv.copy()
+    cheek = [31, 32, 48, 49, 59, 60, 67]  # the lower left face, under a pressing hand
+    moved[0, cheek] += np.array([25.0, -15.0])
+    fit = fit_head_to_landmarks(head, moved, cams, start[:, :3], start[:, 3:])
+    with torch.no_grad():
+        out = head(shape=torch.tensor(fit["shape"])[None].float(), expression=torch.tensor(fit["expression"]).float(),
+                   pose=torch.tensor(fit["pose"]).float(), skinning="torch")
+    p = out.landmarks.double().numpy()[0] + fit["translation"][0]
+    got = np.stack([p[:, 0] / p[:, 2] * 420.0 + 128.0, p[:, 1] / p[:, 2] * 420.0 + 128.0], -1)
+    others = [k for k in range(17, 68) if k not in cheek]
+    assert np.median(np.linalg.norm(got[others] - uv[0, others], axis=-1)) < 1.5
+    # the displaced points are followed far less than the 29 px they were moved
+    assert np.median(np.linalg.norm(got[cheek] - moved[0, cheek], axis=-1)) > 10.0

@@ -16,15 +16,18 @@ Per frame, in order:
    else an estimate (a horizontal field of view of 60°, a phone camera's typical one), recorded
    in ``meta.intrinsics``; each frame's crop shifts and scales the principal point and focal;
    the world frame is the camera's (R = I, t = 0);
-6. initial estimates: the head model's pose by PnP of its iBUG-68 landmarks (without the jaw
-   contour, whose iBUG points follow the silhouette) on the detected ones; the hand's global
-   rotation and translation by PnP of its palm keypoints (wrist, the five finger bases) with the
-   articulation at rest. Frames without a detection take the nearest detected frame's estimate.
-   Shape and expression start at zero. These are what ``warpavatar track`` refines.
+6. initial estimates: the head model placed by PnP of its iBUG-68 landmarks (without the jaw
+   contour, whose iBUG points follow the silhouette) on the detected ones, then fitted to all
+   frames' landmarks at once (:func:`warpavatar.data.face_fit.fit_head_to_landmarks`: shared
+   shape, per-frame expression, rotation, jaw and translation, robust to landmarks the hand
+   hides, temporally smooth); the hand's global rotation and translation by PnP of its palm
+   keypoints (wrist, the five finger bases) with the articulation at rest. Frames without a
+   detection take the nearest detected frame's placement. These are what ``warpavatar track``
+   refines.
 
-Not yet here (issue 22): a fitted head over the whole video (shared shape, per-frame
-expression), keypoint inverse kinematics of the hand's articulation, a segmentation model for
-the masks, and depth; the sequence has no depth estimate, so tracking's depth terms have nothing to use.
+Not yet here (issue 22): keypoint inverse kinematics of the hand's articulation, a segmentation
+model for the masks, and depth; the sequence has no depth estimate, so tracking's depth terms
+have nothing to use.
 """
 
 from __future__ import annotations
@@ -194,6 +197,7 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
     from ..models.procedural_head import build_procedural_head
     from ..progress import ProgressBar
     from .detect import LandmarkDetector
+    from .face_fit import fit_head_to_landmarks
     from .sequence import Sequence, save_sequence
     from .video import read_frames
 
@@ -266,11 +270,10 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
     # without any hand detection the hand waits beside the head, out of contact (recorded in meta)
     beside = face_fill[0, 3:] + np.array([0.25, 0.0, 0.0])
     hand_fill = _fill_nearest(hand_poses, np.concatenate([np.zeros(3), beside]))
-    face_pose = np.zeros((T, 15))
-    face_pose[:, :3] = face_fill[:, :3]
+    # the head model over the whole video: shared shape, per-frame expression, rotation, jaw, translation
+    face = fit_head_to_landmarks(head, np.stack(lm_face), cameras, face_fill[:, :3], face_fill[:, 3:])
     estimate = {
-        "face": {"shape": np.zeros(head.shape_count), "expression": np.zeros((T, head.expression_count)), "pose": face_pose,
-                 "translation": face_fill[:, 3:]},
+        "face": {"shape": face["shape"], "expression": face["expression"], "pose": face["pose"], "translation": face["translation"]},
         "hand": {"shape": np.zeros(hand.shape_count), "rotation": hand_fill[:, :3], "pose": np.zeros((T, 45)),
                  "translation": hand_fill[:, 3:]},
     }
@@ -281,6 +284,7 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
         "landmarks": {"face": "ibug68 (MediaPipe face landmarker, mapped)", "hand": "openpose21 (MediaPipe hand landmarker)"},
         "detected": {"face_frames": found["face"], "hand_frames": found["hand"], "frames": T},
         "estimated": {"face_frames": sum(p is not None for p in face_poses), "hand_frames": sum(p is not None for p in hand_poses)},
+        "face_fit_residual_px": [round(float(r), 3) for r in face["residual_px"]],
         "models": detector.model_files,
     }
     seq = Sequence(images=np.stack(images), face_masks=np.stack(face_masks), hand_masks=np.stack(hand_masks), cameras=cameras,

@@ -1,0 +1,114 @@
+"""The head model fitted to detected 2-D face landmarks over a whole video.
+
+:func:`fit_head_to_landmarks` optimises, batched over all frames with torch Adam, one shape for
+the sequence and per frame the expression, the global rotation, the jaw rotation and the
+translation, so that the model's iBUG-68 landmarks project onto the detected ones:
+
+    E = Σ_t,k w_k v_tk ρ(|π(x_tk) − u_tk| / s)  +  λ_s |β|²  +  λ_e Σ_t |ψ_t|²  +  λ_j Σ_t |θ_jaw,t|²
+        + λ_r Σ_t |Δ²(θ_t, t_t, ψ_t)|²
+
+with π the frame's camera, s a robust scale of 2 % of the detected face width, ρ the Cauchy
+loss log(1 + r²) (so that a landmark the hand hides, and that the detector still places, is
+followed less the farther it lies from the model: residual-based down-weighting), v_tk = 0 for
+undetected landmarks (visibility), w_k = 0.3 on the jaw contour (the iBUG contour follows the
+silhouette, which a mesh point cannot; docs/preprocess.md) and 1 elsewhere, and Δ² second
+differences over frames (temporal smoothness; none for fewer than three frames).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+__all__ = ["HeadFitConfig", "fit_head_to_landmarks"]
+
+
+@dataclass
+class HeadFitConfig:
+    iterations: int = 300  # Adam steps
+    learning_rate: float = 0.01
+    robust_scale: float = 0.02  # fraction of the face width at which the Cauchy loss bends
+    contour_weight: float = 0.3  # weight of the 17 jaw-contour landmarks against the inner ones
+    shape_prior: float = 1e-3  # λ_s on the shape coefficients (unit-variance blend shapes)
+    expression_prior: float = 1e-3  # λ_e per frame
+    jaw_prior: float = 1e-2  # λ_j per frame [rad⁻²]
+    smoothness: float = 1.0  # λ_r on second differences (rotations in rad, translation in units of the face width / focal)
+
+
+def _project(points: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """[T, L, 2] pixels of world points [T, L, 3] through per-frame cameras (K [T, 3, 3], R, t)."""
+    cam = points @ R.transpose(1, 2) + t[:, None]
+    z = cam[..., 2:].clamp_min(1e-4)
+    uv = cam[..., :2] / z
+    return uv * torch.stack([K[:, 0, 0], K[:, 1, 1]], 1)[:, None] + torch.stack([K[:, 0, 2], K[:, 1, 2]], 1)[:, None]
+
+
+def fit_head_to_landmarks(head, landmarks: np.ndarray, cameras: list, rotation: np.ndarray, translation: np.ndarray, *,
+                          config: HeadFitConfig | None = None) -> dict:
+    """Fit ``head`` (FLAME layout: 5 joints, jaw = joint 2) to ``landmarks`` [T, 68, 2] (NaN:
+    undetected) seen by ``cameras`` [T], starting from global ``rotation`` [T, 3] (axis-angle)
+    and ``translation`` [T, 3] (the PnP placement). Returns numpy {"shape" [S], "expression"
+    [T, E], "pose" [T, 15], "translation" [T, 3], "residual_px" [T] (median distance of the
+    detected landmarks to the fitted ones)}."""
+    cfg = config or HeadFitConfig()
+    dt = torch.float64
+    lm = torch.as_tensor(np.asarray(landmarks, dtype=np.float64), dtype=dt)
+    T = lm.shape[0]
+    visible = torch.isfinite(lm).all(-1)
+    target = torch.where(visible[..., None], lm, torch.zeros_like(lm))
+    K = torch.stack([torch.tensor([[c.fx, 0.0, c.cx], [0.0, c.fy, c.cy], [0.0, 0.0, 1.0]], dtype=dt) for c in cameras])
+    R = torch.stack([c.R.to(dt) for c in cameras])
+    tc = torch.stack([c.t.to(dt) for c in cameras])
+    widths = torch.stack([(lm[t, visible[t], 0].max() - lm[t, visible[t], 0].min()) if visible[t].any() else torch.tensor(1.0, dtype=dt)
+                          for t in range(T)])
+    scale = (cfg.robust_scale * widths).clamp_min(1e-3)[:, None]
+    weight = torch.ones(68, dtype=dt)
+    weight[:17] = cfg.contour_weight
+    w = weight[None] * visible.to(dt)
+
+    shape = torch.zeros(head.shape_count, dtype=dt, requires_grad=True)
+    expression = torch.zeros(T, head.expression_count, dtype=dt, requires_grad=True)
+    rot = torch.as_tensor(np.asarray(rotation, dtype=np.float64), dtype=dt).clone().requires_grad_(True)
+    jaw = torch.zeros(T, 3, dtype=dt, requires_grad=True)
+    trans = torch.as_tensor(np.asarray(translation, dtype=np.float64), dtype=dt).clone().requires_grad_(True)
+    optimiser = torch.optim.Adam([shape, expression, rot, jaw, trans], lr=cfg.learning_rate)
+    # a cosine decay to 1 %, so that the last steps settle instead of jittering at Adam's step size
+    n = max(1, int(cfg.iterations))
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda i: 0.01 + 0.99 * 0.5 * (1 + np.cos(np.pi * min(i, n) / n)))
+    # translation differences in units of the face's size (m per pixel of width at the face's depth)
+    f_mean = float(K[:, 0, 0].mean())
+    trans_scale = float(widths.mean()) / f_mean if f_mean > 0 else 1.0
+    head64 = head.to(dt)
+
+    def pose_of(rot_, jaw_):
+        zeros = torch.zeros(T, 3, dtype=dt)
+        return torch.cat([rot_, zeros, jaw_, zeros, zeros], dim=1)
+
+    def landmarks_of(shape_, expression_, rot_, jaw_, trans_):
+        # the sequence format's convention: LBS (the global rotation about the root joint), then + t
+        out = head64(shape=shape_[None].expand(T, -1), expression=expression_, pose=pose_of(rot_, jaw_), skinning="torch")
+        return out.landmarks + trans_[:, None]
+
+    def second_difference(x):
+        return (x[2:] - 2 * x[1:-1] + x[:-2]).square().sum() if x.shape[0] >= 3 else x.new_zeros(())
+
+    for _ in range(int(cfg.iterations)):
+        optimiser.zero_grad(set_to_none=True)
+        uv = _project(landmarks_of(shape, expression, rot, jaw, trans), K, R, tc)
+        r = (uv - target).norm(dim=-1) / scale
+        data = (w * torch.log1p(r.square())).sum() / w.sum().clamp_min(1.0)
+        prior = cfg.shape_prior * shape.square().sum() + cfg.expression_prior * expression.square().sum() / T \
+            + cfg.jaw_prior * jaw.square().sum() / T
+        smooth = cfg.smoothness * (second_difference(rot) + second_difference(jaw) + second_difference(trans / trans_scale)
+                                   + 0.1 * second_difference(expression)) / T
+        (data + prior + smooth).backward()
+        optimiser.step()
+        schedule.step()
+    with torch.no_grad():
+        uv = _project(landmarks_of(shape, expression, rot, jaw, trans), K, R, tc)
+        dist = (uv - target).norm(dim=-1)
+        residual = [float(dist[t, visible[t]].median()) if visible[t].any() else float("nan") for t in range(T)]
+        return {"shape": shape.numpy().copy(), "expression": expression.numpy().copy(),
+                "pose": pose_of(rot, jaw).numpy().copy(), "translation": trans.numpy().copy(), "residual_px": np.array(residual)}
