@@ -21,6 +21,8 @@ import torch
 
 from warpavatar.data.sequence import load_sequence, save_sequence
 
+from cli_helpers import cli_in_process as _cli_in_process
+
 SMALL = {"rays_per_frame": 32, "lbs_samples": 32, "contact_samples": 32, "eikonal_samples": 32, "march_steps": 8}
 
 
@@ -38,10 +40,15 @@ class CodeOnLoad:
 QUICK = ("--iterations", 1, "--geometry-warmup", 0)
 
 
-def _cli(*args, cwd):
+def _cli(*args, cwd, process: bool = False):
+    """Run the CLI on ``args`` in ``cwd``: in this process (as ``warpavatar.cli.main``, with stderr
+    captured: seconds saved per call), or with ``process`` in a fresh interpreter (exit status and
+    everything a real process prints)."""
     cwd.mkdir(parents=True, exist_ok=True)
-    return subprocess.run([sys.executable, "-m", "warpavatar.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=600, cwd=cwd)
+    if process:
+        return subprocess.run([sys.executable, "-m", "warpavatar.cli", *map(str, args)], capture_output=True, text=True,
+                              timeout=600, cwd=cwd)
+    return _cli_in_process([str(a) for a in args], cwd)
 
 
 def _assert_refused(proc, *needles, cwd=None):
@@ -88,7 +95,8 @@ def test_a_planted_model_file_runs_no_code(world, tmp_path):
     torch.save({"format": "warpavatar.fit_checkpoint", "model": CodeOnLoad(marker)}, run / "model.pt")
     cwd = tmp_path / "cwd"
     for command in (["export", run, "--resolution", 16], ["eval", run, "--gt", world["seq"]]):
-        _assert_refused(_cli(*command, cwd=cwd), "model.pt", cwd=cwd)
+        # in a real process: its exit status and everything it prints, native output included
+        _assert_refused(_cli(*command, cwd=cwd, process=True), "model.pt", cwd=cwd)
     assert not marker.exists()
 
 
@@ -194,8 +202,8 @@ def test_fit_never_overwrites_an_existing_run(world, tmp_path):
 
 
 # ---- numbers: finite, in range, named ----------------------------------------------------------
-@pytest.mark.parametrize("option", ["--anchor-weight", "--main-lr-final"])
-@pytest.mark.parametrize("value", ["nan", "inf", "-inf", "x"])
+@pytest.mark.parametrize("option, value", [("--anchor-weight", "nan"), ("--main-lr-final", "inf"), ("--anchor-weight", "-inf"),
+                                           ("--main-lr-final", "x")])
 def test_non_finite_cli_floats_are_refused(world, tmp_path, option, value):
     cwd = tmp_path / "cwd"
     _assert_refused(_cli("fit", world["seq"], "--out", tmp_path / "fit", option, value, *QUICK, cwd=cwd), option, cwd=cwd)

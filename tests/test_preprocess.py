@@ -21,6 +21,8 @@ from warpavatar.data.detect import FACE_OVAL, MEDIAPIPE_TO_IBUG68, MODEL_FILES, 
 from warpavatar.data.video import read_frames
 from warpavatar.errors import UserError
 
+from cli_helpers import cli_in_process as _cli_in_process
+
 
 def _write_video(path, frames, fps=5):
     h, w = frames[0].shape[:2]
@@ -31,9 +33,12 @@ def _write_video(path, frames, fps=5):
     return path
 
 
-def _cli(*args, cwd):
+def _cli(*args, cwd, process: bool = False):
     cwd.mkdir(parents=True, exist_ok=True)
-    return subprocess.run([sys.executable, "-m", "warpavatar.cli", *map(str, args)], capture_output=True, text=True, timeout=600, cwd=cwd)
+    if process:
+        return subprocess.run([sys.executable, "-m", "warpavatar.cli", *map(str, args)], capture_output=True, text=True,
+                              timeout=600, cwd=cwd)
+    return _cli_in_process([str(a) for a in args], cwd)
 
 
 def _one_line_error(proc, needle):

@@ -44,6 +44,11 @@ def _run(args: argparse.Namespace) -> None:
     if out.exists() and not out.is_dir():
         raise UserError(f"--out: {out} exists and is not a folder")
 
+    from ..data.sequence import is_sequence_folder
+
+    if out.exists() and not is_sequence_folder(out):  # checked before the minutes of rendering, and again when saving
+        raise UserError(f"--out: {out} exists and is not a warpavatar sequence folder; refusing to replace it")
+
     from ..data.sequence import save_sequence
     from ..data.subject import make_subject
     from ..data.synth import generate_sequence

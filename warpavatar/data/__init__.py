@@ -4,7 +4,7 @@ folders (:mod:`.importers`), and the video front end: frames in (:mod:`.video`),
 landmarks (:mod:`.detect`) and ``preprocess`` (:mod:`.preprocess`). Everything later stages read
 is a :class:`Sequence`. See docs/sequence_format.md and docs/preprocess.md."""
 
-from .sequence import sequence_fingerprint, Sequence, GroundTruth, load_sequence, save_sequence, write_contact_sheet, FORMAT, VERSION
+from .sequence import sequence_fingerprint, is_sequence_folder, Sequence, GroundTruth, load_sequence, save_sequence, write_contact_sheet, FORMAT, VERSION
 from .subject import Subject, make_subject, SKIN_TONES, HAIR_COLOURS
 from .synth import SEQUENCE_TYPES, SyntheticSequence, generate_sequence, NOISE, depth_estimate_from_depth
 from .importers import import_imavatar
@@ -14,6 +14,7 @@ from .preprocess import preprocess
 
 __all__ = [
     "sequence_fingerprint",
+    "is_sequence_folder",
     "Sequence",
     "GroundTruth",
     "load_sequence",

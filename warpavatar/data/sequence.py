@@ -38,7 +38,7 @@ from ..camera import PinholeCamera
 from ..errors import UserError
 from ..fileio import read_json
 
-__all__ = ["Sequence", "GroundTruth", "load_sequence", "save_sequence", "sequence_fingerprint", "write_contact_sheet", "FORMAT", "VERSION"]
+__all__ = ["Sequence", "GroundTruth", "load_sequence", "save_sequence", "sequence_fingerprint", "is_sequence_folder", "write_contact_sheet", "FORMAT", "VERSION"]
 
 FORMAT = "warpavatar.sequence"
 VERSION = 1
@@ -307,7 +307,9 @@ def _check_before_save(seq: Sequence) -> None:
         raise ValueError("frame_names: expected T distinct plain file stems")
 
 
-def _is_sequence_folder(path: pathlib.Path) -> bool:
+def is_sequence_folder(path) -> bool:
+    """Whether ``path`` is a folder holding a warpavatar ``sequence.json`` (what ``--overwrite`` may replace)."""
+    path = pathlib.Path(path)
     try:
         return path.is_dir() and json.loads((path / "sequence.json").read_text()).get("format") == FORMAT
     except (OSError, ValueError, AttributeError):
@@ -346,7 +348,7 @@ def save_sequence(seq: Sequence, path, *, overwrite: bool = False, contact_sheet
     path = pathlib.Path(path)
     if path.exists() and not overwrite:
         raise UserError(f"{path}: already exists (pass overwrite / --overwrite to replace it)")
-    if path.exists() and not _is_sequence_folder(path):
+    if path.exists() and not is_sequence_folder(path):
         # --overwrite replaces only what warpavatar wrote: a folder with its sequence.json
         raise UserError(f"{path}: exists and is not a warpavatar sequence folder (no sequence.json of format {FORMAT!r}); "
                         "refusing to replace it")
