@@ -28,7 +28,7 @@ demo: $(STAMP)
 	$(VENV)/bin/warpavatar run --synthetic-demo --out runs/demo
 
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --dist loadfile
 
 bench: $(STAMP)
 	$(PY) -m warpavatar.bench ops --device cpu
