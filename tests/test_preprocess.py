@@ -207,9 +207,31 @@ def test_preprocess_a_photograph(tmp_path):
     error = np.linalg.norm(uv - det, axis=1)
     assert np.median(error[17:]) < 0.02 * width and np.median(error) < 0.02 * width
     assert abs(seq.meta["face_fit_residual_px"][0] - np.median(error)) < 0.2  # recorded: the same median (torch's lower middle, float32 posing here)
-    # refusals: the output exists; --focal and --fov together
+    # no hand anywhere: marked missing; depth: the fitted head's render inside the face mask, an estimate
+    assert seq.meta["hand_frames"] == ["missing"] and seq.meta["depth"].startswith("estimate")
+    assert seq.depth is None and seq.depth_estimate is not None
+    inside = seq.depth_estimate[0][seq.face_masks[0]]
+    assert np.all(inside > 0.1) and np.all(inside < 5.0) and np.all(seq.depth_estimate[0][~seq.face_masks[0]] == 0)
+    # sensor depth (16-bit PNG in mm, here half the frame's size): cropped like the frame, in metres
+    depth_dir = tmp_path / "depth"
+    depth_dir.mkdir()
+    ramp = (400 + np.arange(256)[None, :] + 2 * np.arange(256)[:, None]).astype(np.uint16)
+    cv2.imwrite(str(depth_dir / "00000.png"), ramp)
+    proc = _cli("preprocess", video, "--out", tmp_path / "seq_depth", "--depth", depth_dir, cwd=cwd)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    with_depth = load_sequence(tmp_path / "seq_depth")
+    assert with_depth.meta["depth"].startswith("sensor") and np.array_equal(with_depth.depth, with_depth.depth_estimate)
+    box = with_depth.meta["crop_boxes"][0]
+    side = box[2] / 256
+    v, u = 128, 128  # the crop's centre pixel, in the full 512 px frame and in the half-size map
+    fu, fv = box[0] - box[2] / 2 + (u + 0.5) * side, box[1] - box[2] / 2 + (v + 0.5) * side
+    assert abs(with_depth.depth[0, v, u] - ramp[int(fv / 2), int(fu / 2)] / 1000.0) <= 0.0035  # within a source pixel's step
+    # refusals: the output exists; --focal and --fov together; an 8-bit depth map (nothing written)
     _one_line_error(_cli("preprocess", video, "--out", tmp_path / "seq", cwd=cwd), "already exists")
     _one_line_error(_cli("preprocess", video, "--out", tmp_path / "s2", "--focal", 500, "--fov", 60, cwd=cwd), "at most one")
+    cv2.imwrite(str(depth_dir / "00000.png"), (ramp % 256).astype(np.uint8))
+    _one_line_error(_cli("preprocess", video, "--out", tmp_path / "s3", "--depth", depth_dir, cwd=cwd), "16-bit PNG")
+    assert not (tmp_path / "s3").exists()
 
 
 def test_preprocess_refuses_a_video_without_a_face_and_missing_models(tmp_path):

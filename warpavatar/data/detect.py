@@ -106,10 +106,12 @@ class Landmarks:
     """Detections of one frame, in pixels of the image they were found in (NaN: none).
 
     ``face`` [478, 2] (u, v) or None; ``face_z`` [478] MediaPipe's relative depth or None;
-    ``hand`` [21, 2] or None; ``handedness`` "left" / "right" (the person's hand) or None."""
+    ``hand`` [21, 2] or None; ``hand_world`` [21, 3] MediaPipe's metric 3-D keypoints (m, about
+    the hand's centre, in a frame and at a size the detector guesses) or None; ``handedness``
+    "left" / "right" (the person's hand) or None."""
 
-    def __init__(self, face=None, face_z=None, hand=None, handedness=None):
-        self.face, self.face_z, self.hand, self.handedness = face, face_z, hand, handedness
+    def __init__(self, face=None, face_z=None, hand=None, hand_world=None, handedness=None):
+        self.face, self.face_z, self.hand, self.hand_world, self.handedness = face, face_z, hand, hand_world, handedness
 
     def face68(self) -> np.ndarray:
         """The face in the iBUG-68 layout [68, 2] (NaN rows without a face)."""
@@ -164,6 +166,8 @@ class LandmarkDetector:
             out.face_z = np.array([p.z * W for p in pts], dtype=np.float64)
         if hands is not None and hands.hand_landmarks:
             out.hand = np.array([[p.x * W, p.y * H] for p in hands.hand_landmarks[0]], dtype=np.float64)
+            if hands.hand_world_landmarks:
+                out.hand_world = np.array([[p.x, p.y, p.z] for p in hands.hand_world_landmarks[0]], dtype=np.float64)
             # MediaPipe names the hand as it appears in a mirrored (selfie) image; a camera's frame is
             # not mirrored, so its "Left" is the person's right hand
             label = hands.handedness[0][0].category_name.lower() if hands.handedness else None

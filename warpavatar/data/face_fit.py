@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .keypoint_fit import CameraBatch, cosine_schedule, median_residual_px, robust_keypoint_loss, second_difference
+
 __all__ = ["HeadFitConfig", "fit_head_to_landmarks"]
 
 
@@ -37,14 +39,6 @@ class HeadFitConfig:
     smoothness: float = 1.0  # λ_r on second differences (rotations in rad, translation in units of the face width / focal)
 
 
-def _project(points: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """[T, L, 2] pixels of world points [T, L, 3] through per-frame cameras (K [T, 3, 3], R, t)."""
-    cam = points @ R.transpose(1, 2) + t[:, None]
-    z = cam[..., 2:].clamp_min(1e-4)
-    uv = cam[..., :2] / z
-    return uv * torch.stack([K[:, 0, 0], K[:, 1, 1]], 1)[:, None] + torch.stack([K[:, 0, 2], K[:, 1, 2]], 1)[:, None]
-
-
 def fit_head_to_landmarks(head, landmarks: np.ndarray, cameras: list, rotation: np.ndarray, translation: np.ndarray, *,
                           config: HeadFitConfig | None = None) -> dict:
     """Fit ``head`` (FLAME layout: 5 joints, jaw = joint 2) to ``landmarks`` [T, 68, 2] (NaN:
@@ -58,9 +52,7 @@ def fit_head_to_landmarks(head, landmarks: np.ndarray, cameras: list, rotation: 
     T = lm.shape[0]
     visible = torch.isfinite(lm).all(-1)
     target = torch.where(visible[..., None], lm, torch.zeros_like(lm))
-    K = torch.stack([torch.tensor([[c.fx, 0.0, c.cx], [0.0, c.fy, c.cy], [0.0, 0.0, 1.0]], dtype=dt) for c in cameras])
-    R = torch.stack([c.R.to(dt) for c in cameras])
-    tc = torch.stack([c.t.to(dt) for c in cameras])
+    cams = CameraBatch(cameras)
     widths = torch.stack([(lm[t, visible[t], 0].max() - lm[t, visible[t], 0].min()) if visible[t].any() else torch.tensor(1.0, dtype=dt)
                           for t in range(T)])
     scale = (cfg.robust_scale * widths).clamp_min(1e-3)[:, None]
@@ -74,11 +66,9 @@ def fit_head_to_landmarks(head, landmarks: np.ndarray, cameras: list, rotation: 
     jaw = torch.zeros(T, 3, dtype=dt, requires_grad=True)
     trans = torch.as_tensor(np.asarray(translation, dtype=np.float64), dtype=dt).clone().requires_grad_(True)
     optimiser = torch.optim.Adam([shape, expression, rot, jaw, trans], lr=cfg.learning_rate)
-    # a cosine decay to 1 %, so that the last steps settle instead of jittering at Adam's step size
-    n = max(1, int(cfg.iterations))
-    schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda i: 0.01 + 0.99 * 0.5 * (1 + np.cos(np.pi * min(i, n) / n)))
+    schedule = cosine_schedule(optimiser, cfg.iterations)
     # translation differences in units of the face's size (m per pixel of width at the face's depth)
-    f_mean = float(K[:, 0, 0].mean())
+    f_mean = cams.mean_focal
     trans_scale = float(widths.mean()) / f_mean if f_mean > 0 else 1.0
     head64 = head.to(dt)
 
@@ -91,14 +81,9 @@ def fit_head_to_landmarks(head, landmarks: np.ndarray, cameras: list, rotation: 
         out = head64(shape=shape_[None].expand(T, -1), expression=expression_, pose=pose_of(rot_, jaw_), skinning="torch")
         return out.landmarks + trans_[:, None]
 
-    def second_difference(x):
-        return (x[2:] - 2 * x[1:-1] + x[:-2]).square().sum() if x.shape[0] >= 3 else x.new_zeros(())
-
     for _ in range(int(cfg.iterations)):
         optimiser.zero_grad(set_to_none=True)
-        uv = _project(landmarks_of(shape, expression, rot, jaw, trans), K, R, tc)
-        r = (uv - target).norm(dim=-1) / scale
-        data = (w * torch.log1p(r.square())).sum() / w.sum().clamp_min(1.0)
+        data = robust_keypoint_loss(cams.project(landmarks_of(shape, expression, rot, jaw, trans)), target, w, scale)
         prior = cfg.shape_prior * shape.square().sum() + cfg.expression_prior * expression.square().sum() / T \
             + cfg.jaw_prior * jaw.square().sum() / T
         smooth = cfg.smoothness * (second_difference(rot) + second_difference(jaw) + second_difference(trans / trans_scale)
@@ -107,8 +92,6 @@ def fit_head_to_landmarks(head, landmarks: np.ndarray, cameras: list, rotation: 
         optimiser.step()
         schedule.step()
     with torch.no_grad():
-        uv = _project(landmarks_of(shape, expression, rot, jaw, trans), K, R, tc)
-        dist = (uv - target).norm(dim=-1)
-        residual = [float(dist[t, visible[t]].median()) if visible[t].any() else float("nan") for t in range(T)]
+        residual = median_residual_px(cams.project(landmarks_of(shape, expression, rot, jaw, trans)), target, visible)
         return {"shape": shape.numpy().copy(), "expression": expression.numpy().copy(),
-                "pose": pose_of(rot, jaw).numpy().copy(), "translation": trans.numpy().copy(), "residual_px": np.array(residual)}
+                "pose": pose_of(rot, jaw).numpy().copy(), "translation": trans.numpy().copy(), "residual_px": residual}

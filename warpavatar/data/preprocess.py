@@ -20,14 +20,19 @@ Per frame, in order:
    contour, whose iBUG points follow the silhouette) on the detected ones, then fitted to all
    frames' landmarks at once (:func:`warpavatar.data.face_fit.fit_head_to_landmarks`: shared
    shape, per-frame expression, rotation, jaw and translation, robust to landmarks the hand
-   hides, temporally smooth); the hand's global rotation and translation by PnP of its palm
-   keypoints (wrist, the five finger bases) with the articulation at rest. Frames without a
-   detection take the nearest detected frame's placement. These are what ``warpavatar track``
-   refines.
+   hides, temporally smooth); the hand placed by PnP of its palm keypoints (wrist, the five
+   finger bases; a detection over the face that this puts behind the head is dropped as false,
+   ``meta.hand_rejected_frames``), then fitted by keypoint inverse kinematics to all frames' keypoints
+   (:func:`warpavatar.data.hand_fit.fit_hand_to_keypoints`: shared shape, articulation within the
+   joint limits, agreeing with the detector's 3-D bone angles); frames without a hand detection
+   are interpolated between detected neighbours or held and marked missing
+   (``meta.hand_frames``). These are what ``warpavatar track`` refines;
+7. depth (:mod:`warpavatar.data.frame_depth`): a hand the fits put behind the face where the image
+   shows it in front is moved toward the camera; the sequence's ``depth_estimate`` is the sensor
+   depth of ``--depth DIR`` (also written as metric ``depth``) or else the fitted models' rendered
+   depth, recorded in ``meta.depth``.
 
-Not yet here (issue 22): keypoint inverse kinematics of the hand's articulation, a segmentation
-model for the masks, and depth; the sequence has no depth estimate, so tracking's depth terms
-have nothing to use.
+Not yet here (issue 22): a segmentation model for the masks.
 """
 
 from __future__ import annotations
@@ -46,6 +51,10 @@ __all__ = ["preprocess", "ESTIMATED_FOV_DEG"]
 ESTIMATED_FOV_DEG = 60.0  # horizontal field of view assumed when neither focal nor fov is given
 JAW = slice(0, 17)  # iBUG-68 contour points, left out of the head's PnP
 PALM = (0, 1, 5, 9, 13, 17)  # OpenPose wrist, thumb CMC, index / middle / ring / pinky bases
+# A hand seen over the face cannot lie behind the head: a detection whose palm PnP puts the wrist
+# more than this behind the head's root joint (about the head's depth, 0.2 m, less the root's
+# ~0.08 m behind the face) is a false one (measured: the detector finding a "hand" in a cheek)
+HAND_BEHIND_HEAD_M = 0.12
 
 
 def _smooth(values: np.ndarray, valid: np.ndarray, window: int) -> np.ndarray:
@@ -77,10 +86,11 @@ def _crop_boxes(faces: list, size_hw, crop_scale: float, window: int) -> np.ndar
     return boxes
 
 
-def _crop(image: np.ndarray, box, resolution: int) -> tuple[np.ndarray, float, float, float]:
-    """The square ``box`` of ``image`` resized to ``resolution`` (outside the frame: black), and
+def _crop(image: np.ndarray, box, resolution: int, *, nearest: bool = False) -> tuple[np.ndarray, float, float, float]:
+    """The square ``box`` of ``image`` resized to ``resolution`` (outside the frame: 0), and
     (scale, u0, v0): crop position = (full position − (u0, v0)) · scale, in the continuous image
-    frame of the cameras (pixel (col, row) covers [col, col + 1) × [row, row + 1))."""
+    frame of the cameras (pixel (col, row) covers [col, col + 1) × [row, row + 1)). ``nearest``:
+    nearest-neighbour sampling (for depth maps, whose values must not mix across edges)."""
     import cv2
 
     cu, cv, side = box
@@ -89,8 +99,8 @@ def _crop(image: np.ndarray, box, resolution: int) -> tuple[np.ndarray, float, f
     # one affine warp does the crop, the padding and the resize; OpenCV's warp works on pixel
     # indices (centres at integers), hence the half-pixel terms: index' = s (index + 0.5 − u0) − 0.5
     A = np.array([[s, 0.0, (0.5 - u0) * s - 0.5], [0.0, s, (0.5 - v0) * s - 0.5]])
-    out = cv2.warpAffine(image, A, (resolution, resolution), flags=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+    flags = cv2.INTER_NEAREST if nearest else (cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+    out = cv2.warpAffine(image, A, (resolution, resolution), flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     return out, s, u0, v0
 
 
@@ -115,9 +125,9 @@ def _head_mask(image: np.ndarray, oval: np.ndarray) -> np.ndarray:
 
 
 def _masks(lm, image: np.ndarray):
-    """(face mask, hand mask) [H, W] bool of one crop: the head silhouette by :func:`_head_mask`
-    and the hand's convex hull grown by a fifth of the palm's width (fingers have width); hand
-    pixels are removed from the face mask."""
+    """(head mask, hand mask) [H, W] bool of one crop: the head silhouette by :func:`_head_mask`
+    and the hand's convex hull grown by a fifth of the palm's width (fingers have width). The
+    caller removes the hand's pixels from the head's once the hand detection is accepted."""
     import cv2
 
     from .detect import FACE_OVAL
@@ -133,8 +143,7 @@ def _masks(lm, image: np.ndarray):
         palm = float(np.linalg.norm(lm.hand[5] - lm.hand[17]))  # index base to pinky base
         grow = max(1, int(round(0.2 * palm)))
         hand = cv2.dilate(hand, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1)))
-    hand = hand.astype(bool)
-    return face & ~hand, hand
+    return face, hand.astype(bool)
 
 
 def _pnp(model_points: np.ndarray, image_points: np.ndarray, K: np.ndarray):
@@ -186,18 +195,22 @@ def _fill_nearest(values: list, default: np.ndarray) -> np.ndarray:
 
 def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: int | None = None, stride: int = 1,
                max_frames: int | None = None, focal: float | None = None, fov: float | None = None, models_dir=None,
-               crop_scale: float = 1.6, smooth_window: int = 5, overwrite: bool = False, progress: bool = True) -> pathlib.Path:
+               crop_scale: float = 1.6, smooth_window: int = 5, depth_dir=None, overwrite: bool = False,
+               progress: bool = True) -> pathlib.Path:
     """Turn ``input_path`` (video file or image folder) into the sequence folder ``out``.
 
     ``resolution``: side of the square frames [px]; ``focal`` [px] / ``fov`` [deg]: the camera's
     horizontal focal length or field of view, when known; ``crop_scale``: the crop's side over the
-    face landmarks' extent. Returns ``out``."""
+    face landmarks' extent; ``depth_dir``: sensor depth maps (:func:`~warpavatar.data.frame_depth.read_sensor_depth`).
+    Returns ``out``."""
     from ..camera import PinholeCamera
     from ..models.procedural_hand import build_procedural_hand
     from ..models.procedural_head import build_procedural_head
     from ..progress import ProgressBar
     from .detect import LandmarkDetector
     from .face_fit import fit_head_to_landmarks
+    from .frame_depth import model_depth_estimate, order_hand_in_front, read_sensor_depth
+    from .hand_fit import fill_missing_frames, fit_hand_to_keypoints
     from .sequence import Sequence, save_sequence
     from .video import read_frames
 
@@ -223,6 +236,7 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
     else:
         f_full, intrinsics = W / (2.0 * math.tan(math.radians(ESTIMATED_FOV_DEG) / 2.0)), f"estimated ({ESTIMATED_FOV_DEG:g} deg horizontal)"
     cx_full, cy_full = W / 2.0, H / 2.0  # principal point at the image centre
+    sensor = None if depth_dir is None else read_sensor_depth(depth_dir, frames.names, frames.indices, (W, H))
 
     bar = ProgressBar(2 * T, label="preprocess", enabled=progress)
     with LandmarkDetector(models_dir=models_dir) as detector:
@@ -233,7 +247,8 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
         if all(f is None for f in full_faces):
             raise UserError(f"{input_path}: no face found in any of the {T} frames")
         boxes = _crop_boxes(full_faces, (H, W), crop_scale, smooth_window)
-        images, face_masks, hand_masks, lm_face, lm_hand, cameras, sides = [], [], [], [], [], [], []
+        images, face_masks, hand_masks, lm_face, lm_hand, hand_world, cameras, sides = [], [], [], [], [], [], [], []
+        depth = []
         found = {"face": 0, "hand": 0}
         for t, img in enumerate(frames.images):
             crop, s, u0, v0 = _crop(img, boxes[t], resolution)
@@ -244,6 +259,9 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
             hand_masks.append(hm)
             lm_face.append(lm.face68())
             lm_hand.append(lm.hand if lm.hand is not None else np.full((21, 2), np.nan))
+            hand_world.append(lm.hand_world if lm.hand_world is not None else np.full((21, 3), np.nan))
+            if sensor is not None:
+                depth.append(_crop(sensor[t], boxes[t], resolution, nearest=True)[0])
             sides.append(lm.handedness)
             found["face"] += lm.face is not None
             found["hand"] += lm.hand is not None
@@ -267,16 +285,46 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
     if all(p is None for p in face_poses):
         raise UserError(f"{input_path}: the head model could not be placed in any frame (too few face landmarks)")
     face_fill = _fill_nearest(face_poses, np.zeros(6))
-    # without any hand detection the hand waits beside the head, out of contact (recorded in meta)
-    beside = face_fill[0, 3:] + np.array([0.25, 0.0, 0.0])
-    hand_fill = _fill_nearest(hand_poses, np.concatenate([np.zeros(3), beside]))
+    rejected = []
+    for t in range(T):
+        if hand_poses[t] is None:
+            continue
+        keypoints = np.round(lm_hand[t]).astype(int).clip(0, resolution - 1)
+        over_face = face_masks[t][keypoints[:, 1], keypoints[:, 0]].any()
+        hand_z, face_z = hand_poses[t][5] + hand_root[2], face_fill[t, 5] + head_root[2]  # roots' camera depth (R = I, t = 0)
+        if over_face and hand_z > face_z + HAND_BEHIND_HEAD_M:
+            hand_poses[t], lm_hand[t], hand_world[t] = None, np.full((21, 2), np.nan), np.full((21, 3), np.nan)
+            hand_masks[t] = np.zeros_like(hand_masks[t])
+            rejected.append(t)
+    face_masks = [f & ~h for f, h in zip(face_masks, hand_masks)]
     # the head model over the whole video: shared shape, per-frame expression, rotation, jaw, translation
     face = fit_head_to_landmarks(head, np.stack(lm_face), cameras, face_fill[:, :3], face_fill[:, 3:])
-    estimate = {
-        "face": {"shape": face["shape"], "expression": face["expression"], "pose": face["pose"], "translation": face["translation"]},
-        "hand": {"shape": np.zeros(hand.shape_count), "rotation": hand_fill[:, :3], "pose": np.zeros((T, 45)),
-                 "translation": hand_fill[:, 3:]},
-    }
+    face_params = {"shape": face["shape"], "expression": face["expression"], "pose": face["pose"], "translation": face["translation"]}
+    if any(p is not None for p in hand_poses):
+        # keypoint inverse kinematics from the palm's PnP placement: shared shape, articulation within the limits
+        hand_fill = _fill_nearest(hand_poses, np.zeros(6))
+        fit = fit_hand_to_keypoints(hand, np.stack(lm_hand), cameras, hand_fill[:, :3], hand_fill[:, 3:], world=np.stack(hand_world))
+        rotation, articulation, translation, hand_status = fill_missing_frames(fit["rotation"], fit["pose"], fit["translation"],
+                                                                                fit["detected"])
+        hand_params = {"shape": fit["shape"], "rotation": rotation, "pose": articulation, "translation": translation}
+        hand_residual = fit["residual_px"]
+    else:
+        # without any hand detection the hand waits beside the head, out of contact (recorded in meta)
+        beside = face_fill[:, 3:] + np.array([0.25, 0.0, 0.0])
+        hand_params = {"shape": np.zeros(hand.shape_count), "rotation": np.zeros((T, 3)), "pose": np.zeros((T, 45)), "translation": beside}
+        hand_status, hand_residual = ["missing"] * T, np.full(T, np.nan)
+    seen = [t for t in range(T) if hand_status[t] == "detected"]
+    masks_face, masks_hand = np.stack(face_masks), np.stack(hand_masks)
+    hand_params["translation"], hand_shift = order_hand_in_front(head, hand, face_params, hand_params, cameras, masks_hand, seen)
+    if sensor is not None:
+        depth_map = np.stack(depth).astype(np.float32)
+        depth_estimate, depth_source = depth_map, f"sensor ({depth_dir}, 16-bit PNG in mm)"
+    else:
+        with_hand = [t for t in range(T) if hand_status[t] != "missing"]
+        depth_map = None
+        depth_estimate = model_depth_estimate(head, hand, face_params, hand_params, cameras, masks_face, masks_hand, with_hand)
+        depth_source = "estimate: the fitted models' metric sizes and the occlusion order (not a measurement)"
+    estimate = {"face": face_params, "hand": hand_params}
     meta = {
         "name": pathlib.Path(str(input_path)).stem, "source": "warpavatar.preprocess", "input": str(input_path),
         "input_frames": frames.indices, "input_size": [W, H], "fps": frames.fps, "intrinsics": intrinsics,
@@ -284,12 +332,17 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
         "landmarks": {"face": "ibug68 (MediaPipe face landmarker, mapped)", "hand": "openpose21 (MediaPipe hand landmarker)"},
         "detected": {"face_frames": found["face"], "hand_frames": found["hand"], "frames": T},
         "estimated": {"face_frames": sum(p is not None for p in face_poses), "hand_frames": sum(p is not None for p in hand_poses)},
+        "hand_rejected_frames": rejected,
         "face_fit_residual_px": [round(float(r), 3) for r in face["residual_px"]],
+        "hand_frames": hand_status,
+        "hand_fit_residual_px": [None if not np.isfinite(r) else round(float(r), 3) for r in hand_residual],
+        "hand_moved_in_front_m": [round(float(x), 5) for x in hand_shift],
+        "depth": depth_source,
         "models": detector.model_files,
     }
-    seq = Sequence(images=np.stack(images), face_masks=np.stack(face_masks), hand_masks=np.stack(hand_masks), cameras=cameras,
+    seq = Sequence(images=np.stack(images), face_masks=masks_face, hand_masks=masks_hand, cameras=cameras,
                    frame_names=list(frames.names), landmarks_face=np.stack(lm_face), landmarks_hand=np.stack(lm_hand),
-                   estimate=estimate, meta=meta)
+                   depth=depth_map, depth_estimate=depth_estimate, estimate=estimate, meta=meta)
     save_sequence(seq, out, overwrite=overwrite)
     if progress:
         print(f"preprocess: {T} frames in {time.perf_counter() - t0:.1f} s; face in {found['face']}, hand in {found['hand']}; "
