@@ -20,7 +20,7 @@ LOCK_VENV := build/lock-venv
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q -c constraints.txt pip setuptools
-	$(PY) -m pip install -q -c constraints.txt --no-build-isolation -e '.[test]'
+	$(PY) -m pip install -q -c constraints.txt --no-build-isolation -e '.[test,rig]'
 	$(PY) -m pip install -q -c constraints.txt --no-deps $(VIDEO)
 	touch $(STAMP)
 
@@ -33,7 +33,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m warpavatar.bench ops --device cpu
 
-# Resolve pyproject.toml's dependencies (with the test extra) afresh in a scratch venv and write
+# Resolve pyproject.toml's dependencies (with the test and rig extras) afresh in a scratch venv and write
 # every installed distribution's exact version to constraints.txt (local labels such as +cpu
 # dropped, so that the lock also reads on an index without them).
 lock:
@@ -41,7 +41,7 @@ lock:
 	$(PYTHON) -m venv $(LOCK_VENV)
 	$(LOCK_VENV)/bin/python -m pip install -q --upgrade pip setuptools
 	$(LOCK_VENV)/bin/python -m pip install -q '$(TORCH)'
-	$(LOCK_VENV)/bin/python -m pip install -q --no-build-isolation '.[test]'
+	$(LOCK_VENV)/bin/python -m pip install -q --no-build-isolation '.[test,rig]'
 	$(LOCK_VENV)/bin/python -m pip install -q --no-deps $(VIDEO)
 	{ echo "# The lock of every package that make demo, make test and .ci/run install, for"; \
 	  echo "# $$($(LOCK_VENV)/bin/python -V). Regenerate with: make lock (resolves pyproject.toml afresh, seeded with $(TORCH))."; \

@@ -18,6 +18,7 @@ SMALL_ARGS = {
     "example_synth_track.py": ["--frames", "3", "--resolution", "40", "--iterations", "12"],
     "example_avatar.py": ["--iterations", "10", "--track-iterations", "6", "--export-resolution", "24", "--resolution", "40"],
     "example_preprocess.py": ["--resolution", "128"],
+    "example_rig.py": ["--iterations", "10", "--resolution", "32", "--export-resolution", "32"],
 }
 
 

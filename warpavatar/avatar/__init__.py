@@ -19,7 +19,8 @@ from .prior_choice import fit_prior
 from .warm_start import warm_start_geometry, warm_start_blendshapes
 from .render import render_frame, normal_image
 from .trainer import build_avatar, make_optimizers, latest_checkpoint, Trainer, load_run
-from .export import extract_face_mesh, export_run, face_grid
+from .export import export_run
+from .surface import extract_face_mesh, face_grid
 from .evaluate import FACE_REGIONS, EVAL_SEED, face_region_mask, contact_region_mask, pressed_region_mask, evaluate_run, frame_mesh_metrics, vertex_error_mm, headline, HEADLINE_KEYS, TEMPLATE_PAIRS, format_against_template
 
 __all__ = [

@@ -13,9 +13,10 @@
                                 (inferno colour map, 0 .. the run's max over frames; the hand grey)
     video.mp4                   render | normals | contact heat map per frame ('mp4v', atomic)
     export.json                 grid, mesh sizes, heat-map scale, timings
+    avatar.glb / .usd / .usdz   with ``formats``: the rigged, animated avatar (docs/rig.md)
+    rig/rig.json, rig/posed.png the rig's round trip against the per-frame meshes; a picture
 
-Surfaces: the SDF is negative inside; skimage's default ``gradient_direction = "descent"``
-then winds the faces outward (positive volume).
+The meshes come from :mod:`warpavatar.avatar.surface`.
 """
 
 from __future__ import annotations
@@ -28,64 +29,9 @@ import numpy as np
 import torch
 
 from ..errors import UserError
+from .surface import extract_face_mesh
 
-__all__ = ["extract_face_mesh", "export_run", "face_grid"]
-
-
-def face_grid(head_vertices: torch.Tensor, resolution: int, *, padding: float = 0.15):
-    """(grid points [nx, ny, nz, 3] m, origin [3], spacing float m) over a padded bounding box
-    of ``head_vertices`` [V, 3] with ``resolution`` cells along its longest side."""
-    v = head_vertices.detach().double().cpu()
-    lo, hi = v.min(0).values, v.max(0).values
-    pad = padding * (hi - lo).max()
-    lo, hi = lo - pad, hi + pad
-    spacing = float((hi - lo).max()) / int(resolution)
-    counts = [int(np.ceil(float(hi[i] - lo[i]) / spacing)) + 1 for i in range(3)]
-    axes = [lo[i] + spacing * torch.arange(counts[i], dtype=torch.float64) for i in range(3)]
-    grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1)
-    return grid.float(), lo.numpy(), spacing
-
-
-def extract_face_mesh(avatar, frame_state, resolution: int, *, keep_largest: bool = True):
-    """Marching cubes of the deformed SDF of one frame. Returns (vertices [V, 3] m float32,
-    faces [F, 3] int64, info dict). Raises RuntimeError when the SDF has no zero crossing."""
-    from skimage.measure import marching_cubes
-
-    grid, origin, spacing = face_grid(frame_state.head_vertices[0], resolution)
-    shape = grid.shape[:3]
-    dev = frame_state.head_vertices.device
-    pts = grid.reshape(1, -1, 3).to(dev)
-    with torch.no_grad():
-        # intersect with the rendering's bounding sphere: the field is unconstrained outside it
-        # (no ray samples there), and stray negative values far off would close onto the grid's
-        # walls; only points inside the sphere need the (costly) network evaluation
-        sphere = (pts[0] - frame_state.center[0]).norm(dim=-1) - frame_state.radius[0]
-        sdf = sphere.clone()
-        inside = sphere < 0
-        if bool(inside.any()):
-            sdf[inside] = torch.maximum(avatar.deformed_sdf(pts[:, inside], frame_state)[0], sphere[inside])
-        sdf = sdf.reshape(shape).cpu().numpy()
-    if not (sdf.min() < 0.0 < sdf.max()):
-        raise RuntimeError(f"export: the deformed SDF has no zero crossing on the grid (range {sdf.min():.4f}..{sdf.max():.4f} m)")
-    # one layer of "outside" around the grid: a surface reaching the grid's walls is closed there
-    sdf = np.pad(sdf, 1, mode="constant", constant_values=spacing)
-    origin = origin - spacing
-    verts, faces, _, _ = marching_cubes(sdf, level=0.0, spacing=(spacing,) * 3, gradient_direction="descent")
-    verts = verts + origin[None]
-    faces = faces.astype(np.int64)
-    components = 1
-    if keep_largest and len(faces):
-        import trimesh
-
-        mesh = trimesh.Trimesh(verts, faces, process=True)
-        parts = mesh.split(only_watertight=False)
-        components = len(parts)
-        if components > 1:
-            mesh = max(parts, key=lambda m: len(m.faces))
-        verts, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces, dtype=np.int64)
-    info = {"grid_shape": list(shape), "spacing_mm": spacing * 1000.0, "origin": origin.tolist(),
-            "components": components, "vertices": int(len(verts)), "faces": int(len(faces))}
-    return verts.astype(np.float32), faces, info
+__all__ = ["export_run", "RIG_FORMATS"]
 
 
 def _contact_magnitude_mm(avatar, state, verts: np.ndarray) -> np.ndarray:
@@ -99,10 +45,15 @@ def _contact_magnitude_mm(avatar, state, verts: np.ndarray) -> np.ndarray:
     return (torch.cat(out).cpu().numpy() * 1000.0) if out else np.zeros(0)
 
 
+RIG_FORMATS = ("glb", "usd", "usdz")
+
+
 def export_run(run, *, resolution: int = 96, frames=None, device: str = "cpu", out=None, video: bool = True,
-               progress: bool = True, force: bool = False) -> dict:
+               progress: bool = True, force: bool = False, formats=(), fps: float | None = None) -> dict:
     """Export a fit run (see the module docstring). ``frames``: frame indices or names (None: all).
     ``force``: export a model file that another run wrote (:mod:`warpavatar.avatar.provenance`).
+    ``formats``: also the rigged avatar (:mod:`warpavatar.avatar.rig`) in these of
+    :data:`RIG_FORMATS`, animated at ``fps`` (default: the sequence's, else 25).
     Returns the export.json content (with "files")."""
     from ..fileio import write_json, write_mesh_ply, write_png
     from ..fileio import write_video
@@ -113,6 +64,14 @@ def export_run(run, *, resolution: int = 96, frames=None, device: str = "cpu", o
 
     if resolution < 8 or resolution > 1024:
         raise UserError(f"--resolution: expected 8..1024 cells, got {resolution}")
+    if fps is not None and not (np.isfinite(fps) and fps > 0):
+        raise UserError(f"--fps: expected a positive frame rate, got {fps}")
+    formats = list(dict.fromkeys(formats or ()))
+    unknown = [f for f in formats if f not in RIG_FORMATS]
+    if unknown:
+        raise UserError(f"--format: expected {', '.join(RIG_FORMATS)}, got {unknown[0]!r}")
+    if formats:  # the file libraries, before minutes of marching cubes
+        _require_rig_libraries(formats)
     avatar, data, info = load_run(run, device=device, force=force)
     out = pathlib.Path(out) if out is not None else pathlib.Path(run) / "export"
     indices = _select_frames(frames, data.names)
@@ -157,12 +116,82 @@ def export_run(run, *, resolution: int = 96, frames=None, device: str = "cpu", o
         if video and video_frames:
             write_video(out / "video.mp4", video_frames, fps=8)
             files.append("video.mp4")
+        rig_summary = None
+        if formats:
+            rate = fps if fps is not None else _sequence_fps(info.get("sequence"))
+            rig_summary = _export_rig(avatar, data, indices, meshes, out, formats, resolution=resolution, fps=float(rate),
+                                      progress=progress)
+            files += rig_summary["files"]
     summary = {
         "format": "warpavatar.export", "run": str(run), "checkpoint": info["checkpoint"], "iteration": info["iteration"],
         "resolution": int(resolution), "frames": per_frame, "contact_heat_max_mm": vmax,
         "seconds": time.perf_counter() - t0, "files": files,
     }  # fmt: skip
+    if rig_summary is not None:
+        summary["rig"] = {k: v for k, v in rig_summary.items() if k != "files"}
     write_json(out / "export.json", summary)
+    return summary
+
+
+def _sequence_fps(sequence) -> float:
+    """The frame rate the fitted sequence records (a preprocessed video's), else 25."""
+    from ..fileio import read_json
+
+    try:
+        fps = read_json(pathlib.Path(sequence) / "sequence.json").get("meta", {}).get("fps")
+    except (OSError, UserError, TypeError, AttributeError):
+        return 25.0
+    return float(fps) if isinstance(fps, (int, float)) and np.isfinite(fps) and fps > 0 else 25.0
+
+
+def _require_rig_libraries(formats) -> None:
+    try:
+        if "glb" in formats:
+            import pygltflib  # noqa: F401
+        if {"usd", "usdz"} & set(formats):
+            import pxr.UsdSkel  # noqa: F401
+    except ImportError as exc:
+        raise UserError(f"--format: the rig's file libraries are missing ({exc.name}); `make` installs them, by hand: "
+                        "pip install pygltflib usd-core") from None
+
+
+def _export_rig(avatar, data, indices, meshes, out, formats, *, resolution: int, fps: float, progress: bool) -> dict:
+    """The rig of the exported frames as files, its round trip against their meshes and a picture."""
+    from ..fileio import write_json, write_png
+    from ..viz import heat_picture, hstack_images
+    from .rig import pose_rig, rig_face_mask, rig_from_run, rig_round_trip
+    from .rig_files import write_glb, write_usd
+
+    t0 = time.perf_counter()
+    report = (lambda k, n: print(f"\rrig {k}/{n} frames sampled", end="", file=sys.stderr, flush=True)) if progress else None
+    rig, info = rig_from_run(avatar, data, resolution=resolution, fps=fps, frames=indices, progress=report)
+    if progress:
+        print(file=sys.stderr)
+    face = rig_face_mask(rig, avatar.head_model, info.pop("template"))
+    trips = [rig_round_trip(rig, k, meshes[i][0], meshes[i][1], mask=face) for k, i in enumerate(indices)]
+    files = []
+    for fmt in formats:
+        name = f"avatar.{fmt}"
+        (write_glb if fmt == "glb" else write_usd)(rig, out / name)
+        files.append(name)
+    # a picture: the first frame as fitted, and the same frame with an expression and jaw of its own
+    first = rig.frame(0)
+    novel = dict(first)
+    novel["expression"] = np.asarray(first["expression"]).copy()
+    novel["expression"][: min(3, len(novel["expression"]))] += np.array([2.0, -1.5, 1.5])[: min(3, len(novel["expression"]))]
+    novel["pose"] = np.asarray(first["pose"]).copy()
+    novel["pose"][6] += 0.25  # jaw open (FLAME layout: joint 2)
+    camera = data.cameras[indices[0]]
+    big = camera.resized(256)
+    pics = [heat_picture(pose_rig(rig, **p), rig.faces, rig.colors, None, None, big) for p in (first, novel)]
+    write_png(out / "rig" / "posed.png", hstack_images(pics))
+    files.append("rig/posed.png")
+    summary = {"files": files, "vertices": int(len(rig.vertices)), "face_vertices": int(face.sum()), "joints": rig.joint_names,
+               "morph_targets": {"expression": len(rig.expression_shapes), "pose": len(rig.pose_shapes), "contact": len(rig.contact_shapes)},
+               "fps": fps, "round_trip": trips, "round_trip_mean_mm": float(np.mean([r["mean_mm"] for r in trips])),
+               "round_trip_max_mm": float(np.max([r["max_mm"] for r in trips])), "seconds": time.perf_counter() - t0, **info}
+    write_json(out / "rig" / "rig.json", summary)
+    files.append("rig/rig.json")
     return summary
 
 

@@ -1,4 +1,4 @@
-"""``python -m warpavatar.bench ops|sim|fit [--device cpu|cuda] [--quick] [--only NAME ...]``
+"""``python -m warpavatar.bench ops|sim|fit|preprocess [--device cpu|cuda] [--quick] [--only NAME ...]``
 
 Prints one table: per op and size, the median time and throughput of the warpavatar op and of
 the reference it replaces, measured in the same run, and their ratio (reference / ours).
@@ -13,7 +13,8 @@ import sys
 from .common import BenchRow
 
 # benchmark modules in warpavatar/bench/, each with cases(device, quick) -> list[BenchRow]
-SUITES = {"ops": ["ops_sdf", "ops_lbs", "ops_raycast", "ops_contact"], "sim": ["sim_tissue"], "fit": ["fit_step"]}
+SUITES = {"ops": ["ops_sdf", "ops_lbs", "ops_raycast", "ops_contact"], "sim": ["sim_tissue"], "fit": ["fit_step"],
+          "preprocess": ["preprocess_stages"]}
 
 
 def format_table(rows: list[BenchRow], device: str) -> str:

@@ -7,7 +7,7 @@ library lazily. User mistakes raise :class:`warpavatar.errors.UserError`.
 """
 
 # registration order is the order in `warpavatar --help`
-COMMAND_MODULES = ["prior", "synth", "preprocess", "track", "avatar"]
+COMMAND_MODULES = ["prior", "synth", "preprocess", "track", "avatar", "animate"]
 
 
 def finite_float(text: str) -> float:

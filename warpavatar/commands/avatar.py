@@ -42,6 +42,10 @@ def register(subparsers) -> None:
     p.add_argument("--frames", nargs="*", default=None, help="frame indices or names (default: all)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch/Warp device")
     p.add_argument("--no-video", action="store_true", help="skip video.mp4")
+    p.add_argument("--format", dest="formats", action="append", choices=["glb", "usd", "usdz"], default=None,
+                   help="also write the rigged avatar (skinning, expression / pose / contact blend shapes, the fit as an animation) "
+                   "as export/avatar.FORMAT; repeat for several (docs/rig.md)")
+    p.add_argument("--fps", type=finite_float, default=None, help="the rig animation's frame rate (default: the sequence's, else 25)")
     _force_arg(p)
     p.set_defaults(func=_cmd_export)
 
@@ -158,8 +162,13 @@ def _cmd_fit(args: argparse.Namespace) -> None:
 def _cmd_export(args: argparse.Namespace) -> None:
     from ..avatar.export import export_run
 
-    s = export_run(args.run, resolution=args.resolution, frames=args.frames, device=args.device, video=not args.no_video, force=args.force)
+    s = export_run(args.run, resolution=args.resolution, frames=args.frames, device=args.device, video=not args.no_video, force=args.force,
+                   formats=args.formats or (), fps=args.fps)
     print(f"wrote {args.run}/export: {len(s['frames'])} frames, " + ", ".join(s["files"]) + f" ({s['seconds']:.1f} s)")
+    if "rig" in s:
+        r = s["rig"]
+        print(f"rig: {r['vertices']} vertices, {sum(r['morph_targets'].values())} morph targets; posed with each frame's parameters it lies "
+              f"{r['round_trip_mean_mm']:.3f} mm (mean; max {r['round_trip_max_mm']:.2f} mm) from that frame's mesh on the face")
 
 
 def _cmd_eval(args: argparse.Namespace) -> None:
