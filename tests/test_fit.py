@@ -392,18 +392,31 @@ def test_eval_matches_mesh_metrics_and_report_pictures(seq_dir, exported):
         assert got[k] == pytest.approx(ref[k], rel=1e-9, abs=1e-9), k
     mean_cd = np.mean([f["face"]["chamfer_mm"] for f in m["frames"]])
     assert m["mean"]["chamfer_mm"] == pytest.approx(mean_cd)
-    # contact region: gt vertices within 2 cm of the gt hand, brute force
+    # contact region: gt vertices of any region within 2 cm of the gt hand, brute force
     gh = torch.as_tensor(gt.hand_vertices[t], dtype=torch.float32)
-    brute = (torch.cdist(gv.double(), gh.double()).min(1).values < 0.02) & fmask
-    assert torch.equal(contact_region_mask(gv, gh) & fmask, brute)
+    brute = torch.cdist(gv.double(), gh.double()).min(1).values < 0.02
+    assert torch.equal(contact_region_mask(gv, gh), brute)
     assert m["frames"][t]["contact_region_vertices"] == int(brute.sum())
     # pressed region: gt vertices within 1 cm of one the gt contact field moves by > 1 mm, brute force
     moved = torch.as_tensor(gt.contact[t], dtype=torch.float64).norm(dim=-1) > 1e-3
     assert 0 < int(moved.sum()) < int(brute.sum())  # the synthetic press moves a few of the contact region's vertices
-    brute_p = (torch.cdist(gv.double(), gv.double()[moved]).min(1).values <= 0.01) & fmask
-    assert torch.equal(pressed_region_mask(gv, torch.as_tensor(gt.contact[t], dtype=torch.float32)) & fmask, brute_p)
+    brute_p = torch.cdist(gv.double(), gv.double()[moved]).min(1).values <= 0.01
+    assert torch.equal(pressed_region_mask(gv, torch.as_tensor(gt.contact[t], dtype=torch.float32)), brute_p)
     assert m["frames"][t]["pressed_region_vertices"] == int(brute_p.sum())
     assert m["frames"][0]["pressed_region"] is None  # the hovering frame presses nothing
+    assert "moves no vertex" in m["frames"][0]["unmeasured"]["pressed_region"] and "moves no vertex" in (out / "report.md").read_text()
+    # rigid alignment: the recorded motion applied to the exported mesh gives the aligned metrics
+    from scipy.spatial.transform import Rotation
+
+    al = m["frames"][t]["aligned"]
+    R = Rotation.from_rotvec(np.radians(al["alignment"]["axis_angle_deg"])).as_matrix()
+    va = (np.asarray(pm.vertices, dtype=np.float64) @ R.T + np.array(al["alignment"]["translation_mm"]) / 1000.0).astype(np.float32)
+    ref_a = mesh_metrics(torch.as_tensor(va), torch.as_tensor(pm.faces, dtype=torch.long), gv, torch.as_tensor(gt.face_faces, dtype=torch.long),
+                         samples=3000, region_gt=fmask, generator=torch.Generator().manual_seed(EVAL_SEED + t))
+    assert al["face"]["chamfer_mm"] == pytest.approx(ref_a["chamfer_mm"], rel=1e-3)
+    assert al["face"]["chamfer_mm"] <= got["chamfer_mm"] + 0.05 and al["alignment"]["icp"]["pairs"] > 100
+    assert m["mean"]["aligned_chamfer_mm"] == pytest.approx(np.mean([f["aligned"]["face"]["chamfer_mm"] for f in m["frames"]]))
+    assert m["mean"]["template_aligned_chamfer_mm"] is not None
     assert m["mean"]["pressed_chamfer_mm"] == pytest.approx(np.mean([f["pressed_region"]["chamfer_mm"] for f in m["frames"][1:]]))
     assert m["frames"][t]["penetration"]["max_depth_mm"] >= 0.0
     # surface penetration (the implicit surface at the hand vertices) against the exported mesh of

@@ -150,3 +150,27 @@ def test_metrics_errors():
         mesh_metrics(v, f, v, f, distance="nope")
     with pytest.raises(ValueError, match="region_gt"):
         mesh_metrics(v, f, v, f, region_gt=torch.ones(3, dtype=torch.bool))
+
+
+def test_rigid_icp_undoes_a_known_motion_and_ignores_what_the_mask_leaves_out():
+    from scipy.spatial.transform import Rotation
+
+    from warpavatar.models.procedural_head import build_procedural_head
+    from warpavatar.ops.metrics import rigid_icp
+
+    head = build_procedural_head()
+    v, f = head.v_template.double(), head.faces.long()
+    R0 = Rotation.from_rotvec(np.radians([2.0, -3.0, 1.5])).as_matrix()
+    t0 = np.array([0.008, -0.012, 0.015])
+    moved = torch.as_tensor(v.numpy() @ R0.T + t0)
+    R, t, info = rigid_icp(moved, v, f)
+    # the inverse motion: R R0 = I, R t0 + t = 0
+    assert np.abs(R @ R0 - np.eye(3)).max() < 1e-4 and np.abs(R @ t0 + t).max() < 1e-5, info
+    assert info["rms_mm"] < 0.05 < info["rms_before_mm"]
+    # a bump on the back of the head, outside the mask, leaves the alignment alone
+    bumped = moved.clone()
+    back = v[:, 2] < float(v[:, 2].quantile(0.2))
+    bumped[back] += torch.tensor([0.0, 0.0, -0.02], dtype=torch.float64)
+    front_faces = ~back[f].any(1)
+    Rm, tm, _ = rigid_icp(bumped, v, f, face_mask=front_faces)
+    assert np.abs(Rm @ R0 - np.eye(3)).max() < 1e-3 and np.abs(Rm @ t0 + tm).max() < 1e-4

@@ -11,10 +11,12 @@ Per frame (and the mean over frames), written to ``metrics.json`` and ``report.m
   marching-cubes surface closes them arbitrarily. The restriction follows mesh_metrics'
   ``region_gt``: gt samples on region faces, pred samples whose closest gt face is a region face.
   Chamfer [mm], F-score at 5 and 10 mm [%], normal consistency [%].
-* **contact region**: the same, restricted to the gt face vertices within ``contact_radius``
-  (2 cm) of that frame's ground-truth hand mesh (``None`` for a frame where no vertex is that
-  close; the mean skips such frames).
-* **pressed region**: the same, restricted to the gt face vertices within ``PRESSED_MARGIN``
+* **contact region**: the same, restricted to the gt head vertices within ``contact_radius``
+  (2 cm) of that frame's ground-truth hand mesh, in *any* region of the head (a chin rest
+  touches the neck, a hand may hold an ear: the contact region follows the hand, not the face
+  region). ``None`` for a frame where fewer than ``MIN_REGION_VERTICES`` vertices are that
+  close, with the reason in ``frames[i].unmeasured`` and the report; the mean skips such frames.
+* **pressed region**: the same, restricted to the gt head vertices within ``PRESSED_MARGIN``
   (1 cm) of a vertex that the frame's ground-truth contact field moves by more than
   ``PRESSED_THRESHOLD`` (1 mm) (``None`` where the field moves none). Why beside the contact
   region: most of the skin within 2 cm of a hand is skin the hand does not move, so there a
@@ -38,6 +40,13 @@ Per frame (and the mean over frames), written to ``metrics.json`` and ``report.m
   inside, white on the skin, clipped at ±``ERROR_HEAT_MM``; grey outside the face region) with the
   gt hand, through the frame's camera at ``ERROR_PICTURE_SIZE`` px. Where the CD says how far off,
   the picture says where and which way.
+* **rigid alignment**: every metric above (face, contact, pressed, vertex error) also after
+  aligning the reconstruction rigidly to the gt face region (point-to-plane ICP,
+  :func:`warpavatar.ops.metrics.rigid_icp`, pairs on gt face-region triangles only), as face
+  benchmarks (NoW) align before they measure: a monocular fit's depth is free along the rays,
+  and the raw metrics are then dominated by one rigid offset. ``frames[i].aligned`` holds the
+  aligned metrics and the alignment (rotation [deg, axis-angle], translation [mm]); the posed
+  template gets its own alignment, so the two compare shape against shape.
 * **deformation**: the learned contact offsets B_N at the canonical head vertices (the head
   model's template + shape blend of the fit's shape), ``HeadAvatar.contact_offsets``, against
   (a) the PBD tissue simulator (:func:`warpavatar.prior.dataset.simulate_deformation`) re-run on that
@@ -237,6 +246,7 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
     (default: RUN). Returns the metrics."""
     from ..fileio import atomic_path, write_json, write_png
     from ..ops.contact import interpenetration
+    from ..ops.metrics import rigid_icp
     from ..interop import cpu_threads
     from .provenance import check_sequence
     from .trainer import load_run
@@ -266,6 +276,7 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
     head = copy.deepcopy(avatar.head_model).cpu()
     gt_faces = torch.as_tensor(np.asarray(gt.face_faces), dtype=torch.long)
     face_mask = face_region_mask(head, int(gt.face_vertices.shape[1]))
+    face_triangles = face_mask[gt_faces].all(1)  # the gt triangles the rigid alignment may pair with
     out = pathlib.Path(out) if out is not None else run
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -276,8 +287,8 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
             pv, pf = _load_ply(export_dir / "meshes" / f"face_{name}.ply")
             gv = torch.as_tensor(np.asarray(gt.face_vertices[t]), dtype=torch.float32)
             ghv = torch.as_tensor(np.asarray(gt.hand_vertices[t]), dtype=torch.float32)
-            region = contact_region_mask(gv, ghv) & face_mask
-            pressed = (pressed_region_mask(gv, torch.as_tensor(np.asarray(gt.contact[t]), dtype=torch.float32)) & face_mask
+            region = contact_region_mask(gv, ghv)
+            pressed = (pressed_region_mask(gv, torch.as_tensor(np.asarray(gt.contact[t]), dtype=torch.float32))
                        if gt.contact is not None else torch.zeros_like(face_mask))
 
             def region_metrics(v, f):
@@ -289,10 +300,25 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
                 return {"face": on(face_mask), "contact_region": on(region) if int(region.sum()) >= MIN_REGION_VERTICES else None,
                         "pressed_region": on(pressed) if int(pressed.sum()) >= MIN_REGION_VERTICES else None}
 
+            def aligned_metrics(v, f):
+                """region_metrics and vertex errors of mesh (v, f) after its rigid alignment to the gt face region."""
+                R, shift, icp = rigid_icp(torch.as_tensor(np.asarray(v), dtype=torch.float64), gv, gt_faces, face_mask=face_triangles)
+                va = (np.asarray(v, dtype=np.float64) @ R.T + shift).astype(np.float32)
+                e = vertex_error_mm(gv, va, f)
+                from scipy.spatial.transform import Rotation
+
+                rot = Rotation.from_matrix(R).as_rotvec()
+                return {**region_metrics(va, f), "vertex_error": {"face": _error_summary(e, face_mask), "contact_region": _error_summary(e, region)},
+                        "alignment": {"rotation_deg": float(np.degrees(np.linalg.norm(rot))), "axis_angle_deg": np.degrees(rot).tolist(),
+                                      "translation_mm": (shift * 1000.0).tolist(), "translation_norm_mm": float(np.linalg.norm(shift) * 1000.0),
+                                      "icp": icp}}
+
             entry = {"frame": name, **region_metrics(pv, pf), "contact_region_vertices": int(region.sum()),
-                     "pressed_region_vertices": int(pressed.sum())}
+                     "pressed_region_vertices": int(pressed.sum()),
+                     "unmeasured": _unmeasured(int(region.sum()), int(pressed.sum()), gt.contact is not None)}
             err = vertex_error_mm(gv, pv, pf)
             entry["vertex_error"] = {"face": _error_summary(err, face_mask), "contact_region": _error_summary(err, region)}
+            entry["aligned"] = aligned_metrics(pv, pf)
             colours = np.where(face_mask.numpy()[:, None], signed_heat_colors(err, ERROR_HEAT_MM), np.float32(0.8))
             hand_faces = None if data.hand_faces is None else data.hand_faces.numpy()
             picture = heat_picture(gv.numpy(), gt_faces.numpy(), colours, None if hand_faces is None else ghv.numpy(), hand_faces,
@@ -304,6 +330,7 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
                 tv = avatar.prepare(data.batch([t], device, images=False)).head_vertices[0].cpu()
             entry["template"] = region_metrics(tv, head.faces)
             entry["template"]["vertex_error"] = {"contact_region": _error_summary(vertex_error_mm(gv, tv, head.faces), region)}
+            entry["template"]["aligned"] = aligned_metrics(tv.numpy(), head.faces)
             hand_path = export_dir / "meshes" / f"hand_{name}.ply"
             if hand_path.exists():
                 hv, hf = _load_ply(hand_path)
@@ -341,6 +368,15 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
     mean["template_contact_vertex_rms_mm"] = _mean([f["template"]["vertex_error"]["contact_region"]["rms_mm"]
                                                     if f["template"]["vertex_error"]["contact_region"] else None for f in frames])
     mean["penetration_mean_mm"] = _mean([f["penetration"]["mean_depth_mm"] if f["penetration"] else None for f in frames])
+    for prefix, pick in (("aligned_", lambda f: f["aligned"]), ("template_aligned_", lambda f: f["template"]["aligned"])):
+        mean[prefix + "chamfer_mm"] = _mean([pick(f)["face"]["chamfer_mm"] for f in frames])
+        mean[prefix + "fscore@5"] = _mean([pick(f)["face"]["fscore@5"] for f in frames])
+        for key, region in (("contact_chamfer_mm", "contact_region"), ("pressed_chamfer_mm", "pressed_region")):
+            mean[prefix + key] = _mean([pick(f)[region]["chamfer_mm"] if pick(f)[region] else None for f in frames])
+        mean[prefix + "contact_vertex_rms_mm"] = _mean([pick(f)["vertex_error"]["contact_region"]["rms_mm"]
+                                                        if pick(f)["vertex_error"]["contact_region"] else None for f in frames])
+        mean[prefix + "translation_mm"] = _mean([pick(f)["alignment"]["translation_norm_mm"] for f in frames])
+        mean[prefix + "rotation_deg"] = _mean([pick(f)["alignment"]["rotation_deg"] for f in frames])
     if deformation is not None:
         mean["deformation_vs_sim_rms_mm"] = deformation["vs_sim"]["near"]["rms_mm"] if "vs_sim" in deformation else None
         mean["deformation_vs_gt_rms_mm"] = deformation["vs_gt"]["near"]["rms_mm"] if "vs_gt" in deformation else None
@@ -359,6 +395,19 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
     return metrics
 
 
+def _unmeasured(contact_vertices: int, pressed_vertices: int, has_contact_field: bool) -> dict:
+    """Why a region's metrics are missing in a frame ({} where both are measured)."""
+    out = {}
+    if contact_vertices < MIN_REGION_VERTICES:
+        out["contact_region"] = (f"{contact_vertices} ground-truth vertices within {CONTACT_RADIUS * 100:.0f} cm of the hand "
+                                 f"(fewer than {MIN_REGION_VERTICES}): the hand does not touch")
+    if not has_contact_field:
+        out["pressed_region"] = "the sequence has no ground-truth contact field"
+    elif pressed_vertices < MIN_REGION_VERTICES:
+        out["pressed_region"] = f"the ground-truth contact field moves no vertex by more than {PRESSED_THRESHOLD * 1000:.0f} mm"
+    return out
+
+
 def _fmt(x, nd=2):
     return "–" if x is None else f"{x:.{nd}f}"
 
@@ -373,6 +422,10 @@ TEMPLATE_PAIRS = (
     ("contact_chamfer_mm", "template_contact_chamfer_mm", "contact CD [mm]"),
     ("pressed_chamfer_mm", "template_pressed_chamfer_mm", "pressed CD [mm]"),
     ("contact_vertex_rms_mm", "template_contact_vertex_rms_mm", "contact vertex RMS [mm]"),
+    ("aligned_chamfer_mm", "template_aligned_chamfer_mm", "aligned CD [mm]"),
+    ("aligned_contact_chamfer_mm", "template_aligned_contact_chamfer_mm", "aligned contact CD [mm]"),
+    ("aligned_pressed_chamfer_mm", "template_aligned_pressed_chamfer_mm", "aligned pressed CD [mm]"),
+    ("aligned_contact_vertex_rms_mm", "template_aligned_contact_vertex_rms_mm", "aligned contact vertex RMS [mm]"),
 )
 
 
@@ -415,12 +468,18 @@ def _report(metrics: dict, run: pathlib.Path, out: pathlib.Path, export: dict) -
     lines += [f"| contact F5 [%] | {_fmt(m.get('contact_fscore@5'))} |", f"| contact NC [%] | {_fmt(m.get('contact_normal_consistency'))} |",
               f"| penetration mean [mm] | {_fmt(m.get('penetration_mean_mm'))} |", ""]
     if m.get("template_chamfer_mm") is not None:
-        lines += ["Template baseline (the posed head model at the fit's parameters: no learned geometry, no dent): "
-                  f"CD {_fmt(m['template_chamfer_mm'])} mm, contact CD {_fmt(m.get('template_contact_chamfer_mm'))} mm, "
-                  f"pressed CD {_fmt(m.get('template_pressed_chamfer_mm'))} mm, contact vertex RMS {_fmt(m.get('template_contact_vertex_rms_mm'))} mm.", ""]
+        lines += ["Against the template baseline (the posed head model at the fit's parameters: no learned geometry, no dent), "
+                  "raw and after each mesh's rigid alignment to the gt face region (ICP; mean alignment of the fit "
+                  f"{_fmt(m.get('aligned_translation_mm'))} mm, {_fmt(m.get('aligned_rotation_deg'))}°, of the template "
+                  f"{_fmt(m.get('template_aligned_translation_mm'))} mm, {_fmt(m.get('template_aligned_rotation_deg'))}°):", "",
+                  "```", format_against_template(m), "```", ""]
+    unmeasured = [(f["frame"], region, why) for f in metrics["frames"] for region, why in (f.get("unmeasured") or {}).items()]
+    if unmeasured:
+        lines += ["Not measured (–): " + "; ".join(f"frame {n}, {r.replace('_', ' ')}: {why}" for n, r, why in unmeasured) + ".", ""]
     lines += ["## Per frame", "", "| frame | CD | F5 | F10 | NC | contact CD | contact verts | pressed CD | pressed verts | pen. max | hand verts inside "
-              "| surface pen. max | inside the surface | vertex err. mean / RMS | contact vertex err. mean / RMS |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "| surface pen. max | inside the surface | vertex err. mean / RMS | contact vertex err. mean / RMS | aligned CD | aligned contact CD "
+              "| alignment [mm, °] |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for f in metrics["frames"]:
         c, p, q, sp = f["contact_region"], f["penetration"], f["pressed_region"], f["surface_penetration"]
         lines.append(f"| {f['frame']} | {_fmt(f['face']['chamfer_mm'])} | {_fmt(f['face']['fscore@5'])} | {_fmt(f['face']['fscore@10'])} | "
@@ -428,7 +487,10 @@ def _report(metrics: dict, run: pathlib.Path, out: pathlib.Path, export: dict) -
                      f"{_fmt(q['chamfer_mm'] if q else None)} | {f['pressed_region_vertices']} | "
                      f"{_fmt(p['max_depth_mm'] if p else None)} | {p['hand_vertices_inside'] if p else '–'} | "
                      f"{_fmt(sp['max_depth_mm'] if sp else None)} | {sp['hand_vertices_inside'] if sp else '–'} | "
-                     f"{_error_cell(f['vertex_error']['face'])} | {_error_cell(f['vertex_error']['contact_region'])} |")
+                     f"{_error_cell(f['vertex_error']['face'])} | {_error_cell(f['vertex_error']['contact_region'])} | "
+                     f"{_fmt(f['aligned']['face']['chamfer_mm'])} | "
+                     f"{_fmt(f['aligned']['contact_region']['chamfer_mm'] if f['aligned']['contact_region'] else None)} | "
+                     f"{_fmt(f['aligned']['alignment']['translation_norm_mm'], 1)}, {_fmt(f['aligned']['alignment']['rotation_deg'], 2)} |")
     d = metrics.get("deformation")
     if d:
         lines += ["", "## Learned contact deformation B_N", "",
@@ -458,10 +520,12 @@ def _report(metrics: dict, run: pathlib.Path, out: pathlib.Path, export: dict) -
         lines.append("")
     lines += ["## Definitions", "",
               f"Face region: gt vertices of the head model's regions {', '.join(FACE_REGIONS)} minus {', '.join(EXCLUDED_REGIONS)} (scalp / hair cap, ears, "
-              "neck stump and back of the head excluded). Contact region: face-region gt vertices within "
-              f"{CONTACT_RADIUS * 100:.0f} cm of the frame's gt hand. Pressed region: face-region gt vertices within "
+              "neck stump and back of the head excluded). Contact region: gt head vertices of any region (chin, neck and ears included) within "
+              f"{CONTACT_RADIUS * 100:.0f} cm of the frame's gt hand. Pressed region: gt head vertices within "
               f"{PRESSED_MARGIN * 100:.0f} cm of a vertex that the frame's gt contact field moves by more than {PRESSED_THRESHOLD * 1000:.0f} mm. Metrics by `warpavatar.ops.metrics.mesh_metrics` "
               f"({metrics['settings']['samples']} samples per mesh, point-to-surface). Penetration: tracked hand vertices inside "
               "the reconstructed face (winding number) and their depth. B_N errors over vertices where the reference moves "
-              f"> {MOVING_THRESHOLD * 1000:.1f} mm in some frame or within {CONTACT_RADIUS * 100:.0f} cm of the hand.", ""]
+              f"> {MOVING_THRESHOLD * 1000:.1f} mm in some frame or within {CONTACT_RADIUS * 100:.0f} cm of the hand. Aligned: the same "
+              "metrics after the mesh's rigid alignment to the gt face region (point-to-plane ICP on face-region triangles, pairs beyond 3x "
+              "their median distance dropped).", ""]
     return "\n".join(lines)

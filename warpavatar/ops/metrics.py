@@ -26,11 +26,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from ..interop import WarpMesh, init_warp, to_warp, torch_stream, warp_device
 
-__all__ = ["mesh_metrics", "nearest_points", "closest_points_on_mesh"]
+__all__ = ["mesh_metrics", "nearest_points", "closest_points_on_mesh", "rigid_icp"]
 
 
 def nearest_points(queries: torch.Tensor, points: torch.Tensor, *, cell_size: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -115,6 +116,61 @@ def closest_points_on_mesh(points: torch.Tensor, vertices: torch.Tensor, faces: 
     if device.type == "cuda":
         torch.cuda.current_stream(device).synchronize()
     return distance, face, closest
+
+
+def rigid_icp(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor, *, face_mask: torch.Tensor | None = None,
+              iterations: int = 60, tolerance: float = 1e-7, reject: float = 3.0) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The rigid motion (R [3, 3], t [3], float64) that best moves ``points`` [N, 3] onto the
+    surface (``vertices``, ``faces``): point-to-plane ICP (Chen & Medioni), the closest surface
+    point of each point and its triangle's normal as its partner, the linearised least-squares
+    motion each iteration (applied as an exact rotation), until the motion changes less than
+    ``tolerance`` [m at 1 m] or after ``iterations``. Point-to-plane converges in a handful of
+    iterations where point-to-point creeps along sliding surfaces.
+
+    ``face_mask`` [F] bool: only pairs whose closest triangle is one of these count (the face
+    region, so that the neck stump or the back of the head cannot pull the alignment); pairs
+    farther than ``reject`` × their median distance are dropped each iteration (a dent, or a
+    surface the other mesh lacks). Returns (R, t, info {"iterations", "rms_mm" before and
+    after over the kept pairs, "pairs"}); the aligned points are ``points @ R.T + t``."""
+    _check_points(points, "points")
+    src = points.detach().double().cpu()
+    fv = vertices.detach().double().cpu().numpy()[faces.cpu().numpy()]
+    normals = np.cross(fv[:, 1] - fv[:, 0], fv[:, 2] - fv[:, 0])
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
+    R, t = np.eye(3), np.zeros(3)
+    first_rms, last_rms, pairs, it = None, None, 0, 0
+    for it in range(1, int(iterations) + 1):
+        moved = src.numpy() @ R.T + t
+        dist, face, closest = closest_points_on_mesh(torch.as_tensor(moved, dtype=torch.float32), vertices, faces)
+        d, face, closest = dist.double().numpy(), face.numpy(), closest.double().numpy()
+        keep = np.ones(len(d), bool) if face_mask is None else face_mask.cpu().numpy()[face]
+        if keep.sum() < 3:
+            break
+        keep &= d <= reject * max(float(np.median(d[keep])), 1e-6)
+        if keep.sum() < 3:
+            break
+        rms = float(np.sqrt((d[keep] ** 2).mean()))
+        first_rms = rms if first_rms is None else first_rms
+        last_rms, pairs = rms, int(keep.sum())
+        a, b, n = moved[keep], closest[keep], normals[face[keep]]
+        # minimise Σ ((a + ω × a + δ − b) · n)² over the small rotation ω and shift δ (about the
+        # pairs' centroid, which keeps the 6 x 6 system well conditioned)
+        c = a.mean(0)
+        A = np.concatenate([np.cross(a - c, n), n], axis=1)
+        rhs = -((a - b) * n).sum(1)
+        x = np.linalg.lstsq(A, rhs, rcond=None)[0]
+        omega, delta = x[:3], x[3:]
+        angle = float(np.linalg.norm(omega))
+        k = omega / angle if angle > 0 else np.zeros(3)
+        K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+        dR = np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)
+        dt = c + delta - dR @ c
+        R, t = dR @ R, dR @ t + dt
+        if np.abs(dR - np.eye(3)).max() + np.abs(dt).max() < tolerance:
+            break
+    info = {"iterations": it, "rms_before_mm": None if first_rms is None else first_rms * 1000.0,
+            "rms_mm": None if last_rms is None else last_rms * 1000.0, "pairs": pairs}
+    return R, t, info
 
 
 def mesh_metrics(
