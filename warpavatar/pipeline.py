@@ -76,7 +76,7 @@ def fit_sequence(sequence_path, out, config, *, tracked=None, gt_params: bool = 
     from .tracking.tracker import hand_side_of
 
     head, hand = build_models(hand_side_of(seq))
-    data = frame_data_from_params(seq, params, head, hand)
+    data = frame_data_from_params(seq, params, head, hand, depth=config.depth)
     trainer = Trainer(data, config, out, sequence_path=None if sequence_path is None else pathlib.Path(sequence_path).resolve(), head=head,
                       resume=resume, tracked_path=tracked_file, force=force)
     trainer.fit(resume=resume)

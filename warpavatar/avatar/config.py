@@ -25,12 +25,13 @@ _POSITIVE_INTS = (
 )
 _NON_NEGATIVE_INTS = ("geometry_frequencies", "deformer_frequencies", "render_frequencies", "hand_frequencies",
                       "contact_frequencies", "secant_steps")
-_POSITIVE_FLOATS = ("softplus_beta", "bound_margin", "bound_scale", "mask_alpha", "learning_rate")
+_POSITIVE_FLOATS = ("softplus_beta", "bound_margin", "bound_scale", "mask_alpha", "learning_rate", "depth_scale")
 _NON_NEGATIVE_FLOATS = (
     "rgb_weight", "mask_weight", "lbs_weight", "lambda_expression", "lambda_pose", "lambda_skinning",
     "lambda_contact_basis", "lbs_jitter", "contact_weight", "contact_margin", "reg_weight", "reg_margin",
-    "attach_weight", "coefficient_prior_weight", "eikonal_weight",
+    "attach_weight", "coefficient_prior_weight", "eikonal_weight", "depth_weight",
 )
+DEPTH_MODES = ("none", "sensor", "estimate")
 
 
 @dataclass
@@ -80,6 +81,12 @@ class AvatarConfig:
     rgb_weight: float = 1.0  # L1 colour loss on pixels whose predicted and true labels agree
     mask_weight: float = 2.0  # face-mask BCE (hand pixels skipped)
     mask_alpha: float = 50.0  # sharpness of the soft mask sigmoid(-alpha * sdf_normalised) (IDR)
+    # L_depth: the camera z of the rendered face points against the frame's depth map (docs/fit.md,
+    # "Depth"): "sensor" metric depth as it is, "estimate" a monocular estimate aligned per frame
+    # by scale and shift (least squares on the step's rays), "none" off
+    depth_mode: str = "none"
+    depth_weight: float = 1.0  # weight of L_depth = mean Huber(Δz / depth_scale)
+    depth_scale: float = 0.005  # [m] where L_depth's Huber turns from quadratic to linear
     lbs_weight: float = 1.0  # weight of the whole head-model supervision term L_lbs
     lambda_expression: float = 1000.0  # L_lbs: expression blendshapes E vs exprdirs
     lambda_pose: float = 1000.0  # L_lbs: pose correctives P vs posedirs
@@ -143,6 +150,8 @@ class AvatarConfig:
         for name in _NON_NEGATIVE_FLOATS:
             if not getattr(self, name) >= 0:
                 bad(name, "a number >= 0")
+        if self.depth_mode not in DEPTH_MODES:
+            bad("depth_mode", f"one of {', '.join(DEPTH_MODES)}")
         for name in ("init_radius", "contact_learning_rate"):
             if getattr(self, name) is not None and not getattr(self, name) > 0:
                 bad(name, "None or a number > 0")

@@ -37,7 +37,8 @@ class FrameBatch:
     the model's); shape [B, n_s] or None; translation [B, 3] m or None; scale [B] or None.
     hand_vertices [B, V_h, 3] tracked hand mesh in world space [m], or None (no hand).
     image [B, H, W, 3] float RGB in [0, 1]; face_mask, hand_mask [B, H, W] bool: needed for
-    the losses only (None for plain rendering).
+    the losses only (None for plain rendering); depth [B, H, W] float, 0 where unknown: the
+    depth map L_depth compares with (metric z [m], or a monocular estimate), or None.
     """
 
     frame_index: torch.Tensor
@@ -51,6 +52,7 @@ class FrameBatch:
     image: torch.Tensor | None = None
     face_mask: torch.Tensor | None = None
     hand_mask: torch.Tensor | None = None
+    depth: torch.Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -89,7 +91,7 @@ class FrameBatch:
         if self.hand_vertices is not None and (self.hand_vertices.ndim != 3 or self.hand_vertices.shape[0] != B):
             raise ValueError(f"hand_vertices: expected shape [{B}, V_h, 3], got {list(self.hand_vertices.shape)}")
         H, W = self.cameras[0].height, self.cameras[0].width
-        for name in ("face_mask", "hand_mask"):
+        for name in ("face_mask", "hand_mask", "depth"):
             m = getattr(self, name)
             if m is not None and tuple(m.shape) != (B, H, W):
                 raise ValueError(f"{name}: expected shape [{B}, {H}, {W}], got {list(m.shape)}")

@@ -85,6 +85,11 @@ class FitConfig:
     # The contact group keeps its rate, so the regulariser can still pull a dent back late.
     main_lr_final: float = 0.05
     params_source: str = "estimate"  # where the per-frame parameters came from: tracked / estimate / ground_truth
+    # L_depth's depth maps (docs/fit.md, "Depth"): "sensor" (the sequence's metric depth/: a depth
+    # camera, or the ground truth of a synthetic sequence), "estimate" (depth_estimate/, aligned per
+    # frame by scale and shift) or "none". Why: the rays leave the head's depth free; the raw
+    # metrics of a monocular fit are dominated by a rigid offset along them (docs/eval.md)
+    depth: str = "none"
     progress: bool = True  # draw a progress bar on stderr
     avatar_overrides: dict = field(default_factory=dict)  # AvatarConfig fields to override (e.g. rays_per_frame)
 
@@ -118,6 +123,9 @@ class FitConfig:
 
         base = AvatarConfig.tiny if self.preset == "tiny" else AvatarConfig.full
         overrides = dict(self.avatar_overrides)
+        if self.depth not in ("none", "sensor", "estimate"):
+            raise UserError(f"--depth: expected sensor, estimate or none, got {self.depth!r}")
+        overrides.setdefault("depth_mode", self.depth)
         if not self.contact_loss:
             overrides["contact_weight"] = 0.0
         if not self.contact_net:

@@ -29,7 +29,9 @@ class FrameData:
     head model's convention (scale about the origin, then translation); hand_vertices [T, Vh, 3]
     world m (or None), hand_faces [Fh, 3], hand_canonical [Vh, 3] (the hand model's rest mesh);
     cameras: T PinholeCameras; images [T, H, W, 3] float in [0, 1]; face_masks / hand_masks
-    [T, H, W] bool (or None when loaded from a run without images); names: T frame stems.
+    [T, H, W] bool (or None when loaded from a run without images); names: T frame stems;
+    depth [T, H, W] float32 (0: unknown) the map L_depth compares with, or None (taken from the
+    sequence for each fit, not kept in frames.npz).
     """
 
     pose: torch.Tensor
@@ -46,6 +48,7 @@ class FrameData:
     images: torch.Tensor | None = None
     face_masks: torch.Tensor | None = None
     hand_masks: torch.Tensor | None = None
+    depth: torch.Tensor | None = None
 
     @property
     def frame_count(self) -> int:
@@ -62,6 +65,7 @@ class FrameData:
             kw["image"] = self.images[idx].to(device)
             kw["face_mask"] = self.face_masks[idx].to(device)
             kw["hand_mask"] = None if self.hand_masks is None else self.hand_masks[idx].to(device)
+            kw["depth"] = None if self.depth is None else self.depth[idx].to(device)
         return FrameBatch(
             frame_index=idx.to(device), cameras=[c.to(device=device) for c in cams], pose=self.pose[idx].to(device),
             expression=self.expression[idx].to(device), shape=self.shape[idx].to(device),
@@ -142,8 +146,10 @@ def build_models(hand_side: str = "right"):
     return build_procedural_head(), build_procedural_hand(side=hand_side)
 
 
-def frame_data_from_params(sequence, params: dict, head, hand) -> FrameData:
-    """Convert a params dict (scales about the root joint) into the avatar's per-frame inputs."""
+def frame_data_from_params(sequence, params: dict, head, hand, *, depth: str = "none") -> FrameData:
+    """Convert a params dict (scales about the root joint) into the avatar's per-frame inputs.
+    ``depth``: which of the sequence's depth maps L_depth reads: "sensor" (``depth/``, metric),
+    "estimate" (``depth_estimate/``) or "none"."""
     from ..tracking.tracker import pose_models
 
     T = sequence.frame_count
@@ -160,6 +166,15 @@ def frame_data_from_params(sequence, params: dict, head, hand) -> FrameData:
         hshape = torch.as_tensor(np.asarray(params["hand"]["shape"]), dtype=torch.float32)[: hand.shape_count]
         hand_rest = hand(shape=hshape[None], skinning="torch").vertices[0].float()
     imgs = torch.from_numpy(np.ascontiguousarray(sequence.images)).float() / 255.0
+    maps = None
+    if depth != "none":
+        source = {"sensor": sequence.depth, "estimate": sequence.depth_estimate}.get(depth, "unknown")
+        if isinstance(source, str):
+            raise UserError(f"--depth: expected sensor, estimate or none, got {depth!r}")
+        if source is None:
+            folder = "depth/" if depth == "sensor" else "depth_estimate/"
+            raise UserError(f"--depth {depth}: the sequence has no {folder} maps (sequence.json files.{folder[:-1]})")
+        maps = torch.from_numpy(np.nan_to_num(np.asarray(source, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0))
     from ..tracking.tracker import hand_side_of
 
     return FrameData(
@@ -170,6 +185,7 @@ def frame_data_from_params(sequence, params: dict, head, hand) -> FrameData:
         cameras=list(sequence.cameras), names=list(sequence.frame_names), hand_side=hand_side_of(sequence),
         images=imgs, face_masks=torch.from_numpy(np.asarray(sequence.face_masks, dtype=bool)),
         hand_masks=None if sequence.hand_masks is None else torch.from_numpy(np.asarray(sequence.hand_masks, dtype=bool)),
+        depth=maps,
     )  # fmt: skip
 
 

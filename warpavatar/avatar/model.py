@@ -457,6 +457,9 @@ class HeadAvatar(nn.Module):
         if cfg.coefficient_prior_weight > 0 and self.prior_sigma is not None:
             terms["coef"] = self.coefficient_prior(state)
 
+        if cfg.depth_mode != "none" and fr.depth is not None:
+            terms["depth"] = self._depth_term(out, state, rays, gt_face)
+
         # eikonal on uniform canonical samples and the canonical face points
         terms["eikonal"] = self._eikonal_term(out["canonical"], generator=generator)
 
@@ -464,8 +467,43 @@ class HeadAvatar(nn.Module):
             cfg.rgb_weight * terms["rgb"] + cfg.mask_weight * terms["mask"] + cfg.lbs_weight * terms["lbs"]
             + cfg.contact_weight * terms["contact"] + cfg.reg_weight * terms["reg"] + cfg.eikonal_weight * terms["eikonal"]
             + cfg.attach_weight * terms.get("attach", 0.0) + cfg.coefficient_prior_weight * terms.get("coef", 0.0)
+            + cfg.depth_weight * terms.get("depth", 0.0)
         )  # fmt: skip
         return terms
+
+    def _depth_term(self, out: dict, state: FrameState, rays: RayBatch, gt_face: torch.Tensor) -> torch.Tensor:
+        """L_depth: mean Huber((z − d) / depth_scale) over rays that hit the face where the image
+        says face and the map has a depth; z the camera z of the rendered face point
+        (differentiable through the implicit surface point), d the map's depth ("sensor") or the
+        estimate aligned to z per frame by least squares over those rays ("estimate": a monocular
+        estimate is right only up to scale and shift; the alignment is a constant of the step)."""
+        from ..camera import stack_cameras
+
+        cfg = self.config
+        fr = state.frame
+        target = gather_pixels(fr.depth.float(), rays.pixels)
+        ok = out["face_hit"] & (out["label"] == LABEL_FACE) & gt_face & (target > 0) & torch.isfinite(target)
+        _, R, t = stack_cameras(fr.cameras, dtype=out["face_points"].dtype, device=out["face_points"].device)
+        z = torch.einsum("bj,brj->br", R[:, 2], out["face_points"]) + t[:, 2:3]
+        if cfg.depth_mode == "estimate":
+            aligned = torch.zeros_like(target)
+            keep = torch.zeros_like(ok)
+            for b in range(target.shape[0]):
+                m = ok[b]
+                if int(m.sum()) < 8:
+                    continue
+                e, zb = target[b, m], z[b, m].detach()
+                A = torch.stack([e, torch.ones_like(e)], dim=1)
+                sol = torch.linalg.lstsq(A, zb[:, None]).solution[:, 0]
+                if not bool(torch.isfinite(sol).all()) or float(e.std()) == 0.0:
+                    continue
+                aligned[b] = sol[0] * target[b] + sol[1]
+                keep[b] = m
+            target, ok = aligned, keep
+        if not bool(ok.any()):
+            return z.sum() * 0.0
+        r = (z - target)[ok] / cfg.depth_scale
+        return torch.nn.functional.huber_loss(r, torch.zeros_like(r), delta=1.0)
 
     def _lbs_terms(self, state: FrameState, *, generator=None):
         """L_lbs terms (dict of :func:`losses.lbs_loss`) at ``lbs_samples`` points near the posed

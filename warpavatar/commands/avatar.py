@@ -32,6 +32,10 @@ def register(subparsers) -> None:
                    help="the main learning rate's cosine decay ends at this fraction of it (default 0.05; 1: constant)")
     p.add_argument("--no-contact-gate", action="store_true",
                    help="let every frame deform (default: frames whose hand stays over 2 mm off the head get no contact deformation)")
+    p.add_argument("--depth", default="none", choices=["none", "sensor", "estimate"],
+                   help="depth supervision: the sequence's metric depth/ maps (sensor), its monocular depth_estimate/ aligned per frame "
+                   "by scale and shift (estimate), or none (default)")
+    p.add_argument("--depth-weight", type=finite_float, default=None, help="weight of the depth term (default 1)")
     _prior_args(p)
     _force_arg(p)
     p.set_defaults(func=_cmd_fit)
@@ -136,6 +140,11 @@ def _cmd_fit(args: argparse.Namespace) -> None:
         overrides["prior_contact_kind"] = args.prior_contact_kind
     if args.no_contact_gate:
         overrides["contact_gate"] = None
+    overrides["depth"] = args.depth
+    if args.depth_weight is not None:
+        if args.depth_weight < 0:
+            raise UserError(f"--depth-weight: expected a number >= 0, got {args.depth_weight}")
+        overrides["avatar_overrides"] = {"depth_weight": float(args.depth_weight)}
     if args.anchor_weight is not None:
         if args.anchor_weight < 0:
             raise UserError(f"--anchor-weight: expected >= 0, got {args.anchor_weight}")
