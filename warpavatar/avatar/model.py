@@ -474,9 +474,13 @@ class HeadAvatar(nn.Module):
     def _depth_term(self, out: dict, state: FrameState, rays: RayBatch, gt_face: torch.Tensor) -> torch.Tensor:
         """L_depth: mean Huber((z − d) / depth_scale) over rays that hit the face where the image
         says face and the map has a depth; z the camera z of the rendered face point
-        (differentiable through the implicit surface point), d the map's depth ("sensor") or the
-        estimate aligned to z per frame by least squares over those rays ("estimate": a monocular
-        estimate is right only up to scale and shift; the alignment is a constant of the step)."""
+        (differentiable through the implicit surface point), d the map's depth ("sensor") or,
+        for a monocular estimate e (right only up to scale and shift, affine in depth),
+        d = (e − t) / s with (s, t) the least-squares fit s z + t ≈ e of the detached z per frame
+        ("estimate"; a constant of the step). The fit runs from z to e, as the released code aligns
+        its prediction to the estimate: the other way round (e to z) its slope follows the current
+        z, and a z that does not yet correlate with e is pulled flat (measured: the demo's face
+        CD 25 mm). Frames with fewer than 8 rays, or whose slope is not positive, are skipped."""
         from ..camera import stack_cameras
 
         cfg = self.config
@@ -493,11 +497,13 @@ class HeadAvatar(nn.Module):
                 if int(m.sum()) < 8:
                     continue
                 e, zb = target[b, m], z[b, m].detach()
-                A = torch.stack([e, torch.ones_like(e)], dim=1)
-                sol = torch.linalg.lstsq(A, zb[:, None]).solution[:, 0]
-                if not bool(torch.isfinite(sol).all()) or float(e.std()) == 0.0:
+                if float(zb.std()) == 0.0:
                     continue
-                aligned[b] = sol[0] * target[b] + sol[1]
+                A = torch.stack([zb, torch.ones_like(zb)], dim=1)
+                sol = torch.linalg.lstsq(A, e[:, None]).solution[:, 0]
+                if not bool(torch.isfinite(sol).all()) or not float(sol[0]) > 0.0:
+                    continue
+                aligned[b] = (target[b] - sol[1]) / sol[0]
                 keep[b] = m
             target, ok = aligned, keep
         if not bool(ok.any()):
