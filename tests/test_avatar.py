@@ -576,40 +576,32 @@ def test_frozen_contact_offsets_pass_gradients_to_points_only():
     assert any(p.grad is not None and float(p.grad.abs().max()) > 0 for p in net.parameters())
 
 
-def test_depth_term_is_zero_on_its_own_render_and_the_estimate_ignores_scale_and_shift(head):
-    """L_depth against a depth map made of the avatar's own rendered face (zero), the same map
-    moved 5 cm back (sensor: large; estimate: still zero, a shift), and scaled and shifted
-    (estimate: zero); its gradient reaches the geometry."""
+def test_depth_term_is_zero_on_its_own_render_and_reaches_the_geometry(head):
+    """L_depth against a depth map made of the avatar's own rendered face (zero) and the same map
+    moved 5 cm back (large); its gradient reaches the geometry."""
     from warpavatar.camera import stack_cameras
 
     cam = _camera()
     frame = _frame(head, cam)
     rays = sample_rays(frame)
-    terms = {}
-    for mode in ("sensor", "estimate"):
-        torch.manual_seed(0)
-        av = HeadAvatar(head, AvatarConfig.tiny(depth_mode=mode, march_steps=32))
-        with torch.no_grad():
-            out = av.render_rays(frame, rays)
-            _, R, t = stack_cameras(frame.cameras)
-            z = torch.einsum("bj,brj->br", R[:, 2], out["face_points"]) + t[:, 2:3]
-            own = torch.zeros(1, cam.height * cam.width)
-            own[0, rays.pixels[0][out["face_hit"][0]]] = z[0][out["face_hit"][0]]
-            own = own.reshape(1, cam.height, cam.width)
-        assert int((own > 0).sum()) > 50
+    torch.manual_seed(0)
+    av = HeadAvatar(head, AvatarConfig.tiny(depth_mode="sensor", march_steps=32))
+    with torch.no_grad():
+        out = av.render_rays(frame, rays)
+        _, R, t = stack_cameras(frame.cameras)
+        z = torch.einsum("bj,brj->br", R[:, 2], out["face_points"]) + t[:, 2:3]
+        own = torch.zeros(1, cam.height * cam.width)
+        own[0, rays.pixels[0][out["face_hit"][0]]] = z[0][out["face_hit"][0]]
+        own = own.reshape(1, cam.height, cam.width)
+    assert int((own > 0).sum()) > 50
 
-        def term(depth_map):
-            frame.depth = depth_map
-            return av.losses(frame, rays, generator=torch.Generator().manual_seed(0))["depth"]
+    def term(depth_map):
+        frame.depth = depth_map
+        return av.losses(frame, rays, generator=torch.Generator().manual_seed(0))["depth"]
 
-        far = torch.where(own > 0, own + 0.05, own)
-        terms[mode] = {"own": float(term(own).detach()), "far": float(term(far).detach()),
-                       "affine": float(term(torch.where(own > 0, 2.5 * own + 0.3, own)).detach())}
-        if mode == "sensor":
-            loss = term(far)
-            loss.backward()
-            assert sum(float(p.grad.abs().sum()) for p in av.geometry.parameters() if p.grad is not None) > 0
+    assert float(term(own).detach()) < 1e-8
+    far = term(torch.where(own > 0, own + 0.05, own))
+    assert float(far.detach()) > 1.0  # 5 cm at a 5 mm Huber scale: ~9.5
+    far.backward()
+    assert sum(float(p.grad.abs().sum()) for p in av.geometry.parameters() if p.grad is not None) > 0
     frame.depth = None
-    s, e = terms["sensor"], terms["estimate"]
-    assert s["own"] < 1e-8 and s["far"] > 1.0 and s["affine"] > 1.0, s  # 5 cm at a 5 mm Huber scale: ~9.5
-    assert e["own"] < 1e-6 and e["far"] < 1e-6 and e["affine"] < 1e-6, e

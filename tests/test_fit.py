@@ -855,3 +855,32 @@ def test_against_template_table_names_the_lower():
     assert format_against_template({"chamfer_mm": 1.0}) == ""
     # equal at the printed precision reads "equal", not a lead the numbers do not show
     assert format_against_template({"chamfer_mm": 6.851, "template_chamfer_mm": 6.849}).splitlines()[1].split()[-1] == "equal"
+
+
+def test_a_depth_estimate_is_calibrated_once_against_the_posed_template(seq_dir):
+    """--depth estimate: an estimate that is any affine map of the posed template's own depth
+    comes back as that depth on the face-mask pixels (and 0 elsewhere); --depth sensor keeps the
+    metric maps; a sequence without the maps is one line."""
+    from warpavatar.avatar.frames import build_models, calibrated_depth_estimate, frame_data_from_params, resolve_params
+    from warpavatar.errors import UserError
+    from warpavatar.ops.raycast import render
+    from warpavatar.tracking.tracker import pose_models
+
+    seq = load_sequence(seq_dir)
+    head, hand = build_models("right")
+    params = resolve_params(seq, "estimate")
+    with torch.no_grad():
+        face, _ = pose_models(head, hand, params)
+        z = render([(face["vertices"].float(), head.faces)], list(seq.cameras)).depth
+    estimate = torch.where(z > 0, 2.5 * z + 0.3, torch.full_like(z, 5.0))  # a background value off the line
+    got = calibrated_depth_estimate(head, hand, seq, params, estimate)
+    mask = torch.from_numpy(np.asarray(seq.face_masks, dtype=bool))
+    face_px = mask & (z > 0)
+    assert int(face_px.sum()) > 30 and torch.all(got[~mask] == 0)
+    # the mask's pixels beyond the template's silhouette pull the fit a little off; on the template's own pixels within 1 mm
+    assert float((got[face_px] - z[face_px]).abs().median()) < 1e-3
+    data = frame_data_from_params(seq, params, head, hand, depth="sensor")
+    assert torch.equal(data.depth, torch.from_numpy(np.asarray(seq.depth, dtype=np.float32)))
+    bare = dataclasses.replace(seq, depth=None)
+    with pytest.raises(UserError, match="no depth/ maps"):
+        frame_data_from_params(bare, params, head, hand, depth="sensor")

@@ -81,9 +81,9 @@ class AvatarConfig:
     rgb_weight: float = 1.0  # L1 colour loss on pixels whose predicted and true labels agree
     mask_weight: float = 2.0  # face-mask BCE (hand pixels skipped)
     mask_alpha: float = 50.0  # sharpness of the soft mask sigmoid(-alpha * sdf_normalised) (IDR)
-    # L_depth: the camera z of the rendered face points against the frame's depth map (docs/fit.md,
-    # "Depth"): "sensor" metric depth as it is, "estimate" a monocular estimate aligned per frame
-    # by scale and shift (least squares on the step's rays), "none" off
+    # L_depth: the camera z of the rendered face points against the frame's metric depth map
+    # (docs/fit.md, "Depth"): "sensor" (depth as measured) or "estimate" (a monocular estimate
+    # calibrated once per frame against the posed template: avatar.frames), "none" off
     depth_mode: str = "none"
     depth_weight: float = 1.0  # weight of L_depth = mean Huber(Δz / depth_scale)
     depth_scale: float = 0.005  # [m] where L_depth's Huber turns from quadratic to linear

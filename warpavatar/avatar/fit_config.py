@@ -86,8 +86,8 @@ class FitConfig:
     main_lr_final: float = 0.05
     params_source: str = "estimate"  # where the per-frame parameters came from: tracked / estimate / ground_truth
     # L_depth's depth maps (docs/fit.md, "Depth"): "sensor" (the sequence's metric depth/: a depth
-    # camera, or the ground truth of a synthetic sequence), "estimate" (depth_estimate/, aligned per
-    # frame by scale and shift) or "none". Why: the rays leave the head's depth free; the raw
+    # camera, or the ground truth of a synthetic sequence), "estimate" (depth_estimate/, calibrated
+    # once per frame against the posed template) or "none". Why: the rays leave the head's depth free; the raw
     # metrics of a monocular fit are dominated by a rigid offset along them (docs/eval.md)
     depth: str = "none"
     progress: bool = True  # draw a progress bar on stderr

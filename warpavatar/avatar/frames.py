@@ -146,6 +146,37 @@ def build_models(hand_side: str = "right"):
     return build_procedural_head(), build_procedural_hand(side=hand_side)
 
 
+def calibrated_depth_estimate(head, hand, sequence, params: dict, estimate: torch.Tensor) -> torch.Tensor:
+    """A monocular depth estimate [T, H, W] (affine in depth, any scale and shift) made metric per
+    frame: (a_t, b_t) fitted once, by least squares over the face-mask pixels, so that
+    a_t·e + b_t matches the z-depth of the head model posed at the fit's parameters
+    (:func:`warpavatar.tracking.tracker.calibrate_depth_estimate`, as tracking calibrates it).
+    Pixels outside the face mask and frames with fewer than 10 usable pixels get 0 (no depth).
+
+    Why once, against the posed template, and not per step against the avatar's own render: a
+    fit of the estimate to the current surface follows that surface (a surface that does not yet
+    correlate with the estimate is pulled flat: the demo's face CD went to 25 mm), and the
+    inverse fit amplifies (its slope tends to 0); the template correlates with the true depth
+    from the start. What the estimate cannot give, the absolute depth, stays the tracker's."""
+    from types import SimpleNamespace
+
+    from ..ops.raycast import render
+    from ..tracking.tracker import calibrate_depth_estimate, pose_models
+
+    with torch.no_grad():
+        face, _ = pose_models(head, hand, params, skinning="torch")
+        rendered = render([(face["vertices"].float(), head.faces)], list(sequence.cameras))
+    masks = torch.from_numpy(np.asarray(sequence.face_masks, dtype=bool))
+    out = torch.zeros_like(estimate)
+    for t in range(estimate.shape[0]):
+        usable = masks[t] & (estimate[t] > 0)
+        one_frame = SimpleNamespace(depth=rendered.depth[t : t + 1], mask=rendered.mask[t : t + 1])
+        ab = calibrate_depth_estimate(one_frame, estimate[t : t + 1], usable[None])
+        if ab is not None:
+            out[t] = torch.where(usable, ab[0, 0] * estimate[t] + ab[0, 1], torch.zeros_like(estimate[t]))
+    return out
+
+
 def frame_data_from_params(sequence, params: dict, head, hand, *, depth: str = "none") -> FrameData:
     """Convert a params dict (scales about the root joint) into the avatar's per-frame inputs.
     ``depth``: which of the sequence's depth maps L_depth reads: "sensor" (``depth/``, metric),
@@ -175,6 +206,8 @@ def frame_data_from_params(sequence, params: dict, head, hand, *, depth: str = "
             folder = "depth/" if depth == "sensor" else "depth_estimate/"
             raise UserError(f"--depth {depth}: the sequence has no {folder} maps (sequence.json files.{folder[:-1]})")
         maps = torch.from_numpy(np.nan_to_num(np.asarray(source, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0))
+        if depth == "estimate":
+            maps = calibrated_depth_estimate(head, hand, sequence, params, maps)
     from ..tracking.tracker import hand_side_of
 
     return FrameData(

@@ -474,13 +474,9 @@ class HeadAvatar(nn.Module):
     def _depth_term(self, out: dict, state: FrameState, rays: RayBatch, gt_face: torch.Tensor) -> torch.Tensor:
         """L_depth: mean Huber((z − d) / depth_scale) over rays that hit the face where the image
         says face and the map has a depth; z the camera z of the rendered face point
-        (differentiable through the implicit surface point), d the map's depth ("sensor") or,
-        for a monocular estimate e (right only up to scale and shift, affine in depth),
-        d = (e − t) / s with (s, t) the least-squares fit s z + t ≈ e of the detached z per frame
-        ("estimate"; a constant of the step). The fit runs from z to e, as the released code aligns
-        its prediction to the estimate: the other way round (e to z) its slope follows the current
-        z, and a z that does not yet correlate with e is pulled flat (measured: the demo's face
-        CD 25 mm). Frames with fewer than 8 rays, or whose slope is not positive, are skipped."""
+        (differentiable through the implicit surface point), d the frame's metric depth map
+        (sensor depth, or a monocular estimate calibrated once per frame by
+        :func:`~warpavatar.avatar.frames.calibrated_depth_estimate`)."""
         from ..camera import stack_cameras
 
         cfg = self.config
@@ -489,23 +485,6 @@ class HeadAvatar(nn.Module):
         ok = out["face_hit"] & (out["label"] == LABEL_FACE) & gt_face & (target > 0) & torch.isfinite(target)
         _, R, t = stack_cameras(fr.cameras, dtype=out["face_points"].dtype, device=out["face_points"].device)
         z = torch.einsum("bj,brj->br", R[:, 2], out["face_points"]) + t[:, 2:3]
-        if cfg.depth_mode == "estimate":
-            aligned = torch.zeros_like(target)
-            keep = torch.zeros_like(ok)
-            for b in range(target.shape[0]):
-                m = ok[b]
-                if int(m.sum()) < 8:
-                    continue
-                e, zb = target[b, m], z[b, m].detach()
-                if float(zb.std()) == 0.0:
-                    continue
-                A = torch.stack([zb, torch.ones_like(zb)], dim=1)
-                sol = torch.linalg.lstsq(A, e[:, None]).solution[:, 0]
-                if not bool(torch.isfinite(sol).all()) or not float(sol[0]) > 0.0:
-                    continue
-                aligned[b] = (target[b] - sol[1]) / sol[0]
-                keep[b] = m
-            target, ok = aligned, keep
         if not bool(ok.any()):
             return z.sum() * 0.0
         r = (z - target)[ok] / cfg.depth_scale

@@ -33,8 +33,8 @@ def register(subparsers) -> None:
     p.add_argument("--no-contact-gate", action="store_true",
                    help="let every frame deform (default: frames whose hand stays over 2 mm off the head get no contact deformation)")
     p.add_argument("--depth", default="none", choices=["none", "sensor", "estimate"],
-                   help="depth supervision: the sequence's metric depth/ maps (sensor), its monocular depth_estimate/ aligned per frame "
-                   "by scale and shift (estimate), or none (default)")
+                   help="depth supervision: the sequence's metric depth/ maps (sensor), its monocular depth_estimate/ calibrated per "
+                   "frame against the posed template (estimate), or none (default)")
     p.add_argument("--depth-weight", type=finite_float, default=None, help="weight of the depth term (default 1)")
     _prior_args(p)
     _force_arg(p)
