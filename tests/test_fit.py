@@ -857,10 +857,11 @@ def test_against_template_table_names_the_lower():
     assert format_against_template({"chamfer_mm": 6.851, "template_chamfer_mm": 6.849}).splitlines()[1].split()[-1] == "equal"
 
 
-def test_a_depth_estimate_is_calibrated_once_against_the_posed_template(seq_dir):
+def test_depth_maps_of_the_fit_estimate_calibrated_and_sensor_placing_head_and_hand(seq_dir):
     """--depth estimate: an estimate that is any affine map of the posed template's own depth
     comes back as that depth on the face-mask pixels (and 0 elsewhere); --depth sensor keeps the
-    metric maps; a sequence without the maps is one line."""
+    metric maps and moves head and hand together along the rays until the template meets them;
+    a sequence without the maps is one line."""
     from warpavatar.avatar.frames import build_models, calibrated_depth_estimate, frame_data_from_params, resolve_params
     from warpavatar.errors import UserError
     from warpavatar.ops.raycast import render
@@ -881,6 +882,26 @@ def test_a_depth_estimate_is_calibrated_once_against_the_posed_template(seq_dir)
     assert float((got[face_px] - z[face_px]).abs().median()) < 1e-3
     data = frame_data_from_params(seq, params, head, hand, depth="sensor")
     assert torch.equal(data.depth, torch.from_numpy(np.asarray(seq.depth, dtype=np.float32)))
+    # sensor depth places head and hand together: the moved template meets the maps on the face pixels
+    from warpavatar.avatar.frames import placed_by_sensor_depth
+
+    # the estimates of this sequence are noise-free: move head and hand 2 cm back, as tracking might
+    off = {part: {k: (np.array(v, dtype=np.float64) if np.ndim(v) else v) for k, v in params[part].items()} for part in ("face", "hand")}
+    for part in ("face", "hand"):
+        off[part]["translation"][:, 2] += 0.02
+    moved, shift = placed_by_sensor_depth(head, hand, seq, off, data.depth)
+    assert np.all(np.abs(np.abs(shift) - 0.02) < 0.004), shift  # camera z: the synthetic camera looks along world -z
+    with torch.no_grad():
+        face, hand1 = pose_models(head, hand, off)
+        face2, hand2 = pose_models(head, hand, moved)
+        z2 = render([(face2["vertices"].float(), head.faces)], list(seq.cameras)).depth
+    both = mask & (z2 > 0) & (data.depth > 0)
+    for t in range(seq.frame_count):
+        assert float((data.depth[t][both[t]] - z2[t][both[t]]).median().abs()) < 1e-3, t
+    # the hand moved with the head: the same displacement for every vertex of both
+    d_face = (face2["vertices"] - face["vertices"]).double()
+    d_hand = (hand2["vertices"] - hand1["vertices"]).double()
+    assert torch.allclose(d_face, d_face[:, :1].expand_as(d_face), atol=1e-5) and torch.allclose(d_hand, d_face[:, :1].expand_as(d_hand), atol=1e-5)
     bare = dataclasses.replace(seq, depth=None)
     with pytest.raises(UserError, match="no depth/ maps"):
         frame_data_from_params(bare, params, head, hand, depth="sensor")

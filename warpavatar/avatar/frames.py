@@ -31,7 +31,8 @@ class FrameData:
     cameras: T PinholeCameras; images [T, H, W, 3] float in [0, 1]; face_masks / hand_masks
     [T, H, W] bool (or None when loaded from a run without images); names: T frame stems;
     depth [T, H, W] float32 (0: unknown) the map L_depth compares with, or None (taken from the
-    sequence for each fit, not kept in frames.npz).
+    sequence for each fit, not kept in frames.npz); depth_shift [T] m: how far sensor depth moved
+    each frame's head and hand along the rays (:func:`placed_by_sensor_depth`), or None.
     """
 
     pose: torch.Tensor
@@ -49,6 +50,7 @@ class FrameData:
     face_masks: torch.Tensor | None = None
     hand_masks: torch.Tensor | None = None
     depth: torch.Tensor | None = None
+    depth_shift: torch.Tensor | None = None
 
     @property
     def frame_count(self) -> int:
@@ -146,6 +148,52 @@ def build_models(hand_side: str = "right"):
     return build_procedural_head(), build_procedural_hand(side=hand_side)
 
 
+def _posed_template_render(head, hand, sequence, params: dict):
+    """The head model posed at ``params``, ray-cast alone through the sequence's cameras (RenderResult)."""
+    from ..ops.raycast import render
+    from ..tracking.tracker import pose_models
+
+    with torch.no_grad():
+        face, _ = pose_models(head, hand, params, skinning="torch")
+        return render([(face["vertices"].float(), head.faces)], list(sequence.cameras))
+
+
+def placed_by_sensor_depth(head, hand, sequence, params: dict, depth: torch.Tensor, *, min_pixels: int = 10,
+                           passes: int = 3) -> tuple[dict, np.ndarray]:
+    """``params`` with the head and the hand of each frame moved together along the viewing ray
+    of the head's centre so that the posed head model's depth matches the metric ``depth`` maps
+    [T, H, W] on the face-mask pixels (the median of their difference), and the move of each frame
+    [T] (m, + away from the camera; 0 where fewer than ``min_pixels`` pixels have both).
+
+    Why: tracking places the head from 2-D evidence, and its depth along the rays is off by
+    centimetres (8-16 mm on the demo); L_depth then moves the learned face to the measured depth
+    but not the tracked hand, which, left where tracking put it relative to the old head, cuts
+    into the moved face (measured on the demo: aligned contact CD 1.18 -> 2.33 mm). Moving both
+    keeps the tracked hand-face relation, which is what tracking measures well. The pixels the
+    head covers change as it moves, so the move is measured again up to ``passes`` times."""
+    from ..tracking.tracker import pose_models
+
+    masks = torch.from_numpy(np.asarray(sequence.face_masks, dtype=bool))
+    out = {part: {k: np.array(v, dtype=np.float64, copy=True) if np.ndim(v) else v for k, v in params[part].items()} for part in ("face", "hand")}
+    shift = np.zeros(sequence.frame_count)
+    for _ in range(int(passes)):
+        rendered = _posed_template_render(head, hand, sequence, out)
+        with torch.no_grad():
+            face, _ = pose_models(head, hand, out, skinning="torch")
+        for t, cam in enumerate(sequence.cameras):
+            both = masks[t] & rendered.mask[t] & (depth[t] > 0)
+            if int(both.sum()) < min_pixels:
+                continue
+            dz = float((depth[t][both] - rendered.depth[t][both]).median())
+            R, tc = cam.R.double().numpy(), cam.t.double().numpy()
+            ray = R @ face["vertices"][t].double().mean(0).numpy() + tc  # the head's centre in the camera frame
+            move = R.T @ (dz * ray / ray[2])  # world displacement whose camera z is dz, along that ray
+            out["face"]["translation"][t] += move
+            out["hand"]["translation"][t] += move
+            shift[t] += dz
+    return out, shift
+
+
 def calibrated_depth_estimate(head, hand, sequence, params: dict, estimate: torch.Tensor) -> torch.Tensor:
     """A monocular depth estimate [T, H, W] (affine in depth, any scale and shift) made metric per
     frame: (a_t, b_t) fitted once, by least squares over the face-mask pixels, so that
@@ -160,12 +208,9 @@ def calibrated_depth_estimate(head, hand, sequence, params: dict, estimate: torc
     from the start. What the estimate cannot give, the absolute depth, stays the tracker's."""
     from types import SimpleNamespace
 
-    from ..ops.raycast import render
-    from ..tracking.tracker import calibrate_depth_estimate, pose_models
+    from ..tracking.tracker import calibrate_depth_estimate
 
-    with torch.no_grad():
-        face, _ = pose_models(head, hand, params, skinning="torch")
-        rendered = render([(face["vertices"].float(), head.faces)], list(sequence.cameras))
+    rendered = _posed_template_render(head, hand, sequence, params)
     masks = torch.from_numpy(np.asarray(sequence.face_masks, dtype=bool))
     out = torch.zeros_like(estimate)
     for t in range(estimate.shape[0]):
@@ -183,6 +228,19 @@ def frame_data_from_params(sequence, params: dict, head, hand, *, depth: str = "
     "estimate" (``depth_estimate/``) or "none"."""
     from ..tracking.tracker import pose_models
 
+    maps, depth_shift = None, None
+    if depth != "none":
+        source = {"sensor": sequence.depth, "estimate": sequence.depth_estimate}.get(depth, "unknown")
+        if isinstance(source, str):
+            raise UserError(f"--depth: expected sensor, estimate or none, got {depth!r}")
+        if source is None:
+            folder = "depth/" if depth == "sensor" else "depth_estimate/"
+            raise UserError(f"--depth {depth}: the sequence has no {folder} maps (sequence.json files.{folder[:-1]})")
+        maps = torch.from_numpy(np.nan_to_num(np.asarray(source, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0))
+        if depth == "estimate":
+            maps = calibrated_depth_estimate(head, hand, sequence, params, maps)
+        else:
+            params, depth_shift = placed_by_sensor_depth(head, hand, sequence, params, maps)
     T = sequence.frame_count
     f = params["face"]
     shape = torch.as_tensor(np.asarray(f["shape"]), dtype=torch.float32)[: head.shape_count]
@@ -197,17 +255,6 @@ def frame_data_from_params(sequence, params: dict, head, hand, *, depth: str = "
         hshape = torch.as_tensor(np.asarray(params["hand"]["shape"]), dtype=torch.float32)[: hand.shape_count]
         hand_rest = hand(shape=hshape[None], skinning="torch").vertices[0].float()
     imgs = torch.from_numpy(np.ascontiguousarray(sequence.images)).float() / 255.0
-    maps = None
-    if depth != "none":
-        source = {"sensor": sequence.depth, "estimate": sequence.depth_estimate}.get(depth, "unknown")
-        if isinstance(source, str):
-            raise UserError(f"--depth: expected sensor, estimate or none, got {depth!r}")
-        if source is None:
-            folder = "depth/" if depth == "sensor" else "depth_estimate/"
-            raise UserError(f"--depth {depth}: the sequence has no {folder} maps (sequence.json files.{folder[:-1]})")
-        maps = torch.from_numpy(np.nan_to_num(np.asarray(source, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0))
-        if depth == "estimate":
-            maps = calibrated_depth_estimate(head, hand, sequence, params, maps)
     from ..tracking.tracker import hand_side_of
 
     return FrameData(
@@ -218,7 +265,7 @@ def frame_data_from_params(sequence, params: dict, head, hand, *, depth: str = "
         cameras=list(sequence.cameras), names=list(sequence.frame_names), hand_side=hand_side_of(sequence),
         images=imgs, face_masks=torch.from_numpy(np.asarray(sequence.face_masks, dtype=bool)),
         hand_masks=None if sequence.hand_masks is None else torch.from_numpy(np.asarray(sequence.hand_masks, dtype=bool)),
-        depth=maps,
+        depth=maps, depth_shift=None if depth_shift is None else torch.as_tensor(depth_shift, dtype=torch.float32),
     )  # fmt: skip
 
 

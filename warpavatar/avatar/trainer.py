@@ -296,6 +296,8 @@ class Trainer:
             "frame_count": self.data.frame_count, "frame_names": list(self.data.names),
             "validation_frame": self.validation_frame, "prior": self.avatar.prior_info, "geometry_warmup": self.geometry_warmup_info,
             "contact_gate": [int(g) for g in self.avatar.contact.frame_gate.tolist()],
+            # how far sensor depth moved each frame's head and hand along the rays before the fit (None: not moved)
+            "depth_shift_mm": None if self.data.depth_shift is None else [round(float(x) * 1000.0, 3) for x in self.data.depth_shift],
         })  # fmt: skip
 
     def write_validation_image(self) -> pathlib.Path:
