@@ -27,7 +27,6 @@ of the deformed SDF) is measured by :func:`rig_round_trip` and written beside th
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np

@@ -223,8 +223,7 @@ def read_glb(path) -> Rig:
         names = list(gltf.meshes[0].extras["targetNames"])
         shapes = np.stack([_accessor(gltf, blob, t['POSITION'] if isinstance(t, dict) else t.POSITION) for t in prim.targets]).astype(np.float64) if prim.targets else np.zeros((0, len(vertices), 3))
         E = int(meta["expression_count"])
-        F = 9 * (J - 1)
-        K = len(names) - E - F
+        F = 9 * (J - 1)  # pose correctives; the rest of the targets are contact shapes
         joint_expression = _accessor(gltf, blob, int(meta["joint_expression_accessor"])).astype(np.float64).reshape(E, J, 3)
         frame_names = list(meta["frame_names"])
         T = len(frame_names)
