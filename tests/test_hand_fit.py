@@ -217,7 +217,10 @@ def test_the_model_depth_estimate_is_the_models_render_inside_the_masks():
 
 
 def test_sensor_depth_is_read_by_name_or_order_and_bad_maps_are_refused(tmp_path):
-    from warpavatar.data.frame_depth import read_sensor_depth
+    from warpavatar.data.frame_depth import read_depth_png, sensor_depth_files
+
+    def read_sensor_depth(folder, names, indices, size_wh):
+        return [read_depth_png(f, size_wh) for f in sensor_depth_files(folder, names, indices)]
 
     ramp = (np.arange(48 * 64, dtype=np.uint16).reshape(48, 64) % 4000 + 300)
     named = tmp_path / "named"

@@ -30,44 +30,43 @@ import torch
 
 from ..errors import UserError
 
-__all__ = ["read_sensor_depth", "posed_vertices", "order_hand_in_front", "model_depth_estimate", "FRONT_QUANTILE"]
+__all__ = ["sensor_depth_files", "read_depth_png", "posed_vertices", "order_hand_in_front", "model_depth_estimate", "FRONT_QUANTILE"]
 
 FRONT_QUANTILE = 0.9  # the fraction of hand-over-face pixels at which the hand must be in front
 
 
-def read_sensor_depth(folder, names: list, indices: list, size_wh) -> list[np.ndarray]:
-    """Full-frame depth maps [H, W] float32 in metres (0: no measurement) for the selected
-    frames: the PNG whose stem is the frame's name if every frame has one, else the folder's
-    sorted PNGs indexed by the frames' input indices. Maps of another size are resized to the
-    frames' (nearest neighbour); their aspect ratio must match within 2 %."""
-    import cv2
-
+def sensor_depth_files(folder, names: list, indices: list) -> list[pathlib.Path]:
+    """The depth PNG of each selected frame: the one whose stem is the frame's name if every
+    frame has one, else the folder's sorted PNGs indexed by the frames' input indices."""
     folder = pathlib.Path(folder)
     if not folder.is_dir():
         raise UserError(f"--depth: {folder} is not a folder of 16-bit PNG depth maps")
     files = sorted(f for f in folder.iterdir() if f.suffix.lower() == ".png")
     by_stem = {f.stem: f for f in files}
     if all(n in by_stem for n in names):
-        chosen = [by_stem[n] for n in names]
-    elif files and max(indices) < len(files):
-        chosen = [files[i] for i in indices]
-    else:
-        raise UserError(f"--depth: {folder} holds {len(files)} PNG files; expected one per input frame "
-                        f"(named like the frames, e.g. {names[0]}.png, or at least {max(indices) + 1} in order)")
+        return [by_stem[n] for n in names]
+    if files and max(indices) < len(files):
+        return [files[i] for i in indices]
+    raise UserError(f"--depth: {folder} holds {len(files)} PNG files; expected one per input frame "
+                    f"(named like the frames, e.g. {names[0]}.png, or at least {max(indices) + 1} in order)")
+
+
+def read_depth_png(path, size_wh) -> np.ndarray:
+    """One sensor depth map as [H, W] float32 metres (0: no measurement) at the frames' size
+    ``size_wh`` (resized nearest-neighbour; the aspect ratio must match within 2 %)."""
+    import cv2
+
     W, H = size_wh
-    out = []
-    for f in chosen:
-        raw = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-        if raw is None or raw.dtype != np.uint16 or raw.ndim != 2:
-            what = "unreadable" if raw is None else f"{raw.dtype} with {1 if raw.ndim == 2 else raw.shape[2]} channel(s)"
-            raise UserError(f"{f}: expected a single-channel 16-bit PNG of depth in millimetres, got {what}")
-        h, w = raw.shape
-        if abs(w / h - W / H) > 0.02 * (W / H):
-            raise UserError(f"{f}: depth map is {w}x{h}, the frames {W}x{H}: the aspect ratios differ")
-        if (w, h) != (W, H):
-            raw = cv2.resize(raw, (W, H), interpolation=cv2.INTER_NEAREST)
-        out.append(raw.astype(np.float32) / 1000.0)
-    return out
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.dtype != np.uint16 or raw.ndim != 2:
+        what = "unreadable" if raw is None else f"{raw.dtype} with {1 if raw.ndim == 2 else raw.shape[2]} channel(s)"
+        raise UserError(f"{path}: expected a single-channel 16-bit PNG of depth in millimetres, got {what}")
+    h, w = raw.shape
+    if abs(w / h - W / H) > 0.02 * (W / H):
+        raise UserError(f"{path}: depth map is {w}x{h}, the frames {W}x{H}: the aspect ratios differ")
+    if (w, h) != (W, H):
+        raw = cv2.resize(raw, (W, H), interpolation=cv2.INTER_NEAREST)
+    return raw.astype(np.float32) / 1000.0
 
 
 def posed_vertices(model, params: dict, *, expression: bool) -> torch.Tensor:

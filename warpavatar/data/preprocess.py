@@ -201,7 +201,7 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
 
     ``resolution``: side of the square frames [px]; ``focal`` [px] / ``fov`` [deg]: the camera's
     horizontal focal length or field of view, when known; ``crop_scale``: the crop's side over the
-    face landmarks' extent; ``depth_dir``: sensor depth maps (:func:`~warpavatar.data.frame_depth.read_sensor_depth`).
+    face landmarks' extent; ``depth_dir``: sensor depth maps (:func:`~warpavatar.data.frame_depth.sensor_depth_files`).
     Returns ``out``."""
     from ..camera import PinholeCamera
     from ..models.procedural_hand import build_procedural_hand
@@ -209,7 +209,7 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
     from ..progress import ProgressBar
     from .detect import LandmarkDetector
     from .face_fit import fit_head_to_landmarks
-    from .frame_depth import model_depth_estimate, order_hand_in_front, read_sensor_depth
+    from .frame_depth import model_depth_estimate, order_hand_in_front, read_depth_png, sensor_depth_files
     from .hand_fit import fill_missing_frames, fit_hand_to_keypoints
     from .sequence import Sequence, save_sequence
     from .video import read_frames
@@ -236,7 +236,10 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
     else:
         f_full, intrinsics = W / (2.0 * math.tan(math.radians(ESTIMATED_FOV_DEG) / 2.0)), f"estimated ({ESTIMATED_FOV_DEG:g} deg horizontal)"
     cx_full, cy_full = W / 2.0, H / 2.0  # principal point at the image centre
-    sensor = None if depth_dir is None else read_sensor_depth(depth_dir, frames.names, frames.indices, (W, H))
+    # the depth files are found (and refused) before the minutes of detection; each is read when its frame is cropped
+    sensor = None if depth_dir is None else sensor_depth_files(depth_dir, frames.names, frames.indices)
+    if sensor is not None:
+        read_depth_png(sensor[0], (W, H))
 
     bar = ProgressBar(2 * T, label="preprocess", enabled=progress)
     with LandmarkDetector(models_dir=models_dir) as detector:
@@ -261,7 +264,7 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
             lm_hand.append(lm.hand if lm.hand is not None else np.full((21, 2), np.nan))
             hand_world.append(lm.hand_world if lm.hand_world is not None else np.full((21, 3), np.nan))
             if sensor is not None:
-                depth.append(_crop(sensor[t], boxes[t], resolution, nearest=True)[0])
+                depth.append(_crop(read_depth_png(sensor[t], (W, H)), boxes[t], resolution, nearest=True)[0])
             sides.append(lm.handedness)
             found["face"] += lm.face is not None
             found["hand"] += lm.hand is not None
