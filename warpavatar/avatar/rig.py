@@ -228,7 +228,8 @@ def rig_from_run(avatar, data, *, resolution: int = 96, fps: float = 25.0, frame
             Nf.append(c["B_N"][0].double().cpu().numpy() * metres)
             Cf.append(_frame_colors(avatar, state, c))
         W_sum += np.concatenate(Wf)
-        E_sum[:n_e] += np.concatenate(Ef).transpose(1, 0, 2)[: min(n_e, E_count)]
+        m = min(n_e, E_count)  # the avatar's blend shapes cover its first n_e of the frames' coefficients
+        E_sum[:m] += np.concatenate(Ef).transpose(1, 0, 2)[:m]
         P_sum += np.concatenate(Pf).transpose(1, 0, 2)
         color_sum += np.concatenate(Cf)
         contact_fields.append(np.concatenate(Nf).reshape(-1))
