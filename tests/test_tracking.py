@@ -1,6 +1,7 @@
 """Hand-face tracking: each loss term against brute force, the evidence gate, the tracker on a tiny
 synthetic sequence, and the CLI."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -254,3 +255,26 @@ def test_cli_track_malformed_sequence_one_line_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("warpavatar track: error:") and "\n" not in err
     assert main(["track", str(tmp_path / "missing"), "--out", str(tmp_path / "o")]) == 2
+
+
+def test_sensor_depth_places_the_face_along_its_rays(tiny_sequence, models, tiny_runs):
+    """--depth sensor: the metric depth/ maps fix the head's distance, which landmarks and a
+    monocular estimate leave to the initial guess (the emulated estimates carry a depth bias)."""
+    head, hand = models
+    cfg = config_preset("full", iterations_stage1=15, iterations_stage2=30, depth_source="sensor")
+    res = HandFaceTracker(head, hand, cfg).track(tiny_sequence)
+    truth = np.asarray(tiny_sequence.ground_truth.face["translation"])
+    R = np.stack([np.asarray(c.R) for c in tiny_sequence.cameras])
+
+    def depth_error_mm(params):
+        d = np.asarray(params["face"]["translation"]) - truth  # the same head shape and scale about the root: compare translations
+        return 1000.0 * np.median(np.abs(np.einsum("tj,tj->t", R[:, 2], d)))
+
+    with_sensor, with_estimate = depth_error_mm(res.params), depth_error_mm(tiny_runs["full"][0].params)
+    assert with_sensor < 0.5 * with_estimate and with_sensor < 3.0, (with_sensor, with_estimate)
+    assert "depth_fit_face" in res.history
+    from warpavatar.errors import UserError
+
+    bare = dataclasses.replace(tiny_sequence, depth=None)
+    with pytest.raises(UserError, match="no depth/ maps"):
+        HandFaceTracker(head, hand, cfg).track(bare)

@@ -13,6 +13,9 @@ def register(subparsers) -> None:
     p.add_argument("--iterations", type=int, default=None, help="total iterations (split 1:2 between stage 1 and stage 2)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch/Warp device")
     p.add_argument("--no-video", action="store_true", help="skip overlay PNGs and the mp4")
+    p.add_argument("--depth", default="estimate", choices=["estimate", "sensor"],
+                   help="what the depth terms read: the monocular depth_estimate/ calibrated to the face (default) or the metric "
+                   "depth/ (sensor depth: also places the face)")
     p.set_defaults(func=_cmd_track)
 
     p = subparsers.add_parser("track-ablation", help="run the tracking ablation (landmarks only ... full) on synthetic sequences and print a table")
@@ -27,15 +30,15 @@ def register(subparsers) -> None:
     p.set_defaults(func=_cmd_ablation)
 
 
-def _config(preset: str, iterations: int | None):
+def _config(preset: str, iterations: int | None, depth: str = "estimate"):
     from ..errors import UserError
     from ..tracking.tracker import config_preset
 
-    overrides = {}
+    overrides = {"depth_source": depth}
     if iterations is not None:
         if iterations < 2:
             raise UserError(f"--iterations: expected >= 2, got {iterations}")
-        overrides = {"iterations_stage1": iterations // 3, "iterations_stage2": iterations - iterations // 3}
+        overrides.update(iterations_stage1=iterations // 3, iterations_stage2=iterations - iterations // 3)
     return config_preset(preset, **overrides)
 
 
@@ -43,7 +46,7 @@ def _cmd_track(args: argparse.Namespace) -> None:
     from ..data.sequence import load_sequence
     from ..tracking.outputs import track_sequence_to_folder
 
-    config = _config(args.config_preset, args.iterations)
+    config = _config(args.config_preset, args.iterations, args.depth)
     seq = load_sequence(args.sequence)
     summary = track_sequence_to_folder(seq, args.out, config=config, device=args.device, source=args.sequence, video=not args.no_video)
     print(f"wrote {args.out}: " + ", ".join(summary["files"]))

@@ -70,6 +70,11 @@ class TrackingConfig:
     interpenetration_weight: float = 1.0e4  # Σ relu(−sdf)² over hand vertices (m²)
     depth_fit_weight: float = 1.0e5  # extension: hand render depth vs the face-calibrated monocular depth, Huber (m²)
     depth_fit_huber: float = 0.01  # Huber transition of the depth-fit term (m)
+    # which depth the depth terms read: "estimate" (depth_estimate/, monocular, calibrated to the
+    # tracked face) or "sensor" (depth/, metric: no calibration, and the face's own rendered depth
+    # is fitted to it too, depth_fit_weight, so that the head's distance along the rays is measured
+    # instead of guessed from landmarks; docs/tracking.md)
+    depth_source: str = "estimate"
     hand_translation: str = "ray"  # "ray": (image-plane direction, camera depth) of the hand root; "world": a world translation
     scale_prior_weight: float = 10.0  # (log scale)², keeps the unobservable global scales near 1
     depth_pairs: int = 1000  # hand/face pixel pairs per frame for the depth-order term
@@ -428,9 +433,15 @@ class HandFaceTracker:
         cache = BVHCache(max_entries=4 * T + 4)
         sdf_meshes = None
         gen = torch.Generator(device=dev).manual_seed(int(cfg.seed))
-        have_depth = sequence.depth_estimate is not None and sequence.hand_masks is not None
+        if cfg.depth_source not in ("estimate", "sensor"):
+            raise UserError(f"depth_source: expected 'estimate' or 'sensor', got {cfg.depth_source!r}")
+        sensor = cfg.depth_source == "sensor"
+        depth_map = sequence.depth if sensor else sequence.depth_estimate
+        if sensor and sequence.depth is None:
+            raise UserError("--depth sensor: the sequence has no depth/ maps (sequence.json files.depth)")
+        have_depth = depth_map is not None and sequence.hand_masks is not None
         if have_depth:
-            est_depth = tens(sequence.depth_estimate)
+            est_depth = tens(depth_map)
             hand_masks_t = torch.as_tensor(sequence.hand_masks, device=dev)
             face_masks_t = torch.as_tensor(sequence.face_masks, device=dev)
         band = max(1.0, cfg.depth_band * size)
@@ -511,6 +522,13 @@ class HandFaceTracker:
                         target = calib[:, 0, None, None] * est_depth + calib[:, 1, None, None]
                         terms["depth_fit"] = cfg.depth_fit_weight * torch.nn.functional.huber_loss(
                             rh.depth[sel], target[sel], delta=cfg.depth_fit_huber)
+                if cfg.depth_fit_weight > 0 and have_depth and sensor:
+                    # metric depth also places the face (its own vertices, not the detached copy)
+                    rf_own = render([(face["vertices"], face_faces)], cameras, cache=cache)
+                    sel = face_masks_t & ~hand_masks_t & rf_own.mask & (est_depth > 0)
+                    if bool(sel.any()):
+                        terms["depth_fit_face"] = cfg.depth_fit_weight * torch.nn.functional.huber_loss(
+                            rf_own.depth[sel], est_depth[sel], delta=cfg.depth_fit_huber)
                 if cfg.interpenetration_weight > 0:
                     if sdf_meshes is None:
                         sdf_meshes = MeshSequence(fv.detach(), face_faces)
@@ -532,7 +550,9 @@ class HandFaceTracker:
             if stage == 2:
                 gate = self._gate(sequence, forward, cameras, cache, tips)
                 gate_w = torch.as_tensor(gate, dtype=f32, device=dev)
-                if cfg.depth_fit_weight > 0 and have_depth:
+                if cfg.depth_fit_weight > 0 and have_depth and sensor:
+                    calib = torch.tensor([[1.0, 0.0]], dtype=est_depth.dtype, device=dev).expand(T, 2)  # metric already
+                elif cfg.depth_fit_weight > 0 and have_depth:
                     with torch.no_grad():
                         calib = calibrate_depth_estimate(render([(forward()[0]["vertices"], face_faces)], cameras, cache=cache),
                                                          est_depth, face_masks_t & ~hand_masks_t)
