@@ -841,6 +841,18 @@ def test_run_chain_keeps_only_the_final_model(seq_dir, tmp_path):
     assert all(torch.equal(before["model"][k], after["model"][k]) for k in before["model"])
 
 
+def test_run_chain_passes_the_depth_choice_to_track_and_fit(seq_dir, tmp_path):
+    from warpavatar.pipeline import run_chain
+
+    out = tmp_path / "chain_depth"
+    info = run_chain(seq_dir, out, iterations=2, track_iterations=3, export_resolution=24, depth="sensor")
+    fit = json.loads((out / "fit" / "fit_config.json").read_text())
+    assert info["depth"] == "sensor" and fit["fit"]["depth"] == "sensor" and fit["avatar"]["depth_mode"] == "sensor"
+    assert len(fit["depth_shift_mm"]) == 3
+    tracked = json.loads((out / "track" / "tracked_params.json").read_text())
+    assert tracked["config"]["depth_source"] == "sensor"
+
+
 def test_against_template_table_names_the_lower():
     from warpavatar.avatar.evaluate import format_against_template
 

@@ -92,8 +92,10 @@ def _loadavg() -> list[float] | None:
 
 def run_chain(sequence_path, out, *, preset: str = "tiny", iterations: int | None = None, device: str = "cpu",
               track_iterations: int | None = None, export_resolution: int | None = None, skip_track: bool = False,
-              extra_timings: dict | None = None, force: bool = False) -> dict:
+              extra_timings: dict | None = None, force: bool = False, depth: str = "none") -> dict:
     """track → fit → export → eval (eval when the sequence has ground truth). Returns run.json.
+    ``depth``: "sensor" tracks and fits with the sequence's metric depth/ maps, "estimate" fits
+    with its monocular depth_estimate/ as well (tracking always reads it), "none" (docs/fit.md, "Depth").
     A fit already in OUT/fit is resumed only when it was made from the same sequence and settings,
     unless ``force`` (:mod:`warpavatar.avatar.provenance`)."""
     from .avatar.evaluate import evaluate_run
@@ -104,7 +106,7 @@ def run_chain(sequence_path, out, *, preset: str = "tiny", iterations: int | Non
     out = pathlib.Path(out)
     seq = _load_sequence(sequence_path)
     timings = dict(extra_timings or {})
-    info = {"format": "warpavatar.run", "sequence": str(sequence_path), "preset": preset, "load_average_start": _loadavg(),
+    info = {"format": "warpavatar.run", "sequence": str(sequence_path), "preset": preset, "depth": depth, "load_average_start": _loadavg(),
             "cpu_count": os.cpu_count()}
     tracked = None
     if not skip_track:
@@ -112,12 +114,12 @@ def run_chain(sequence_path, out, *, preset: str = "tiny", iterations: int | Non
         from .tracking.outputs import track_sequence_to_folder
 
         t0 = time.perf_counter()
-        cfg = _config("full", track_iterations)
+        cfg = _config("full", track_iterations, "sensor" if depth == "sensor" else "estimate")
         track_sequence_to_folder(seq, out / "track", config=cfg, device=device, source=str(sequence_path), video=True)
         timings["track_s"] = time.perf_counter() - t0
         tracked = out / "track"
     t0 = time.perf_counter()
-    overrides = {"device": device}
+    overrides = {"device": device, "depth": depth}
     if iterations is not None:
         overrides["iterations"] = int(iterations)
     config = FitConfig.preset_named(preset, **overrides)
@@ -149,8 +151,10 @@ def run_chain(sequence_path, out, *, preset: str = "tiny", iterations: int | Non
 
 
 def synthetic_demo(out, *, preset: str = "tiny", iterations: int | None = None, device: str = "cpu", frames: int | None = None,
-                   resolution: int | None = None, track_iterations: int | None = None, export_resolution: int | None = None) -> dict:
-    """synth (small defaults, ``DEMO``) into OUT/sequence, then :func:`run_chain` on it."""
+                   resolution: int | None = None, track_iterations: int | None = None, export_resolution: int | None = None,
+                   depth: str = "none") -> dict:
+    """synth (small defaults, ``DEMO``) into OUT/sequence, then :func:`run_chain` on it (``depth``: see there;
+    a synthetic sequence's depth/ is its ground truth, so "sensor" shows what a depth camera would add)."""
     from .data.sequence import save_sequence
     from .data.subject import make_subject
     from .data.synth import generate_sequence
@@ -165,7 +169,7 @@ def synthetic_demo(out, *, preset: str = "tiny", iterations: int | None = None, 
         save_sequence(seq, seq_dir, overwrite=False)
     synth_s = time.perf_counter() - t0
     info = run_chain(seq_dir, out, preset=preset, iterations=iterations, device=device, track_iterations=track_iterations,
-                     export_resolution=export_resolution, extra_timings={"synth_s": synth_s})
+                     export_resolution=export_resolution, extra_timings={"synth_s": synth_s}, depth=depth)
     info["load_average_start"] = load0
     from .fileio import write_json
 

@@ -73,6 +73,9 @@ def register(subparsers) -> None:
     p.add_argument("--track-iterations", type=int, default=None, help="tracking iterations (tracker default)")
     p.add_argument("--export-resolution", type=int, default=None, help="marching-cubes resolution (tiny 96, full 256)")
     p.add_argument("--no-track", action="store_true", help="skip tracking: fit on the sequence's initial estimates")
+    p.add_argument("--depth", default="none", choices=["none", "sensor", "estimate"],
+                   help="sensor: track and fit with the sequence's metric depth/ (preprocess --depth DIR writes it); estimate: fit "
+                   "with its monocular depth_estimate/ too; none (default)")
     p.add_argument("--frames", type=int, default=None, help="--synthetic-demo: frames (default 4)")
     p.add_argument("--resolution", type=int, default=None, help="--synthetic-demo: image side [px] (default 64)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch/Warp device")
@@ -218,7 +221,8 @@ def _cmd_run(args: argparse.Namespace) -> None:
         if args.sequence is not None:
             raise UserError("SEQ: give either SEQ or --synthetic-demo, not both")
         info = synthetic_demo(args.out, preset=args.preset, iterations=args.iterations, device=args.device, frames=args.frames,
-                              resolution=args.resolution, track_iterations=args.track_iterations, export_resolution=args.export_resolution)
+                              resolution=args.resolution, track_iterations=args.track_iterations, export_resolution=args.export_resolution,
+                              depth=args.depth)
     else:
         if args.sequence is None:
             raise UserError("SEQ is required (or pass --synthetic-demo)")
@@ -237,7 +241,7 @@ def _cmd_run(args: argparse.Namespace) -> None:
             args.sequence = str(seq_dir)
         info = run_chain(args.sequence, args.out, preset=args.preset, iterations=args.iterations, device=args.device,
                          track_iterations=args.track_iterations, export_resolution=args.export_resolution, skip_track=args.no_track,
-                         force=args.force)
+                         force=args.force, depth=args.depth)
     t = info["timings"]
     print("timings: " + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in t.items()) + f" (load average at start {info['load_average_start']})")
     if info.get("mean"):
