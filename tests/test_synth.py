@@ -254,3 +254,28 @@ def test_sequence_json_separates_estimate_and_ground_truth(tmp_path, cli_sequenc
     assert set(frame) >= {"name", "camera", "landmarks", "estimate", "ground_truth"}
     assert set(frame["estimate"]) == {"face", "hand"} and "visibility" in frame["ground_truth"]
     assert data["ground_truth"]["hand"]["side"] in ("left", "right")
+
+
+def test_hard_subjects_carry_relief_beyond_the_shape_space():
+    """--difficulty hard: with the subject's own shape coefficients (ground-truth parameters) the
+    posed template stays >= 1.5 mm from the face (easy subjects: < 1 mm); everything else of the
+    seed (shape, wrinkles, skin tone, hand) is the easy subject's."""
+    from warpavatar.avatar.evaluate import face_region_mask
+    from warpavatar.data.subject import make_subject
+    from warpavatar.ops.metrics import mesh_metrics
+
+    for seed in (0, 1, 2):
+        cds = {}
+        for difficulty in ("easy", "hard"):
+            s = make_subject(seed, difficulty=difficulty)
+            with torch.no_grad():
+                gt = s.head(shape=s.shape[None], skinning="torch").vertices[0]
+                template = s.base_head(shape=s.shape[None], skinning="torch").vertices[0]
+            m = mesh_metrics(template.float(), s.base_head.faces.long(), gt.float(), s.head.faces.long(), samples=20000,
+                             region_gt=face_region_mask(s.base_head, s.base_head.vertex_count), generator=torch.Generator().manual_seed(0))
+            cds[difficulty] = m["chamfer_mm"]
+        easy, hard = make_subject(seed), make_subject(seed, difficulty="hard")
+        assert cds["hard"] >= 1.5 and cds["easy"] < 1.0, (seed, cds)
+        assert torch.equal(easy.shape, hard.shape) and torch.equal(easy.hand_colors, hard.hand_colors) and hard.difficulty == "hard"
+    with pytest.raises(ValueError, match="difficulty"):
+        make_subject(0, difficulty="medium")

@@ -16,6 +16,9 @@ def register(subparsers) -> None:
     )
     p.add_argument("--out", required=True, help="output sequence folder (must not exist unless --overwrite)")
     p.add_argument("--subject", type=int, default=0, help="subject seed (identity, texture, hand shape); default 0")
+    p.add_argument("--difficulty", default="easy", choices=["easy", "hard"],
+                   help="hard: add person-specific relief the head model's shape space cannot express (brow ridge, cheekbones, "
+                   "jaw line, ...; the posed template then scores a face CD of 1.5-2.1 mm instead of 0.2-0.6; docs/sequence_format.md)")
     p.add_argument("--sequence", default="index_cheek", help=f"interaction type: {', '.join(SEQUENCE_CHOICES)} (default index_cheek)")
     p.add_argument("--frames", type=int, default=8, help="number of frames, >= 3 (default 8)")
     p.add_argument("--resolution", type=int, default=256, help="image side in pixels (default 256)")
@@ -58,7 +61,7 @@ def _run(args: argparse.Namespace) -> None:
     def progress(stage: str) -> None:
         print(f"\rsynth {args.sequence}: {stage:<10} {time.perf_counter() - t0:6.1f} s", end="", file=sys.stderr, flush=True)
 
-    subject = make_subject(args.subject)
+    subject = make_subject(args.subject, difficulty=args.difficulty)
     progress("subject")
     seq = generate_sequence(subject, args.sequence, frames=args.frames, resolution=args.resolution, seed=args.seed, device=args.device, progress=progress)
     save_sequence(seq, out, overwrite=args.overwrite)

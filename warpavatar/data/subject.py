@@ -31,7 +31,7 @@ import torch
 from ..models.base import ParametricModel
 from ..models.procedural_head import _smoothstep, _vertex_normals, _window  # the head model's own helpers
 
-__all__ = ["Subject", "make_subject", "SKIN_TONES", "HAIR_COLOURS"]
+__all__ = ["Subject", "make_subject", "SKIN_TONES", "HAIR_COLOURS", "SUBJECT_DIFFICULTIES"]
 
 # linear RGB skin tones (light to dark) and hair colours
 SKIN_TONES = [
@@ -60,6 +60,7 @@ class Subject:
         hand_shape: hand shape coefficients [n_hand_shape].
         hand_colors: per-vertex linear RGB [Vh, 3] in [0, 1].
         skin_tone: the palette tone [3] the skin was drawn around.
+        difficulty: "easy" or "hard" (:func:`make_subject`).
     """
 
     seed: int
@@ -72,6 +73,7 @@ class Subject:
     hand_shape: torch.Tensor
     hand_colors: torch.Tensor
     skin_tone: tuple
+    difficulty: str = "easy"
 
 
 
@@ -172,13 +174,38 @@ def _face_colors(p, regions, hair, rng, tone):
     return np.clip(col, 0.0, 1.0)
 
 
-def make_subject(seed: int, *, hand_side: str = "right", shape_scale: float = 0.7) -> Subject:
+SUBJECT_DIFFICULTIES = ("easy", "hard")
+
+
+def _person_heights(p, rng):
+    """[V] m: the large person-specific relief of a "hard" subject, along the template normals:
+    brow ridge, cheekbones, nose bridge, lips, chin and jaw line, hollow cheeks (each a smooth
+    bump of random height, 1-5 mm) and a low-frequency asymmetric relief (about 3.5 mm) over the
+    front of the head. None of it lies in the head model's shape space (a handful of global
+    measurements), so a posed template keeps millimetres of error that only learned geometry removes."""
+    x, y, z = p.T
+    front = _smoothstep((z - 0.02) / 0.04)
+    h = 0.0035 * front * _value_noise(p, rng, octaves=2, base_freq=9.0)
+    h += rng.uniform(0.0015, 0.004) * _window(p, (0.0, 0.035, 0.09), (0.05, 0.012, 0.05)) * front  # brow ridge
+    for sx in (1.0, -1.0):
+        h += rng.uniform(0.0015, 0.004) * _window(p, (sx * 0.045, -0.005, 0.07), (0.022, 0.016, 0.05)) * front  # cheekbone
+        h -= rng.uniform(0.001, 0.003) * _window(p, (sx * 0.05, -0.04, 0.06), (0.02, 0.02, 0.05)) * front  # cheek hollow
+    h += rng.uniform(0.0015, 0.004) * _window(p, (0.0, -0.01, 0.11), (0.012, 0.022, 0.05)) * front  # nose bridge
+    h += rng.uniform(0.001, 0.003) * _window(p, (0.0, -0.055, 0.1), (0.022, 0.009, 0.05)) * front  # lips
+    h += rng.uniform(-0.003, 0.004) * _window(p, (0.0, -0.09, 0.08), (0.045, 0.018, 0.06)) * front  # chin and jaw line
+    return h
+
+
+def make_subject(seed: int, *, hand_side: str = "right", shape_scale: float = 0.7, difficulty: str = "easy") -> Subject:
     """A synthetic person, deterministic in ``seed``.
 
     Args:
         seed: identity seed (any int).
         hand_side: "right" or "left", the touching hand.
         shape_scale: standard deviation of the head shape coefficients (unit-variance basis).
+        difficulty: "easy" (wrinkles, nose and ears, hair: the posed template with ground-truth
+            parameters scores a face CD of ~0.4 mm) or "hard" (that plus :func:`_person_heights`,
+            the large person-specific relief the shape space cannot express; measured CD in docs/).
 
     Returns:
         a :class:`Subject` (CPU tensors, float32 models).
@@ -195,7 +222,13 @@ def make_subject(seed: int, *, hand_side: str = "right", shape_scale: float = 0.
     faces = base.faces.numpy()
     regions = {k: v.numpy() for k, v in base.regions.items()}
     normals = _vertex_normals(p, faces)
+    if difficulty not in SUBJECT_DIFFICULTIES:
+        raise ValueError(f"difficulty: expected one of {', '.join(SUBJECT_DIFFICULTIES)}, got {difficulty!r}")
     height, hair = _detail_heights(p, regions, rng)
+    if difficulty == "hard":
+        # drawn from a generator of its own, so that an easy and a hard subject of one seed share
+        # everything else (shape, wrinkles, skin tone, hand; the texture's pattern lies on the moved surface)
+        height = height + _person_heights(p, np.random.default_rng([int(seed), 7321, 2]))
     detail = torch.from_numpy(height[:, None] * normals).float()
 
     head = copy.deepcopy(base)
@@ -231,4 +264,5 @@ def make_subject(seed: int, *, hand_side: str = "right", shape_scale: float = 0.
         hand_shape=hand_shape,
         hand_colors=hand_colors,
         skin_tone=tone,
+        difficulty=difficulty,
     )

@@ -590,6 +590,7 @@ def generate_sequence(
         "kind": kind,
         "scenario": params.to_dict(),
         "subject_seed": int(subject.seed),
+        "subject_difficulty": getattr(subject, "difficulty", "easy"),
         "seed": int(seed),
         "simulator": sim_name,
         "landmarks": {"face": "ibug68", "hand": "openpose21"},
