@@ -30,3 +30,25 @@ def test_writers_round_trip(tmp_path):
     assert back.shape == (4, 5, 3)
     assert tuple(back[1, 2]) == (255, 128, 0)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "box.ply"]
+
+
+def test_write_video_reads_back_with_a_plain_files_mode(tmp_path):
+    import os
+    import stat
+
+    import cv2
+
+    from warpavatar.fileio import write_video
+
+    frames = [np.full((32, 48, 3), 40 * i, dtype=np.uint8) for i in range(4)]
+    path = tmp_path / "v.mp4"
+    write_video(path, frames, fps=4)
+    cap = cv2.VideoCapture(str(path))
+    count = 0
+    while cap.read()[0]:
+        count += 1
+    cap.release()
+    assert count == 4 and not [p for p in tmp_path.iterdir() if ".tmp" in p.name]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask  # not mkstemp's private 0600

@@ -105,24 +105,16 @@ def write_mesh_ply(path, vertices: np.ndarray, faces: np.ndarray, *, vertex_colo
 
 
 def write_video(path, frames: list[np.ndarray], *, fps: int = 8) -> None:
-    """An mp4 ('mp4v') of RGB frames, written under a temporary name and renamed into place."""
+    """An mp4 ('mp4v') of RGB frames, written under a temporary name and renamed into place
+    (:func:`atomic_path`, which also gives it the mode a plain file gets)."""
     import cv2
 
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     H, W = frames[0].shape[:2]
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp.mp4", dir=path.parent)
-    os.close(fd)
-    try:
-        writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), fps, (W, H))
+    with atomic_path(path) as tmp:
+        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (W, H))
         if not writer.isOpened():
             raise OSError(f"{path}: could not open an mp4v video writer")
         for f in frames:
             writer.write(cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2BGR))
         writer.release()
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
