@@ -100,6 +100,10 @@ def test_glb_reads_back_to_the_same_rig(tmp_path):
     trimesh.creation.box().export(tmp_path / "box.glb")
     with pytest.raises(UserError, match="not a warpavatar rig"):
         read_glb(tmp_path / "box.glb")
+    # a rig file whose numbers are not finite: one line, not a mesh of NaNs
+    bad = dataclasses.replace(rig, weights=np.where(np.arange(rig.weights.size).reshape(rig.weights.shape) == 7, np.nan, rig.weights))
+    with pytest.raises(ValueError, match="weights: expected finite"):
+        bad.validate()
     (tmp_path / "junk.glb").write_bytes(b"glTF-not-really")
     with pytest.raises(UserError, match="not a readable binary glTF"):
         read_glb(tmp_path / "junk.glb")

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from ..errors import UserError
+from .frames import select_frames
 from .surface import extract_face_mesh
 
 __all__ = ["export_run", "RIG_FORMATS"]
@@ -74,7 +75,7 @@ def export_run(run, *, resolution: int = 96, frames=None, device: str = "cpu", o
         _require_rig_libraries(formats)
     avatar, data, info = load_run(run, device=device, force=force)
     out = pathlib.Path(out) if out is not None else pathlib.Path(run) / "export"
-    indices = _select_frames(frames, data.names)
+    indices = select_frames(frames, data.names)
     t0 = time.perf_counter()
     per_frame = []
     with cpu_threads(info["fit"].get("cpu_threads", 1), device):
@@ -159,6 +160,7 @@ def _export_rig(avatar, data, indices, meshes, out, formats, *, resolution: int,
     """The rig of the exported frames as files, its round trip against their meshes and a picture."""
     from ..fileio import write_json, write_png
     from ..viz import heat_picture, hstack_images
+    from .frames import canonical_template
     from .rig import pose_rig, rig_face_mask, rig_from_run, rig_round_trip
     from .rig_files import write_glb, write_usd
 
@@ -167,7 +169,7 @@ def _export_rig(avatar, data, indices, meshes, out, formats, *, resolution: int,
     rig, info = rig_from_run(avatar, data, resolution=resolution, fps=fps, frames=indices, progress=report)
     if progress:
         print(file=sys.stderr)
-    face = rig_face_mask(rig, avatar.head_model, info.pop("template"))
+    face = rig_face_mask(rig, avatar.head_model, canonical_template(avatar.head_model, data, "cpu"))
     trips = [rig_round_trip(rig, k, meshes[i][0], meshes[i][1], mask=face) for k, i in enumerate(indices)]
     files = []
     for fmt in formats:
@@ -193,18 +195,3 @@ def _export_rig(avatar, data, indices, meshes, out, formats, *, resolution: int,
     write_json(out / "rig" / "rig.json", summary)
     files.append("rig/rig.json")
     return summary
-
-
-def _select_frames(frames, names: list) -> list[int]:
-    if frames is None or len(frames) == 0:
-        return list(range(len(names)))
-    out = []
-    for f in frames:
-        s = str(f)
-        if s in names:
-            out.append(names.index(s))
-        elif s.lstrip("-").isdigit() and -len(names) <= int(s) < len(names):
-            out.append(int(s) % len(names))
-        else:
-            raise UserError(f"--frames: unknown frame {s!r} (indices 0..{len(names) - 1} or names like {names[0]!r})")
-    return sorted(set(out))

@@ -148,14 +148,32 @@ def build_models(hand_side: str = "right"):
     return build_procedural_head(), build_procedural_hand(side=hand_side)
 
 
-def _posed_template_render(head, hand, sequence, params: dict):
-    """The head model posed at ``params``, ray-cast alone through the sequence's cameras (RenderResult)."""
+def select_frames(frames, names: list, *, option: str = "--frames") -> list[int]:
+    """Indices (ascending, unique) of ``frames`` given as indices (negative from the end) or
+    frame names; None or empty: every frame. ``option`` names the flag in the one-line error."""
+    if frames is None or len(frames) == 0:
+        return list(range(len(names)))
+    out = []
+    for f in frames:
+        s = str(f)
+        if s in names:
+            out.append(names.index(s))
+        elif s.lstrip("-").isdigit() and -len(names) <= int(s) < len(names):
+            out.append(int(s) % len(names))
+        else:
+            raise UserError(f"{option}: unknown frame {s!r} (indices 0..{len(names) - 1} or names like {names[0]!r})")
+    return sorted(set(out))
+
+
+def _posed_template(head, hand, sequence, params: dict):
+    """(posed head vertices [T, V, 3], their ray-cast RenderResult through the sequence's cameras)
+    of the head model at ``params``, alone."""
     from ..ops.raycast import render
     from ..tracking.tracker import pose_models
 
     with torch.no_grad():
         face, _ = pose_models(head, hand, params, skinning="torch")
-        return render([(face["vertices"].float(), head.faces)], list(sequence.cameras))
+        return face["vertices"], render([(face["vertices"].float(), head.faces)], list(sequence.cameras))
 
 
 def placed_by_sensor_depth(head, hand, sequence, params: dict, depth: torch.Tensor, *, min_pixels: int = 10,
@@ -171,22 +189,18 @@ def placed_by_sensor_depth(head, hand, sequence, params: dict, depth: torch.Tens
     into the moved face (measured on the demo: aligned contact CD 1.18 -> 2.33 mm). Moving both
     keeps the tracked hand-face relation, which is what tracking measures well. The pixels the
     head covers change as it moves, so the move is measured again up to ``passes`` times."""
-    from ..tracking.tracker import pose_models
-
     masks = torch.from_numpy(np.asarray(sequence.face_masks, dtype=bool))
     out = {part: {k: np.array(v, dtype=np.float64, copy=True) if np.ndim(v) else v for k, v in params[part].items()} for part in ("face", "hand")}
     shift = np.zeros(sequence.frame_count)
     for _ in range(int(passes)):
-        rendered = _posed_template_render(head, hand, sequence, out)
-        with torch.no_grad():
-            face, _ = pose_models(head, hand, out, skinning="torch")
+        face_vertices, rendered = _posed_template(head, hand, sequence, out)
         for t, cam in enumerate(sequence.cameras):
             both = masks[t] & rendered.mask[t] & (depth[t] > 0)
             if int(both.sum()) < min_pixels:
                 continue
             dz = float((depth[t][both] - rendered.depth[t][both]).median())
             R, tc = cam.R.double().numpy(), cam.t.double().numpy()
-            ray = R @ face["vertices"][t].double().mean(0).numpy() + tc  # the head's centre in the camera frame
+            ray = R @ face_vertices[t].double().mean(0).numpy() + tc  # the head's centre in the camera frame
             move = R.T @ (dz * ray / ray[2])  # world displacement whose camera z is dz, along that ray
             out["face"]["translation"][t] += move
             out["hand"]["translation"][t] += move
@@ -210,7 +224,7 @@ def calibrated_depth_estimate(head, hand, sequence, params: dict, estimate: torc
 
     from ..tracking.tracker import calibrate_depth_estimate
 
-    rendered = _posed_template_render(head, hand, sequence, params)
+    _, rendered = _posed_template(head, hand, sequence, params)
     masks = torch.from_numpy(np.asarray(sequence.face_masks, dtype=bool))
     out = torch.zeros_like(estimate)
     for t in range(estimate.shape[0]):

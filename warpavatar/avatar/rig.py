@@ -92,6 +92,11 @@ class Rig:
                 raise ValueError(f"rig: {name}: expected shape {list(shape)}, got {list(got)}")
         if self.faces.ndim != 2 or self.faces.shape[1] != 3 or (self.faces.size and (self.faces.min() < 0 or self.faces.max() >= V)):
             raise ValueError(f"rig: faces: expected [F, 3] indices into {V} vertices")
+        for name in (*expected, "fps"):
+            if not np.all(np.isfinite(np.asarray(getattr(self, name), dtype=np.float64))):
+                raise ValueError(f"rig: {name}: expected finite numbers")
+        if not self.fps > 0:
+            raise ValueError(f"rig: fps: expected a positive frame rate, got {self.fps}")
 
 
 def _rodrigues(axis_angle: np.ndarray) -> np.ndarray:
@@ -193,14 +198,13 @@ def rig_from_run(avatar, data, *, resolution: int = 96, fps: float = 25.0, frame
     landing residual and the contact basis's singular values."""
     import torch
 
+    from .frames import canonical_template
     from .surface import canonical_surface_mesh
 
     head = avatar.head_model
     dev = next(avatar.parameters()).device
     indices = list(range(data.frame_count)) if frames is None else [int(i) for i in frames]
-    shape = data.shape[indices[0]].float()[None, : head.shape_count].to(dev)
-    with torch.no_grad():
-        template = head.v_template.float().to(dev) + torch.einsum("vkc,bc->bvk", head.shapedirs[:, :, : shape.shape[1]].to(dev), shape)[0]
+    template = canonical_template(head, data, dev)
     verts, faces, mesh_info = canonical_surface_mesh(avatar, template, resolution)
     V, J = len(verts), head.joint_count
     E_count = int(data.expression.shape[1])
@@ -263,7 +267,7 @@ def rig_from_run(avatar, data, *, resolution: int = 96, fps: float = 25.0, frame
         contact=contact,
     )  # fmt: skip
     rig.validate()
-    info = {"template": template.detach().cpu().numpy(), "canonical_mesh": mesh_info, "landing_residual_mm": residual * 1000.0, "contact_shapes": int(K),
+    info = {"canonical_mesh": mesh_info, "landing_residual_mm": residual * 1000.0, "contact_shapes": int(K),
             "contact_singular_values_mm": [float(x) * 1000.0 for x in sv[: max(K, 1)]]}
     return rig, info
 

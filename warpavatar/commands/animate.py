@@ -38,6 +38,7 @@ def _numbers(text: str, what: str) -> list[float]:
 def _cmd_animate(args: argparse.Namespace) -> None:
     import numpy as np
 
+    from ..avatar.frames import select_frames
     from ..avatar.rig import pose_rig
     from ..avatar.rig_files import read_glb
     from ..errors import UserError
@@ -50,15 +51,9 @@ def _cmd_animate(args: argparse.Namespace) -> None:
         params = {"expression": np.zeros(len(rig.expression_shapes)), "pose": np.zeros(3 * rig.joint_count), "translation": np.zeros(3),
                   "scale": 1.0, "contact": np.zeros(len(rig.contact_shapes))}
     else:
-        names = rig.frame_names
-        f = str(args.frame)
-        if f in names:
-            t = names.index(f)
-        elif f.lstrip("-").isdigit() and -len(names) <= int(f) < len(names):
-            t = int(f) % len(names)
-        else:
-            raise UserError(f"--frame: unknown frame {f!r} (indices 0..{len(names) - 1} or names like {names[0]!r})" if names
-                            else f"--frame: {args.rig} has no animation frames")
+        if not rig.frame_names:
+            raise UserError(f"--frame: {args.rig} has no animation frames")
+        (t,) = select_frames([args.frame], rig.frame_names, option="--frame")
         params = {k: (np.array(v, dtype=np.float64, copy=True) if k != "scale" else v) for k, v in rig.frame(t).items()}
     for key, count in (("expression", len(rig.expression_shapes)), ("contact", len(rig.contact_shapes))):
         text = getattr(args, key)
