@@ -1,0 +1,564 @@
+"""Kernels of the quasi-static (Newton) tissue solver: tet energy, forces and Hessian products,
+penalty contact against hand meshes, and per-copy reductions.
+
+The tissue energy, per tet, is
+
+    Ψ = V [ μ |F − R|²_F + λ/2 (log J)² ],   F = Σ_a x_a b_aᵀ,  J = det F,
+
+with V the rest volume, R the rotation of F's polar decomposition and b_a the gradients of the
+linear shape functions (rows of Dm⁻¹ for corners 1..3, b_0 = −Σ). It linearises to linear
+elasticity with Lamé μ, λ, like the XPBD constraints' μ |F − R|² + λ/2 (J − 1)²
+(:mod:`warpavatar.kernels.pbd`), but its volume term grows without bound as a tet collapses
+(J → 0). Why: with (J − 1)² crushing a tet costs at most λ/2 per unit volume, and under a 2 mm
+sphere press on a 1 mm-layered slab the minimiser of that energy crushed the top layer to 14 % of
+its thickness instead of deforming the bulk (measured). Its gradient is exact:
+∂Ψ/∂F = V [2μ (F − R) + λ (log J / J) cof F] (the derivative of |F − R|² through R vanishes),
+∂Ψ/∂x_a = (∂Ψ/∂F) b_a. The Hessian the solver uses is
+
+    δ(∂Ψ/∂F) = V [ 2μ (δF − Σ_k κ_k (T_k : δF) T_k) + λ c_J (cof F : δF) cof F ],
+
+the deviatoric part exact and projected to be positive semi-definite: with F = U Σ Vᵀ, the
+|F − R|² Hessian is 2 I except in the three twist directions T_k = U t_k Vᵀ / √2 (t_k the unit
+skew matrices), whose eigenvalues are 2 − 4/(σ_i + σ_j) (Smith et al., "Analytic Eigensystems for
+Isotropic Distortion Energies", 2019), clamped at 0: κ_k = min(1, 2/(σ_i + σ_j)). Without that
+correction a Newton step sees the local rotations as stiff as stretches and crawls wherever the
+tissue turns (a dent's flanks). The volume term keeps the curvature along ∇J,
+c_J = max(0, (1 − log J)/J²); its λ (log J / J) ∂²J part, indefinite and small while J ≈ 1, is
+left out, so the Hessian is positive semi-definite and every Newton direction descends.
+
+Sums onto particles gather instead of scattering: each tet writes its four corner vectors and each
+particle sums its own corners in a fixed order (CSR built once), so results are bitwise
+reproducible on CPU and GPU, and a copy's result does not depend on the other copies. Per-copy
+sums (energies, dot products) go through fixed chunks in float64 for the same reason.
+
+Only warp is imported here.
+"""
+
+import warp as wp
+
+__all__ = [
+    "polar_rotation",
+    "tet_energy_gradient",
+    "tet_hessian_product",
+    "tet_hessian_diagonal",
+    "gather_corner_vectors",
+    "gather_corner_blocks",
+    "contact_penalty",
+    "REDUCE_CHUNK",
+    "free_dot",
+    "chunk_sums",
+    "sum_chunks",
+    "invert_blocks",
+    "apply_blocks",
+    "add_block_product",
+    "axpy_per_copy",
+    "xpay_per_copy",
+    "cg_coefficients",
+    "step_positions",
+    "copy_extrema",
+    "copy_min_det",
+    "negate_free",
+    "free_norm",
+]
+
+REDUCE_CHUNK = 256
+
+
+@wp.func
+def polar_rotation(F: wp.mat33):
+    """Rotation R of F's polar decomposition F = R S (proper: for an inverted F the reflection is
+    taken out of the smallest singular direction, so inverted tets are pushed back)."""
+    U = wp.mat33()
+    sigma = wp.vec3()
+    V = wp.mat33()
+    wp.svd3(F, U, sigma, V)  # F = U diag(σ) Vᵀ
+    if wp.determinant(U) * wp.determinant(V) < 0.0:
+        U = wp.matrix_from_cols(
+            wp.vec3(U[0, 0], U[1, 0], U[2, 0]), wp.vec3(U[0, 1], U[1, 1], U[2, 1]), -wp.vec3(U[0, 2], U[1, 2], U[2, 2])
+        )
+    return U * wp.transpose(V)
+
+
+@wp.func
+def twist_coefficient(s: float):
+    """κ = 1 − (clamped twist eigenvalue)/2 for singular values summing to ``s``."""
+    k = float(1.0)
+    if s > 2.0:
+        k = 2.0 / s
+    elif s < 0.0:
+        k = 2.0 / s  # inverted: the twist mode is stiffer than 2 I, κ < 0 adds stiffness
+    return k
+
+
+@wp.func
+def cofactor(F: wp.mat33):
+    """cof F = ∂ det F / ∂F (columns f2×f3, f3×f1, f1×f2 of F's columns f1, f2, f3)."""
+    f1 = wp.vec3(F[0, 0], F[1, 0], F[2, 0])
+    f2 = wp.vec3(F[0, 1], F[1, 1], F[2, 1])
+    f3 = wp.vec3(F[0, 2], F[1, 2], F[2, 2])
+    return wp.matrix_from_cols(wp.cross(f2, f3), wp.cross(f3, f1), wp.cross(f1, f2))
+
+
+@wp.func
+def shape_gradient(Dm_inv: wp.mat33, a: int):
+    """b_a: gradient of corner a's linear shape function (row a−1 of Dm⁻¹; b_0 = −b_1 − b_2 − b_3)."""
+    if a == 0:
+        return -wp.vec3(
+            Dm_inv[0, 0] + Dm_inv[1, 0] + Dm_inv[2, 0],
+            Dm_inv[0, 1] + Dm_inv[1, 1] + Dm_inv[2, 1],
+            Dm_inv[0, 2] + Dm_inv[1, 2] + Dm_inv[2, 2],
+        )
+    return wp.vec3(Dm_inv[a - 1, 0], Dm_inv[a - 1, 1], Dm_inv[a - 1, 2])
+
+
+@wp.func
+def deformation_gradient(q: wp.array(dtype=wp.vec3), tet_indices: wp.array2d(dtype=wp.int32), t: int, Dm_inv: wp.mat33):
+    x0 = q[tet_indices[t, 0]]
+    Ds = wp.matrix_from_cols(q[tet_indices[t, 1]] - x0, q[tet_indices[t, 2]] - x0, q[tet_indices[t, 3]] - x0)
+    return Ds * Dm_inv
+
+
+@wp.kernel
+def tet_energy_gradient(
+    q: wp.array(dtype=wp.vec3),
+    tet_indices: wp.array2d(dtype=wp.int32),
+    tet_Dm_inv: wp.array(dtype=wp.mat33),
+    tet_rest_volume: wp.array(dtype=float),
+    tet_compliance_volume: wp.array(dtype=float),
+    tet_compliance_deviatoric: wp.array(dtype=float),
+    # outputs
+    energy: wp.array(dtype=wp.float64),
+    corner_gradient: wp.array2d(dtype=wp.vec3),
+    tet_cofactor: wp.array(dtype=wp.mat33),
+    tet_det: wp.array(dtype=float),
+    tet_twist: wp.array2d(dtype=wp.mat33),
+    tet_twist_coefficient: wp.array(dtype=wp.vec3),
+):
+    """Per tet: Ψ [J], ∂Ψ/∂x_a of its 4 corners [N], J, and what the Hessian products need:
+    √c_J cof F, the twist directions T_k and their κ_k (module docstring)."""
+    t = wp.tid()
+    Dm_inv = tet_Dm_inv[t]
+    F = deformation_gradient(q, tet_indices, t, Dm_inv)
+    vol = tet_rest_volume[t]
+    mu = 0.5 / tet_compliance_deviatoric[t]
+    lam = 1.0 / tet_compliance_volume[t]
+    U = wp.mat33()
+    sigma = wp.vec3()
+    V = wp.mat33()
+    wp.svd3(F, U, sigma, V)  # F = U diag(σ) Vᵀ
+    if wp.determinant(U) * wp.determinant(V) < 0.0:
+        # the reflection goes into the smallest singular direction (F = U Σ Vᵀ still holds)
+        U = wp.matrix_from_cols(
+            wp.vec3(U[0, 0], U[1, 0], U[2, 0]), wp.vec3(U[0, 1], U[1, 1], U[2, 1]), -wp.vec3(U[0, 2], U[1, 2], U[2, 2])
+        )
+        sigma = wp.vec3(sigma[0], sigma[1], -sigma[2])
+    R = U * wp.transpose(V)
+    S = F - R
+    Vt = wp.transpose(V)
+    h = 0.70710678
+    tet_twist[t, 0] = h * U * wp.mat33(0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0) * Vt
+    tet_twist[t, 1] = h * U * wp.mat33(0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0) * Vt
+    tet_twist[t, 2] = h * U * wp.mat33(0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0) * Vt
+    tet_twist_coefficient[t] = wp.vec3(
+        twist_coefficient(sigma[1] + sigma[2]), twist_coefficient(sigma[0] + sigma[2]), twist_coefficient(sigma[0] + sigma[1])
+    )
+    J = wp.determinant(F)
+    cof = cofactor(F)
+    # J <= 0 (an inverted trial state of the line search) gives a NaN energy, which it refuses
+    log_j = wp.log(J)
+    energy[t] = wp.float64(vol * (mu * wp.ddot(S, S) + 0.5 * lam * log_j * log_j))
+    P = vol * (2.0 * mu * S + lam * (log_j / J) * cof)
+    for a in range(4):
+        corner_gradient[t, a] = P * shape_gradient(Dm_inv, a)
+    tet_cofactor[t] = cof * wp.sqrt(wp.max(0.0, (1.0 - log_j) / (J * J)))  # √c_J cof F
+    tet_det[t] = J
+
+
+@wp.kernel
+def tet_hessian_product(
+    v: wp.array(dtype=wp.vec3),
+    tet_indices: wp.array2d(dtype=wp.int32),
+    tet_Dm_inv: wp.array(dtype=wp.mat33),
+    tet_rest_volume: wp.array(dtype=float),
+    tet_compliance_volume: wp.array(dtype=float),
+    tet_compliance_deviatoric: wp.array(dtype=float),
+    tet_cofactor: wp.array(dtype=wp.mat33),
+    tet_twist: wp.array2d(dtype=wp.mat33),
+    tet_twist_coefficient: wp.array(dtype=wp.vec3),
+    # outputs
+    corner_product: wp.array2d(dtype=wp.vec3),
+):
+    """Per tet: (H v)_a of its 4 corners with the projected Hessian (module docstring)."""
+    t = wp.tid()
+    Dm_inv = tet_Dm_inv[t]
+    dF = deformation_gradient(v, tet_indices, t, Dm_inv)
+    cof = tet_cofactor[t]
+    vol = tet_rest_volume[t]
+    mu = 0.5 / tet_compliance_deviatoric[t]
+    lam = 1.0 / tet_compliance_volume[t]
+    kappa = tet_twist_coefficient[t]
+    dev = dF
+    for k in range(3):
+        T = tet_twist[t, k]
+        dev = dev - (kappa[k] * wp.ddot(T, dF)) * T
+    dP = vol * (2.0 * mu * dev + lam * wp.ddot(cof, dF) * cof)
+    for a in range(4):
+        corner_product[t, a] = dP * shape_gradient(Dm_inv, a)
+
+
+@wp.kernel
+def tet_hessian_diagonal(
+    tet_Dm_inv: wp.array(dtype=wp.mat33),
+    tet_rest_volume: wp.array(dtype=float),
+    tet_compliance_volume: wp.array(dtype=float),
+    tet_compliance_deviatoric: wp.array(dtype=float),
+    tet_cofactor: wp.array(dtype=wp.mat33),
+    tet_twist: wp.array2d(dtype=wp.mat33),
+    tet_twist_coefficient: wp.array(dtype=wp.vec3),
+    # outputs
+    corner_block: wp.array2d(dtype=wp.mat33),
+):
+    """Per tet: the 3×3 diagonal blocks of the projected Hessian,
+    H_aa = V [2μ (|b_a|² I − Σ_k κ_k (T_k b_a)(T_k b_a)ᵀ) + λ (cof b_a)(cof b_a)ᵀ]."""
+    t = wp.tid()
+    Dm_inv = tet_Dm_inv[t]
+    cof = tet_cofactor[t]
+    vol = tet_rest_volume[t]
+    mu = 0.5 / tet_compliance_deviatoric[t]
+    lam = 1.0 / tet_compliance_volume[t]
+    kappa = tet_twist_coefficient[t]
+    for a in range(4):
+        b = shape_gradient(Dm_inv, a)
+        g = cof * b
+        dev = wp.dot(b, b) * wp.identity(n=3, dtype=float)
+        for k in range(3):
+            tb = tet_twist[t, k] * b
+            dev = dev - kappa[k] * wp.outer(tb, tb)
+        corner_block[t, a] = vol * (2.0 * mu * dev + lam * wp.outer(g, g))
+
+
+@wp.kernel
+def gather_corner_vectors(
+    corner: wp.array2d(dtype=wp.vec3),
+    incident_start: wp.array(dtype=wp.int32),
+    incident: wp.array(dtype=wp.int32),
+    particle_term: wp.array(dtype=wp.vec3),
+    # outputs
+    out: wp.array(dtype=wp.vec3),
+):
+    """out[i] = Σ over the (tet, corner) pairs of particle i (``incident`` holds 4·tet + corner,
+    in a fixed order) of ``corner`` + ``particle_term[i]`` (contact, gravity)."""
+    i = wp.tid()
+    total = particle_term[i]
+    for k in range(incident_start[i], incident_start[i + 1]):
+        tc = incident[k]
+        total = total + corner[tc // 4, tc % 4]
+    out[i] = total
+
+
+@wp.kernel
+def gather_corner_blocks(
+    corner: wp.array2d(dtype=wp.mat33),
+    incident_start: wp.array(dtype=wp.int32),
+    incident: wp.array(dtype=wp.int32),
+    particle_term: wp.array(dtype=wp.mat33),
+    # outputs
+    out: wp.array(dtype=wp.mat33),
+):
+    """The 3×3 block version of :func:`gather_corner_vectors` (the Hessian's diagonal)."""
+    i = wp.tid()
+    total = particle_term[i]
+    for k in range(incident_start[i], incident_start[i + 1]):
+        tc = incident[k]
+        total = total + corner[tc // 4, tc % 4]
+    out[i] = total
+
+
+@wp.kernel
+def contact_penalty(
+    q: wp.array(dtype=wp.vec3),
+    particle_inv_mass: wp.array(dtype=float),
+    particle_mass: wp.array(dtype=float),
+    particle_collide: wp.array(dtype=wp.int32),
+    particle_copy: wp.array(dtype=wp.int32),
+    collider_ids: wp.array2d(dtype=wp.uint64),
+    stiffness: wp.array(dtype=float),
+    margin: float,
+    smoothing: float,
+    query_distance: float,
+    use_winding_number: int,
+    gravity: wp.vec3,
+    # outputs
+    energy: wp.array(dtype=wp.float64),
+    gradient: wp.array(dtype=wp.vec3),
+    hessian: wp.array(dtype=wp.mat33),
+    gap: wp.array(dtype=float),
+):
+    """Per free particle: the penalty energy φ(d) of every collider it is near (d = signed
+    distance − margin, k = ``stiffness[i]`` [N/m], ε = ``smoothing`` [m]), its gradient φ'(d) n
+    and Gauss-Newton Hessian φ''(d) n nᵀ (n: outward normal at the closest point), plus gravity's
+    potential −m g·x; ``gap[i]`` = the most negative d (0 when clear).
+
+    φ is k/2 d² below d = −ε/2 and a cubic k (ε/2 − d)³/(6ε) from there to d = ε/2, where it
+    ends: twice continuously differentiable, so a particle reaching the collider meets a stiffness
+    that grows from zero instead of one that switches on, which keeps Newton's active set from
+    chattering; a particle pushed with force f still rests at d = −f/k."""
+    i = wp.tid()
+    x = q[i]
+    e = float(0.0)
+    g = wp.vec3()
+    h = wp.mat33()
+    worst = float(0.0)
+    if particle_inv_mass[i] > 0.0:
+        e = -particle_mass[i] * wp.dot(gravity, x)
+        g = -particle_mass[i] * gravity
+        if particle_collide[i] != 0:
+            c = particle_copy[i]
+            for k in range(collider_ids.shape[1]):
+                mesh = collider_ids[c, k]
+                if mesh == wp.uint64(0):
+                    continue
+                res = wp.mesh_query_point_sign_normal(mesh, x, query_distance)
+                if use_winding_number != 0:
+                    res = wp.mesh_query_point_sign_winding_number(mesh, x, query_distance)
+                if not res.result:
+                    continue
+                p = wp.mesh_eval_position(mesh, res.face, res.u, res.v)
+                delta = x - p
+                dist = wp.length(delta)
+                s = wp.where(res.sign < 0.0, -1.0, 1.0)
+                n = wp.mesh_eval_face_normal(mesh, res.face)
+                if dist > 1.0e-9:
+                    n = delta * (s / dist)
+                d = dist * s - margin
+                sh = 0.5 * smoothing - d  # > 0 where the contact acts
+                if sh > 0.0:
+                    kk = stiffness[i]
+                    if sh < smoothing:
+                        e = e + kk * sh * sh * sh / (6.0 * smoothing)
+                        g = g - (0.5 * kk * sh * sh / smoothing) * n
+                        h = h + (kk * sh / smoothing) * wp.outer(n, n)
+                    else:
+                        e = e + 0.5 * kk * d * d + kk * smoothing * smoothing / 24.0
+                        g = g + kk * d * n
+                        h = h + kk * wp.outer(n, n)
+                    worst = wp.min(worst, d)
+    energy[i] = wp.float64(e)
+    gradient[i] = g
+    hessian[i] = h
+    gap[i] = worst
+
+
+# -- per-copy linear algebra -------------------------------------------------------------------
+# Particles of copy c are the contiguous range [c·P0, (c+1)·P0); tets are reached through an
+# order array that lists each copy's tets contiguously. Sums run over fixed chunks of
+# REDUCE_CHUNK items (one thread each) and then over the chunks, in float64.
+
+
+@wp.kernel
+def free_dot(
+    a: wp.array(dtype=wp.vec3),
+    b: wp.array(dtype=wp.vec3),
+    particle_inv_mass: wp.array(dtype=float),
+    # outputs
+    out: wp.array(dtype=wp.float64),
+):
+    """out[i] = a_i · b_i on free particles, 0 on kinematic ones."""
+    i = wp.tid()
+    r = wp.float64(0.0)
+    if particle_inv_mass[i] > 0.0:
+        r = wp.float64(wp.dot(a[i], b[i]))
+    out[i] = r
+
+
+@wp.kernel
+def chunk_sums(
+    values: wp.array(dtype=wp.float64),
+    order: wp.array(dtype=wp.int32),
+    use_order: int,
+    segment_length: int,
+    # outputs
+    partial: wp.array2d(dtype=wp.float64),
+):
+    """partial[c, k] = Σ of item ``c·segment_length + k·REDUCE_CHUNK + j`` (j < REDUCE_CHUNK) of
+    copy c's segment, read through ``order`` when ``use_order`` is 1."""
+    c, k = wp.tid()
+    start = k * REDUCE_CHUNK
+    end = wp.min(start + REDUCE_CHUNK, segment_length)
+    total = wp.float64(0.0)
+    for j in range(start, end):
+        idx = c * segment_length + j
+        if use_order != 0:
+            idx = order[idx]
+        total = total + values[idx]
+    partial[c, k] = total
+
+
+@wp.kernel
+def sum_chunks(partial: wp.array2d(dtype=wp.float64), out: wp.array(dtype=wp.float64)):
+    c = wp.tid()
+    total = wp.float64(0.0)
+    for k in range(partial.shape[1]):
+        total = total + partial[c, k]
+    out[c] = total
+
+
+@wp.kernel
+def invert_blocks(
+    block: wp.array(dtype=wp.mat33),
+    particle_inv_mass: wp.array(dtype=float),
+    # outputs
+    inverse: wp.array(dtype=wp.mat33),
+):
+    """Inverse of each free particle's 3×3 diagonal block (the block-Jacobi preconditioner)."""
+    i = wp.tid()
+    m = wp.mat33()
+    if particle_inv_mass[i] > 0.0:
+        m = wp.inverse(block[i])
+    inverse[i] = m
+
+
+@wp.kernel
+def apply_blocks(
+    block: wp.array(dtype=wp.mat33),
+    v: wp.array(dtype=wp.vec3),
+    # outputs
+    out: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    out[i] = block[i] * v[i]
+
+
+@wp.kernel
+def add_block_product(
+    block: wp.array(dtype=wp.mat33),
+    v: wp.array(dtype=wp.vec3),
+    particle_inv_mass: wp.array(dtype=float),
+    # outputs
+    out: wp.array(dtype=wp.vec3),
+):
+    """out_i += block_i v_i on free particles; kinematic rows are zeroed (the solve is over the
+    free particles only)."""
+    i = wp.tid()
+    r = wp.vec3()
+    if particle_inv_mass[i] > 0.0:
+        r = out[i] + block[i] * v[i]
+    out[i] = r
+
+
+@wp.kernel
+def axpy_per_copy(
+    y: wp.array(dtype=wp.vec3),
+    alpha: wp.array(dtype=wp.float64),
+    scale: float,
+    particle_copy: wp.array(dtype=wp.int32),
+    particle_inv_mass: wp.array(dtype=float),
+    # outputs
+    x: wp.array(dtype=wp.vec3),
+):
+    """x_i += scale · alpha[copy of i] · y_i on free particles."""
+    i = wp.tid()
+    if particle_inv_mass[i] > 0.0:
+        x[i] = x[i] + (scale * float(alpha[particle_copy[i]])) * y[i]
+
+
+@wp.kernel
+def xpay_per_copy(
+    z: wp.array(dtype=wp.vec3),
+    beta: wp.array(dtype=wp.float64),
+    particle_copy: wp.array(dtype=wp.int32),
+    # outputs
+    p: wp.array(dtype=wp.vec3),
+):
+    """p_i = z_i + beta[copy] · p_i (the conjugate-gradient direction update)."""
+    i = wp.tid()
+    p[i] = z[i] + float(beta[particle_copy[i]]) * p[i]
+
+
+@wp.kernel
+def cg_coefficients(
+    numerator: wp.array(dtype=wp.float64),
+    denominator: wp.array(dtype=wp.float64),
+    active: wp.array(dtype=wp.int32),
+    # outputs
+    ratio: wp.array(dtype=wp.float64),
+):
+    """ratio[c] = numerator / denominator where copy c is still iterating (0 otherwise, so a
+    finished copy's vectors stop changing)."""
+    c = wp.tid()
+    r = wp.float64(0.0)
+    if active[c] != 0 and denominator[c] > wp.float64(0.0):
+        r = numerator[c] / denominator[c]
+    ratio[c] = r
+
+
+@wp.kernel
+def step_positions(
+    x0: wp.array(dtype=wp.vec3),
+    direction: wp.array(dtype=wp.vec3),
+    step: wp.array(dtype=wp.float64),
+    particle_copy: wp.array(dtype=wp.int32),
+    particle_inv_mass: wp.array(dtype=float),
+    # outputs
+    x: wp.array(dtype=wp.vec3),
+):
+    """x = x0 + step[copy] · direction on free particles (kinematic ones keep x0)."""
+    i = wp.tid()
+    r = x0[i]
+    if particle_inv_mass[i] > 0.0:
+        r = r + float(step[particle_copy[i]]) * direction[i]
+    x[i] = r
+
+
+@wp.kernel
+def copy_extrema(
+    residual: wp.array(dtype=wp.vec3),
+    particle_inv_mass: wp.array(dtype=float),
+    particle_copy: wp.array(dtype=wp.int32),
+    gap: wp.array(dtype=float),
+    # outputs
+    residual_max: wp.array(dtype=float),
+    gap_min: wp.array(dtype=float),
+):
+    """Per copy: the largest residual force |f_i| on a free particle and the deepest contact gap
+    (atomic max/min are order independent, so this stays deterministic)."""
+    i = wp.tid()
+    c = particle_copy[i]
+    if particle_inv_mass[i] > 0.0:
+        wp.atomic_max(residual_max, c, wp.length(residual[i]))
+    wp.atomic_min(gap_min, c, gap[i])
+
+
+@wp.kernel
+def copy_min_det(tet_det: wp.array(dtype=float), tet_copy: wp.array(dtype=wp.int32), out: wp.array(dtype=float)):
+    t = wp.tid()
+    wp.atomic_min(out, tet_copy[t], tet_det[t])
+
+
+@wp.kernel
+def negate_free(
+    g: wp.array(dtype=wp.vec3),
+    particle_inv_mass: wp.array(dtype=float),
+    # outputs
+    out: wp.array(dtype=wp.vec3),
+):
+    """out = −g on free particles, 0 on kinematic ones (the residual force of the solve)."""
+    i = wp.tid()
+    r = wp.vec3()
+    if particle_inv_mass[i] > 0.0:
+        r = -g[i]
+    out[i] = r
+
+
+@wp.kernel
+def free_norm(
+    v: wp.array(dtype=wp.vec3),
+    particle_inv_mass: wp.array(dtype=float),
+    # outputs
+    out: wp.array(dtype=wp.float64),
+):
+    i = wp.tid()
+    r = wp.float64(0.0)
+    if particle_inv_mass[i] > 0.0:
+        r = wp.float64(wp.length(v[i]))
+    out[i] = r
