@@ -176,13 +176,18 @@ def solve_reference(
         step[idx] = spla.spsolve(H, -grad.reshape(-1)[idx])
         d = step.reshape(N, 3)
         slope = float(np.sum(grad * d))
-        alpha = 1.0
+        alpha, accepted = 1.0, None
         for _ in range(40):
             xt = x + alpha * d
-            et, gt, Ft, hct, grct = total(xt)
-            if np.linalg.det(Ft).min() > 0.0 and et <= energy + 1.0e-4 * alpha * slope + 1.0e-12 * abs(energy):
-                break
+            Ft = deformation(xt)
+            if np.linalg.det(Ft).min() > 0.0:  # the log-volume energy is undefined past inversion
+                trial = total(xt)
+                if trial[0] <= energy + 1.0e-4 * alpha * slope + 1.0e-12 * abs(energy):
+                    accepted = (xt,) + trial
+                    break
             alpha *= 0.5
-        x, energy, grad, F, hc, grc = xt, et, gt, Ft, hct, grct
+        if accepted is None:
+            break  # no descent left at float64 resolution: report the residual reached
+        x, energy, grad, F, hc, grc = accepted
     res = float(np.linalg.norm(grad[free], axis=1).max())
     return ReferenceResult(x, res, -grc[free].sum(0), it, time.perf_counter() - t0)

@@ -33,6 +33,8 @@ __all__ = [
     "DentMeasure",
     "measure_dent",
     "sphere_collider",
+    "PressResult",
+    "press_sphere_static",
 ]
 
 
@@ -167,3 +169,51 @@ def sphere_collider(radius: float, centre, *, subdivisions: int = 5, device="cpu
     """A rigid sphere as a collider mesh (:func:`sphere_mesh`) centred at ``centre``."""
     v, f = sphere_mesh(radius, subdivisions)
     return HandCollider(v + np.asarray(centre, dtype=np.float64), f, device=device)
+
+
+@dataclass
+class PressResult:
+    """One solver's press of the slab: per depth [m] the :class:`DentMeasure`, the residual
+    force left [N] (largest on a free particle, and summed), the inverted tet count and the wall
+    seconds spent reaching that depth from the previous one."""
+
+    depths: np.ndarray
+    dents: list
+    residual_max: np.ndarray
+    residual_total: np.ndarray
+    inverted: np.ndarray
+    seconds: np.ndarray
+
+
+def press_sphere_static(model: TissueModel, radius: float, depths, *, max_increment: float = 5.0e-4, subdivisions: int = 5,
+                        **solver_options) -> PressResult:
+    """Press a rigid sphere of ``radius`` into the centre of a :func:`build_slab` slab to each of
+    ``depths`` [m] in turn with :class:`~warpavatar.sims.static.SolverStatic` (``solver_options``
+    go to it; contact margin 0 unless given), moving at most ``max_increment`` between solves
+    (load stepping: each solve starts near its answer)."""
+    import time
+
+    from .static import SolverStatic
+
+    solver_options.setdefault("contact_margin", 0.0)
+    solver = SolverStatic(model, **solver_options)
+    state, control = model.state(), model.control()
+    sv, sf = sphere_mesh(radius, subdivisions)
+    sphere = HandCollider(sv + [0.0, 0.0, radius], sf, device=model.device)
+    control.set_colliders(0, sphere)
+    out = dict(dents=[], residual_max=[], residual_total=[], inverted=[], seconds=[])
+    current = 0.0
+    for depth in np.asarray(depths, dtype=np.float64):
+        t0 = time.perf_counter()
+        steps = max(1, int(np.ceil((depth - current) / max_increment - 1e-9)))
+        for s in range(steps):
+            z = current + (depth - current) * (s + 1) / steps
+            sphere.update(sv + [0.0, 0.0, radius - z])
+            report = solver.solve(state, control)
+        current = depth
+        out["seconds"].append(time.perf_counter() - t0)
+        out["dents"].append(measure_dent(model, model.skin_positions(state)[0], model.copy_volumes(state)[0], -report.contact_force[0, 2]))
+        out["residual_max"].append(report.residual_max[0])
+        out["residual_total"].append(report.residual_total[0])
+        out["inverted"].append(int((model.tet_volumes(state) <= 0).sum()))
+    return PressResult(np.asarray(depths, dtype=np.float64), out["dents"], *(np.asarray(out[k]) for k in ("residual_max", "residual_total", "inverted", "seconds")))

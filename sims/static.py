@@ -141,7 +141,8 @@ class SolverStatic:
         self._no_targets = wp.zeros(1, dtype=wp.vec3, device=dev)
 
         vec = lambda: wp.zeros(N, dtype=wp.vec3, device=dev)  # noqa: E731
-        self._grad, self._r, self._z, self._p, self._hp, self._d, self._x0 = (vec() for _ in range(7))
+        self._grad, self._r, self._z, self._p, self._hp, self._d, self._u0 = (vec() for _ in range(7))
+        self._u, self._q = vec(), vec()  # the solve's variable (displacement from rest) and X + u
         self._p_grad = vec()
         self._zero_vec = vec()
         self._p_hess = wp.zeros(N, dtype=wp.mat33, device=dev)
@@ -164,7 +165,7 @@ class SolverStatic:
 
         # penalty stiffness: a multiple of each particle's elastic stiffness at rest
         self._stiffness = wp.zeros(N, dtype=float, device=dev)
-        self._elastic_terms(m.particle_q)
+        self._elastic_terms(self._u)  # at rest
         self._diagonal(include_contact=False)
         block = self._diag.numpy()
         k = np.trace(block, axis1=1, axis2=2) / 3.0 * float(contact_stiffness)
@@ -174,10 +175,10 @@ class SolverStatic:
     def _launch(self, kernel, dim, inputs, outputs=()):
         wp.launch(kernel, dim=dim, inputs=inputs, outputs=list(outputs), device=self.model.device)
 
-    def _elastic_terms(self, q: wp.array) -> None:
+    def _elastic_terms(self, u: wp.array) -> None:
         m = self.model
         self._launch(fem.tet_energy_gradient, m.tet_count,
-                     [q, m.tet_indices, m.tet_Dm_inv, m.tet_rest_volume, m.tet_compliance_volume, m.tet_compliance_deviatoric],
+                     [u, m.tet_indices, m.tet_Dm_inv, m.tet_rest_volume, m.tet_compliance_volume, m.tet_compliance_deviatoric],
                      [self._tet_energy, self._corner, self._cof, self._det, self._twist, self._twist_coefficient])
 
     def _contact_terms(self, q: wp.array, control: TissueControl) -> None:
@@ -202,12 +203,14 @@ class SolverStatic:
         self._launch(fem.free_dot, m.particle_count, [a, b, m.particle_inv_mass], [self._scalar_items])
         return self._per_copy_sum(self._scalar_items, tets=False)
 
-    def _evaluate(self, q: wp.array, control: TissueControl) -> wp.array:
-        """Π per copy at ``q``; leaves ∂Π/∂x in ``self._grad`` (all particles: the kinematic
-        ones hold what their support must push) and the Hessian's ingredients cached."""
+    def _evaluate(self, u: wp.array, control: TissueControl) -> wp.array:
+        """Π per copy at displacements ``u``; leaves X + u in ``self._q``, ∂Π/∂x in
+        ``self._grad`` (all particles: the kinematic ones hold what their support must push) and
+        the Hessian's ingredients cached."""
         m = self.model
-        self._elastic_terms(q)
-        self._contact_terms(q, control)
+        self._launch(fem.displacement_positions, m.particle_count, [m.particle_q, u], [self._q])
+        self._elastic_terms(u)
+        self._contact_terms(self._q, control)
         self._launch(fem.gather_corner_vectors, m.particle_count, [self._corner, self._incident_start, self._incident, self._p_grad], [self._grad])
         energy = self._per_copy_sum(self._tet_energy, tets=True)
         contact = self._per_copy_sum(self._p_energy, tets=False)
@@ -290,12 +293,13 @@ class SolverStatic:
         C, N = m.copies, m.particle_count
         if control is None:
             control = m.control()
-        q = state.particle_q
+        q, u = state.particle_q, self._u
         targets = control.kinematic_targets
         self._launch(pbd.set_kinematic_positions, N,
                      [m.particle_q, m.particle_inv_mass, m.particle_copy, control.head_transforms,
                       targets if targets is not None else self._no_targets, 0 if targets is None else 1], [q])
-        energy = self._evaluate(q, control).numpy()
+        self._launch(fem.position_displacements, N, [m.particle_q, q], [u])
+        energy = self._evaluate(u, control).numpy()
         newton = np.zeros(C, dtype=np.int64)
         cg = np.zeros(C, dtype=np.int64)
         stuck = np.zeros(C, dtype=bool)
@@ -311,13 +315,13 @@ class SolverStatic:
             active &= slope < 0
             stuck |= ~active & (rmax > self.force_tolerance)
             step = np.where(active, 1.0, 0.0)
-            wp.copy(self._x0, q)
+            wp.copy(self._u0, u)
             accepted = ~active
             new_energy = energy.copy()
             for _ in range(30):
-                self._launch(fem.step_positions, N, [self._x0, self._d, wp.array(np.where(accepted, 0.0, step), dtype=wp.float64, device=dev),
-                                                     m.particle_copy, m.particle_inv_mass], [q])
-                trial = self._evaluate(q, control).numpy()
+                self._launch(fem.step_positions, N, [self._u0, self._d, wp.array(np.where(accepted, 0.0, step), dtype=wp.float64, device=dev),
+                                                     m.particle_copy, m.particle_inv_mass], [u])
+                trial = self._evaluate(u, control).numpy()
                 det_ok = self._min_det() > self.min_det
                 # Armijo, with room for the float32 rounding of Π near convergence
                 noise = 1.0e-7 * np.abs(energy)
@@ -331,10 +335,11 @@ class SolverStatic:
             failed = ~accepted
             stuck |= failed
             final_step = np.where(accepted & active, step, 0.0)
-            self._launch(fem.step_positions, N, [self._x0, self._d, wp.array(final_step, dtype=wp.float64, device=dev),
-                                                 m.particle_copy, m.particle_inv_mass], [q])
-            energy = self._evaluate(q, control).numpy()
+            self._launch(fem.step_positions, N, [self._u0, self._d, wp.array(final_step, dtype=wp.float64, device=dev),
+                                                 m.particle_copy, m.particle_inv_mass], [u])
+            energy = self._evaluate(u, control).numpy()
         rmax, rtotal, gmin = self._residual_stats()
+        wp.copy(q, self._q)
         state.particle_qd.zero_()
         grad = self._grad.numpy().astype(np.float64).reshape(C, m.particles_per_copy, 3)
         free = (m.particle_inv_mass_np > 0).reshape(C, m.particles_per_copy)

@@ -1,0 +1,183 @@
+"""The quasi-static tissue solver (warpavatar.sims.static, kernels/fem.py) against independent
+references: finite differences of its own energy, the numpy/scipy FEM of sims/fem_reference.py,
+the thin-layer indentation law, the sag of a layer under gravity, and elasticity's scalings."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from warpavatar.sims.fem_reference import solve_reference
+from warpavatar.sims.indentation import (
+    bonded_layer_force,
+    build_slab,
+    graded_coordinates,
+    gravity_sag,
+    measure_dent,
+    press_sphere_static,
+    sphere_collider,
+    sphere_mesh,
+)
+from warpavatar.sims.static import SolverStatic
+
+wp.config.quiet = True
+
+R = 0.008
+H = 0.01
+
+
+def coarse_slab(**material):
+    return build_slab(thickness=H, layers=5, spacing=0.002, fine_half_width=0.012, growth=1.25, **material)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return build_slab(half_width=0.004, thickness=0.002, layers=1, spacing=0.002)
+
+
+def _displaced(model, amplitude, seed=0):
+    rng = np.random.default_rng(seed)
+    free = model.particle_inv_mass_np > 0
+    return (rng.normal(size=(model.particle_count, 3)) * amplitude * free[:, None]), free
+
+
+def _energy_and_gradient(solver, u):
+    arr = wp.array(u.astype(np.float32), dtype=wp.vec3)
+    e = float(solver._evaluate(arr, solver.model.control()).numpy()[0])
+    return e, solver._grad.numpy().astype(np.float64).copy()
+
+
+def test_graded_coordinates_are_symmetric_and_fine_in_the_middle():
+    xs = graded_coordinates(0.03, 0.001, 0.012, 1.25)
+    assert np.allclose(xs, -xs[::-1]) and xs[0] == -0.03 and xs[-1] == 0.03
+    d = np.diff(xs)
+    assert np.all(d > 0) and np.allclose(d[np.abs(xs[:-1] + d / 2) < 0.012], 0.001)
+
+
+@pytest.mark.parametrize("poisson", [0.1, 0.45])
+def test_gradient_matches_finite_differences_of_the_energy(tiny, poisson):
+    model = build_slab(half_width=0.004, thickness=0.002, layers=1, spacing=0.002, poisson_ratio=poisson)
+    solver = SolverStatic(model)
+    u, free = _displaced(model, 2e-4)
+    v, _ = _displaced(model, 1.0, seed=1)
+    _, g = _energy_and_gradient(solver, u)
+    eps = 1e-6
+    ep, _ = _energy_and_gradient(solver, u + eps * v)
+    em, _ = _energy_and_gradient(solver, u - eps * v)
+    fd = (ep - em) / (2 * eps)
+    assert fd == pytest.approx(float(np.sum(g * v)), rel=2e-3)
+
+
+def test_hessian_is_exact_at_rest_symmetric_and_positive(tiny):
+    solver = SolverStatic(tiny)
+    free = tiny.particle_inv_mass_np > 0
+    v, _ = _displaced(tiny, 1.0, seed=2)
+    w, _ = _displaced(tiny, 1.0, seed=3)
+
+    def product(u, x):
+        _energy_and_gradient(solver, u)
+        solver._p.assign(x.astype(np.float32))
+        solver._hessian_product(solver._p, solver._hp)
+        return solver._hp.numpy().astype(np.float64).copy()
+
+    rest = np.zeros((tiny.particle_count, 3))
+    hv = product(rest, v)
+    eps = 1e-7
+    fd = (_energy_and_gradient(solver, eps * v)[1] - _energy_and_gradient(solver, -eps * v)[1]) / (2 * eps)
+    assert np.abs((fd - hv)[free]).max() < 2e-3 * np.abs(hv[free]).max()
+    deformed, _ = _displaced(tiny, 3e-4, seed=4)
+    hv, hw = product(deformed, v), product(deformed, w)
+    assert np.sum(v * hw) == pytest.approx(np.sum(w * hv), rel=1e-4)
+    assert np.sum(v * hv) > 0 and np.sum(w * hw) > 0
+
+
+def test_press_matches_the_independent_fem():
+    model = build_slab(half_width=0.012, thickness=H, layers=3, spacing=0.002)
+    res = press_sphere_static(model, R, [0.0015], force_tolerance=1e-6, max_iterations=100)
+    free = model.particle_inv_mass_np > 0
+    x = model.particle_q_np.astype(np.float64)
+    for z in (0.0005, 0.001, 0.0015):
+        ref = solve_reference(model.particle_q_np, model.tet_indices_np, 2.0e4, 0.45, free, sphere_centre=[0, 0, R - z], sphere_radius=R, start=x)
+        x = ref.positions
+    assert ref.residual_max < 1e-6
+    vol = np.linalg.det(np.stack([x[model.tet_indices_np[:, j]] - x[model.tet_indices_np[:, 0]] for j in (1, 2, 3)], 2)).sum() / 6.0
+    want = measure_dent(model, x[: model.skin_vertex_count], vol, -ref.contact_force[2])
+    got = res.dents[0]
+    assert got.force == pytest.approx(want.force, rel=0.03)
+    assert np.abs(got.profile[:3] - want.profile[:3]).max() < 0.03e-3
+    assert got.half_width == pytest.approx(want.half_width, rel=0.05)
+    assert got.volume_change == pytest.approx(want.volume_change, rel=0.1)
+
+
+@pytest.fixture(scope="module")
+def pressed():
+    """The coarse slab pressed 3 mm, for E = 20 and 200 kPa and ν = 0.30, 0.45, 0.49."""
+    out = {}
+    for e, nu in ((2.0e4, 0.45), (2.0e5, 0.45), (2.0e4, 0.30), (2.0e4, 0.49)):
+        model = coarse_slab(youngs_modulus=e, poisson_ratio=nu)
+        out[e, nu] = press_sphere_static(model, R, [0.003], force_tolerance=1e-5 * e / 2.0e4)
+    return out
+
+
+def test_press_converges_without_inverting_and_follows_the_thin_layer_law(pressed):
+    r = pressed[2.0e4, 0.45]
+    assert r.inverted[0] == 0
+    assert r.residual_max[0] <= 1e-5
+    law = float(bonded_layer_force(0.003, R, H, 2.0e4, 0.45))
+    # measured +7.4 % on this coarse slab (−2 % on the 1 mm slab of the benchmark)
+    assert r.dents[0].force == pytest.approx(law, rel=0.10)
+    assert r.dents[0].profile[0] == pytest.approx(0.003, rel=0.01)
+
+
+def test_force_scales_with_youngs_modulus_and_the_dent_does_not(pressed):
+    soft, stiff = pressed[2.0e4, 0.45].dents[0], pressed[2.0e5, 0.45].dents[0]
+    assert stiff.force / soft.force == pytest.approx(10.0, rel=5e-3)
+    assert np.abs(stiff.profile - soft.profile).max() < 2e-6
+
+
+def test_poisson_ratio_enters_as_elasticity_says(pressed):
+    dents = [pressed[2.0e4, nu].dents[0] for nu in (0.30, 0.45, 0.49)]
+    volume = [abs(d.volume_change) for d in dents]
+    assert volume[0] > volume[1] > volume[2]  # → incompressible as ν → 0.5
+    assert dents[0].force < dents[1].force < dents[2].force
+    law = [float(bonded_layer_force(0.003, R, H, 2.0e4, nu)) for nu in (0.30, 0.45)]
+    assert dents[0].force == pytest.approx(law[0], rel=0.10)
+
+
+def test_sag_under_gravity_matches_the_confined_layer():
+    model = build_slab(half_width=0.1, thickness=H, layers=4, spacing=0.004, fine_half_width=0.02, growth=1.3)
+    state = model.state()
+    report = SolverStatic(model, force_tolerance=1e-6, gravity=(0.0, 0.0, -9.81)).solve(state)
+    assert report.converged[0]
+    top = model.skin_positions(state)[0]
+    centre = int(np.argmin(np.linalg.norm(model.particle_q_np[: model.skin_vertex_count, :2], axis=1)))
+    assert -top[centre, 2] == pytest.approx(gravity_sag(H, 2.0e4, 0.45), rel=0.01)
+    # the skull carries the weight
+    weight = model.particle_mass_np[model.particle_inv_mass_np > 0].sum() * 9.81
+    assert report.support_force[0, 2] == pytest.approx(weight, rel=1e-3)
+
+
+def test_report_says_when_the_tolerance_was_not_reached():
+    model = coarse_slab()
+    state, control = model.state(), model.control()
+    sv, sf = sphere_mesh(R)
+    control.set_colliders(0, sphere_collider(R, [0, 0, R - 0.001]))
+    report = SolverStatic(model, max_iterations=1, contact_margin=0.0).solve(state, control)
+    assert not report.converged[0] and report.residual_max[0] > 1e-5 and report.newton_iterations[0] == 1
+
+
+def test_batched_copies_match_single_runs():
+    depths = [0.001, 0.002]
+    batched = coarse_slab(copies=2)
+    state, control = batched.state(), batched.control()
+    sv, sf = sphere_mesh(R, 3)
+    spheres = [sphere_collider(R, [0, 0, R - d], subdivisions=3) for d in depths]
+    for c, s in enumerate(spheres):
+        control.set_colliders(c, s)
+    SolverStatic(batched, contact_margin=0.0).solve(state, control)
+    skin = batched.skin_positions(state)
+    for c, d in enumerate(depths):
+        single = coarse_slab()
+        s_state, s_control = single.state(), single.control()
+        s_control.set_colliders(0, sphere_collider(R, [0, 0, R - d], subdivisions=3))
+        SolverStatic(single, contact_margin=0.0).solve(s_state, s_control)
+        assert np.array_equal(single.skin_positions(s_state)[0], skin[c])

@@ -1,0 +1,209 @@
+"""``python -m warpavatar.bench.tissue_indentation [--device cpu|cuda] [--quick] [--reference] [--out DIR]``
+
+Accuracy and time of the tissue solvers on a bonded slab pressed by a rigid sphere, against the
+thin-layer law (Dimitriadis et al. 2002), an independent numpy/scipy FEM of the same mesh
+(``--reference``; minutes) and the XPBD press the priors were built with. Full size: the 6 × 6 cm,
+10 mm slab of 1 mm layers, 1 mm apart within ±12 mm of the centre (graded outward), an 8 mm
+sphere pressed 1–5 mm, E = 20 kPa, ν = 0.45. ``--quick``: 2 mm spacing, 5 layers, depths 1 and 3 mm.
+Then the material checks (force ∝ E with the dent unchanged; ν) and the sag under gravity of a
+wide slab against ρ g h² / (2 (λ + 2μ)). Prints tables; with ``--out`` also writes
+indentation.png (profiles and force–depth curves) and report.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+R_SPHERE = 0.008
+THICKNESS = 0.01
+
+
+def _slab(quick: bool, device: str, **material):
+    from ..sims.indentation import build_slab
+
+    if quick:
+        return build_slab(thickness=THICKNESS, layers=5, spacing=0.002, fine_half_width=0.012, growth=1.25, device=device, **material)
+    return build_slab(thickness=THICKNESS, layers=10, spacing=0.001, fine_half_width=0.012, growth=1.25, device=device, **material)
+
+
+def _xpbd_press(model, depths, device):
+    """simulate_press as the priors ran it (10 substeps × 10 iterations, 60 settle steps), the
+    sphere as the hand; forces from the log-J energy evaluated at XPBD's states."""
+    from ..sims.indentation import measure_dent, sphere_mesh
+    from ..sims.solver import simulate_press
+    from ..sims.static import SolverStatic
+
+    sv, sf = sphere_mesh(R_SPHERE, 4)
+    frames = [sv + [0.0, 0.0, R_SPHERE + 5e-4]] + [sv + [0.0, 0.0, R_SPHERE - d] for d in depths]
+    state = model.state()
+    probe = SolverStatic(model)
+    dents, seconds, residual, inverted = [], [], [], []
+    for k, d in enumerate(depths):
+        t0 = time.perf_counter()
+        simulate_press(model, np.asarray(frames[k : k + 2]), sf, substeps=10, iterations=10, settle_steps=60, state=state)
+        seconds.append(time.perf_counter() - t0)
+        wp_q = state.particle_q
+        import warp as wp
+
+        u = wp.empty_like(wp_q)
+        from ..kernels import fem
+
+        wp.launch(fem.position_displacements, dim=model.particle_count, inputs=[model.particle_q, wp_q], outputs=[u], device=model.device)
+        probe._evaluate(u, model.control())
+        rmax, rtotal, _ = probe._residual_stats()
+        grad = probe._grad.numpy()
+        free = model.particle_inv_mass_np > 0
+        force = float(grad[~free, 2].sum())  # the skull's push up on the tissue = the indenter's load
+        dents.append(measure_dent(model, model.skin_positions(state)[0], model.copy_volumes(state)[0], force))
+        inverted.append(int((model.tet_volumes(state) <= 0).sum()))
+        residual.append(rtotal[0] if inverted[-1] == 0 else np.nan)  # undefined past inversion
+    return dents, np.asarray(seconds), np.asarray(residual), np.asarray(inverted)
+
+
+def _row(name, depth, dent, law, residual, inverted, seconds):
+    p = dent.profile * 1e3
+    return (f"{name:<10} {depth * 1e3:>5.1f} {p[0]:>7.3f} {p[1]:>7.3f} {p[2]:>7.3f} {p[3]:>7.3f} {dent.half_width * 1e3:>7.2f} "
+            f"{dent.max_dent * 1e3:>7.3f} {dent.volume_change * 100:>8.3f} {dent.force:>8.4f} {(dent.force / law - 1) * 100:>+7.1f} "
+            f"{residual:>9.2e} {inverted:>5d} {seconds:>8.1f}")
+
+
+HEADER = (f"{'solver':<10} {'depth':>5} {'r=0':>7} {'r=2':>7} {'r=5':>7} {'r=10':>7} {'w1/2':>7} {'max':>7} {'dV %':>8} "
+          f"{'F [N]':>8} {'vs law':>7} {'residual':>9} {'inv':>5} {'s':>8}")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m warpavatar.bench.tissue_indentation", description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    parser.add_argument("--quick", action="store_true", help="coarse slab, two depths (a minute on CPU)")
+    parser.add_argument("--reference", action="store_true", help="also solve with the numpy/scipy FEM reference (slow)")
+    parser.add_argument("--no-xpbd", action="store_true", help="skip the XPBD rows")
+    parser.add_argument("--out", type=pathlib.Path, default=None, help="write indentation.png and report.md here")
+    args = parser.parse_args(argv)
+    import warp as wp
+
+    from ..interop import init_warp
+    from ..sims.indentation import bonded_layer_force, build_slab, gravity_sag, hertz_force, press_sphere_static
+    from ..sims.static import SolverStatic
+
+    init_warp()
+    if args.device == "cuda" and not wp.is_cuda_available():
+        print("python -m warpavatar.bench.tissue_indentation: error: --device cuda but Warp sees no CUDA device", file=sys.stderr)
+        return 2
+    device = "cuda:0" if args.device == "cuda" else "cpu"
+    E, nu = 2.0e4, 0.45
+    depths = np.array([0.001, 0.003]) if args.quick else np.array([0.001, 0.002, 0.003, 0.004, 0.005])
+    lines = []
+
+    def say(text=""):
+        print(text, flush=True)
+        lines.append(text)
+
+    model = _slab(args.quick, device, youngs_modulus=E, poisson_ratio=nu)
+    say(f"device: {args.device}; slab {model.particle_count} particles, {model.tet_count} tets; sphere R = 8 mm; E = 20 kPa, ν = 0.45")
+    say("dent [mm] at r [mm], width at half depth [mm], max dent [mm], volume change, indenter force vs the thin-layer law, "
+        "residual = Σ|net force| on free particles [N] (XPBD's: of the log-J energy at its state; nan where tets inverted), "
+        "inverted tets, seconds")
+    say(HEADER)
+    law = bonded_layer_force(depths, R_SPHERE, THICKNESS, E, nu)
+    static = press_sphere_static(model, R_SPHERE, depths, force_tolerance=1e-5)
+    for k, d in enumerate(depths):
+        say(_row("static", d, static.dents[k], law[k], static.residual_total[k], static.inverted[k], static.seconds[k]))
+    results = {"static": static}
+    if args.reference:
+        from ..sims.fem_reference import solve_reference
+
+        free = model.particle_inv_mass_np > 0
+        x = model.particle_q_np.astype(np.float64)
+        from ..sims.indentation import measure_dent
+
+        ref_dents = []
+        current = 0.0
+        for k, d in enumerate(depths):
+            t0 = time.perf_counter()
+            steps = int(np.ceil((d - current) / 5e-4 - 1e-9))  # load steps of 0.5 mm, as the static press takes
+            for s in range(steps):
+                z = current + (d - current) * (s + 1) / steps
+                r = solve_reference(model.particle_q_np, model.tet_indices_np, E, nu, free, sphere_centre=[0, 0, R_SPHERE - z],
+                                    sphere_radius=R_SPHERE, start=x)
+                x = r.positions
+            current = d
+            vol = np.linalg.det(np.stack([x[model.tet_indices_np[:, j]] - x[model.tet_indices_np[:, 0]] for j in (1, 2, 3)], 2)).sum() / 6.0
+            dent = measure_dent(model, x[: model.skin_vertex_count], vol, -r.contact_force[2])
+            ref_dents.append(dent)
+            say(_row("reference", d, dent, law[k], r.residual_max, 0, time.perf_counter() - t0) + "  (residual: max)")
+            s = static.dents[k]
+            say(f"{'':<10} static vs reference: profile {np.round((s.profile[:3] / dent.profile[:3] - 1) * 100, 1)} %, "
+                f"width {(s.half_width / dent.half_width - 1) * 100:+.1f} %, force {(s.force / dent.force - 1) * 100:+.1f} %, "
+                f"volume change {s.volume_change / dent.volume_change:.2f}×")
+        results["reference"] = ref_dents
+    if not args.no_xpbd:
+        xm = _slab(args.quick, device, youngs_modulus=E, poisson_ratio=nu)
+        dents, seconds, residual, inverted = _xpbd_press(xm, depths, device)
+        for k, d in enumerate(depths):
+            say(_row("xpbd", d, dents[k], law[k], residual[k], inverted[k], seconds[k]))
+        results["xpbd"] = dents
+    say()
+    say(f"laws at these depths: thin layer {np.round(law, 4).tolist()} N, Hertz (half space) {np.round(hertz_force(depths, R_SPHERE, E, nu), 4).tolist()} N")
+
+    # material: force ∝ E with the same dent (displacement control); ν through the law
+    say()
+    say("material at 3 mm (static): a press under displacement control keeps its dent when E scales, the force scales with E")
+    say(f"{'E kPa':>6} {'ν':>5} {'r=0':>7} {'r=5':>7} {'w1/2':>7} {'dV %':>8} {'F [N]':>8} {'law [N]':>8} {'vs law':>7}")
+    for e, n in ((2.0e4, 0.30), (2.0e4, 0.45), (2.0e4, 0.49), (2.0e5, 0.45)):
+        mm = _slab(True, device, youngs_modulus=e, poisson_ratio=n)
+        r = press_sphere_static(mm, R_SPHERE, [0.003], force_tolerance=1e-5 * e / 2.0e4).dents[0]
+        lw = float(bonded_layer_force(0.003, R_SPHERE, THICKNESS, e, n))
+        say(f"{e / 1e3:>6.0f} {n:>5.2f} {r.profile[0] * 1e3:>7.3f} {r.profile[2] * 1e3:>7.3f} {r.half_width * 1e3:>7.2f} "
+            f"{r.volume_change * 100:>8.3f} {r.force:>8.4f} {lw:>8.4f} {(r.force / lw - 1) * 100:>+7.1f}")
+
+    say()
+    say("sag under gravity (static), wide slab (±10 cm, 10 mm thick) at its centre vs the laterally confined layer")
+    for n in (0.30, 0.45):
+        mm = build_slab(half_width=0.1, thickness=THICKNESS, layers=4, spacing=0.004, fine_half_width=0.02, growth=1.3, poisson_ratio=n, device=device)
+        st = mm.state()
+        rep = SolverStatic(mm, force_tolerance=1e-6, gravity=(0.0, 0.0, -9.81)).solve(st)
+        top = mm.skin_positions(st)[0]
+        c = int(np.argmin(np.linalg.norm(mm.particle_q_np[: mm.skin_vertex_count, :2], axis=1)))
+        sag, ref = -float(top[c, 2]), gravity_sag(THICKNESS, 2.0e4, n)
+        say(f"ν = {n:.2f}: sag {sag * 1e6:.3f} µm, analytic {ref * 1e6:.3f} µm ({(sag / ref - 1) * 100:+.2f} %), residual max {rep.residual_max[0]:.1e} N, {rep.seconds:.1f} s")
+
+    if args.out is not None:
+        _write_outputs(args.out, depths, law, results, lines)
+    return 0
+
+
+def _write_outputs(out: pathlib.Path, depths, law, results, lines) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..fileio import atomic_path
+
+    out.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    styles = {"static": "-", "reference": ":", "xpbd": "--"}
+    for name, res in results.items():
+        dents = res.dents if hasattr(res, "dents") else res
+        ax[1].plot(depths * 1e3, [d.force for d in dents], styles[name] + "o", label=name)
+        d = dents[-1]
+        ax[0].plot(d.radii * 1e3, d.profile * 1e3, styles[name] + "o", label=f"{name}, {depths[-1] * 1e3:.0f} mm")
+    ax[1].plot(depths * 1e3, law, "k-", lw=0.8, label="thin-layer law")
+    ax[0].set_xlabel("r [mm]"); ax[0].set_ylabel("dent [mm]"); ax[0].legend(); ax[0].set_title("dent profile")
+    ax[1].set_xlabel("depth [mm]"); ax[1].set_ylabel("force [N]"); ax[1].legend(); ax[1].set_title("force-depth")
+    fig.tight_layout()
+    with atomic_path(out / "indentation.png") as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    with atomic_path(out / "report.md") as tmp:
+        pathlib.Path(tmp).write_text("# Sphere indentation of a bonded slab\n\n```\n" + "\n".join(lines) + "\n```\n\n![](indentation.png)\n")
+    print(f"wrote {out / 'indentation.png'} and {out / 'report.md'}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
