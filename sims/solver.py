@@ -299,6 +299,9 @@ def simulate_press(
     winding_number: bool = False,
     hand_sample_spacing: float | None = 0.002,
     state: TissueState | None = None,
+    solver: str = "xpbd",
+    force_tolerance: float = 1.0e-5,
+    reports: list | None = None,
 ) -> np.ndarray:
     """Quasi-static skin response to a kinematic hand, frame by frame.
 
@@ -321,6 +324,14 @@ def simulate_press(
             0.5 (finger on skin): without it a finger tip pressing a vertex of a coarse skin can
             make the vertex slip around the tip instead of denting.
         state: start state (default: the rest state); updated in place.
+        solver: "xpbd" (the steps above) or "static": each of the ``substeps`` hand poses of a
+            frame's move is solved to equilibrium by :class:`~warpavatar.sims.static.SolverStatic`
+            until every free particle's net force is below ``force_tolerance`` [N] (no settle
+            steps; ``iterations``, ``dt``, ``settle_*`` unused). Its contact is frictionless and
+            between skin particles and the hand (no hand samples: a finger much narrower than
+            the skin's triangles can slip between vertices).
+        reports: when a list, the static solver's :class:`~warpavatar.sims.static.EquilibriumReport`
+            of each frame's last pose is appended to it.
 
     Returns:
         skin displacement from rest [frames, V, 3] m when C == 1, else [frames, C, V, 3].
@@ -331,6 +342,11 @@ def simulate_press(
         frames = np.repeat(frames[:, None], C, axis=1)
     if frames.ndim != 4 or frames.shape[1] != C or frames.shape[3] != 3:
         raise ValueError(f"hand_frames: expected shape [frames, Vh, 3] or [frames, {C}, Vh, 3], got {list(np.shape(hand_frames))}")
+    if solver == "static":
+        return _press_static(model, frames, hand_faces, substeps=substeps, contact_margin=contact_margin, winding_number=winding_number,
+                             force_tolerance=force_tolerance, state=state, reports=reports)
+    if solver != "xpbd":
+        raise ValueError(f"solver: expected 'xpbd' or 'static', got {solver!r}")
     solver = SolverXPBD(
         model,
         iterations=iterations,
@@ -377,5 +393,37 @@ def simulate_press(
             if moved < settle_tolerance:
                 break
         out[f] = (last - rest).reshape(C, model.skin_vertex_count, 3)
+        prev = frames[f]
+    return out[:, 0] if C == 1 else out
+
+
+def _press_static(model, frames, hand_faces, *, substeps, contact_margin, winding_number, force_tolerance, state, reports):
+    """:func:`simulate_press` with ``solver="static"``: equilibrium at every substep pose."""
+    from .static import SolverStatic
+
+    C = model.copies
+    solver = SolverStatic(model, force_tolerance=force_tolerance, contact_margin=contact_margin, winding_number=winding_number)
+    control = model.control()
+    hands = []
+    for c in range(C):
+        hand = HandCollider(frames[0, c], hand_faces, device=model.device, winding_number=winding_number)
+        control.set_colliders(c, hand)
+        hands.append(hand)
+    if state is None:
+        state = model.state()
+    skin = np.concatenate([np.arange(model.skin_vertex_count) + c * model.particles_per_copy for c in range(C)])
+    rest = model.particle_q_np[skin]
+    out = np.zeros((len(frames), C, model.skin_vertex_count, 3), dtype=np.float32)
+    prev = frames[0]
+    for f in range(len(frames)):
+        report = None
+        for s in range(max(1, substeps)):
+            alpha = (s + 1) / max(1, substeps)
+            for c in range(C):
+                hands[c].update(prev[c] + (frames[f, c] - prev[c]) * alpha, None)
+            report = solver.solve(state, control)
+        if reports is not None:
+            reports.append(report)
+        out[f] = (state.particle_q.numpy()[skin] - rest).reshape(C, model.skin_vertex_count, 3)
         prev = frames[f]
     return out[:, 0] if C == 1 else out

@@ -181,3 +181,22 @@ def test_batched_copies_match_single_runs():
         s_control.set_colliders(0, sphere_collider(R, [0, 0, R - d], subdivisions=3))
         SolverStatic(single, contact_margin=0.0).solve(s_state, s_control)
         assert np.array_equal(single.skin_positions(s_state)[0], skin[c])
+
+
+def test_simulate_press_static_reports_equilibrium(pressed):
+    """simulate_press(solver="static") with the sphere as the hand reaches the same press as
+    the indentation driver, converged and outside the sphere."""
+    from warpavatar.sims.solver import simulate_press
+
+    model = coarse_slab()
+    sv, sf = sphere_mesh(R)
+    frames = np.stack([sv + [0, 0, R], sv + [0, 0, R - 0.003]])
+    reports = []
+    disp = simulate_press(model, frames, sf, substeps=6, solver="static", contact_margin=0.0, reports=reports)
+    assert len(reports) == 2 and reports[-1].converged[0]
+    rest = model.particle_q_np[: model.skin_vertex_count]
+    top = rest + disp[-1]
+    assert np.linalg.norm(top - [0, 0, R - 0.003], axis=1).min() > R * (1 - 1e-3) - 1e-5
+    want = pressed[2.0e4, 0.45].dents[0]
+    got = measure_dent(model, top, model.copy_volumes(model.state())[0], 0.0)
+    assert np.abs(got.profile - want.profile).max() < 2e-6

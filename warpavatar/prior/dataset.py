@@ -28,7 +28,9 @@ class SimSettings:
     settle_steps / settle_tolerance [m]: extra steps per frame until the skin stops moving.
     dt [s]: step length. friction: finger-on-skin Coulomb coefficient. layers: tet layers.
     active_radius [m]: skin farther than this from every hand vertex (over the frames) is not
-    simulated (None: the whole head)."""
+    simulated (None: the whole head). solver: "xpbd" or "static" (equilibrium at every substep
+    pose to ``force_tolerance`` [N], frictionless; :func:`~warpavatar.sims.solver.simulate_press`).
+    The shipped priors were built with "xpbd"."""
 
     substeps: int = 6
     iterations: int = 6
@@ -38,6 +40,8 @@ class SimSettings:
     friction: float = 0.5
     layers: int = 2
     active_radius: float | None = 0.02
+    solver: str = "xpbd"
+    force_tolerance: float = 1.0e-5
 
 
 def _head_fields(vertices, faces, regions):
@@ -98,7 +102,7 @@ def _simulate_copies(vertices, faces, fields, frames_per_copy, hand_faces, setti
     disp = simulate_press(
         model, frames, hand_faces, substeps=settings.substeps, iterations=settings.iterations,
         dt=settings.dt, settle_steps=settings.settle_steps, settle_tolerance=settings.settle_tolerance,
-        friction=settings.friction,
+        friction=settings.friction, solver=settings.solver, force_tolerance=settings.force_tolerance,
     )
     disp = disp.reshape(T, C, len(ids), 3)
     out[:, :, ids] = disp
@@ -119,6 +123,7 @@ def simulate_deformation(
     friction: float = 0.5,
     layers: int = 2,
     active_radius: float | None = 0.03,
+    solver: str = "xpbd",
 ) -> np.ndarray:
     """Simulated skin displacement [T, V, 3] m of a rest head pressed by a kinematic hand.
 
@@ -129,7 +134,7 @@ def simulate_deformation(
             hand_faces [Fh, 3], wound outward.
         device: Warp device. iterations, substeps, settle_steps, friction, layers: solver
             settings (:class:`SimSettings`). active_radius [m]: simulate only skin within this
-            distance of the hand (None: all of it).
+            distance of the hand (None: all of it). solver: "xpbd" or "static" (:class:`SimSettings`).
     """
     v = np.asarray(head_vertices, dtype=np.float64)
     f = np.asarray(head_faces, dtype=np.int64)
@@ -140,7 +145,7 @@ def simulate_deformation(
         raise ValueError(f"hand_frames: expected shape [T, Vh, 3], got {list(frames.shape)}")
     regions = {k: np.asarray(x) for k, x in regions.items()}
     settings = SimSettings(substeps=substeps, iterations=iterations, settle_steps=settle_steps, friction=friction,
-                           layers=layers, active_radius=active_radius)
+                           layers=layers, active_radius=active_radius, solver=solver)
     out = _simulate_copies(v, f, _head_fields(v, f, regions), [frames], np.asarray(hand_faces), settings, device=device)
     return out[:, 0]
 
