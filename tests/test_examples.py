@@ -15,6 +15,7 @@ SMALL_ARGS = {
     "example_mesh_sdf.py": ["--frames", "2", "--points", "2000"],
     "example_render.py": ["--resolution", "48"],
     "example_tissue_press.py": ["--subdivisions", "2"],
+    "example_tissue_indentation.py": ["--depth-mm", "1.5"],
     "example_synth_track.py": ["--frames", "3", "--resolution", "40", "--iterations", "12"],
     "example_avatar.py": ["--iterations", "10", "--track-iterations", "6", "--export-resolution", "24", "--resolution", "40"],
     "example_preprocess.py": ["--resolution", "128"],
