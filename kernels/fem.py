@@ -37,7 +37,6 @@ Only warp is imported here.
 import warp as wp
 
 __all__ = [
-    "polar_rotation",
     "tet_energy_gradient",
     "tet_hessian_product",
     "tet_hessian_diagonal",
@@ -59,24 +58,11 @@ __all__ = [
     "copy_min_det",
     "negate_free",
     "free_norm",
+    "displacement_positions",
+    "position_displacements",
 ]
 
 REDUCE_CHUNK = 256
-
-
-@wp.func
-def polar_rotation(F: wp.mat33):
-    """Rotation R of F's polar decomposition F = R S (proper: for an inverted F the reflection is
-    taken out of the smallest singular direction, so inverted tets are pushed back)."""
-    U = wp.mat33()
-    sigma = wp.vec3()
-    V = wp.mat33()
-    wp.svd3(F, U, sigma, V)  # F = U diag(σ) Vᵀ
-    if wp.determinant(U) * wp.determinant(V) < 0.0:
-        U = wp.matrix_from_cols(
-            wp.vec3(U[0, 0], U[1, 0], U[2, 0]), wp.vec3(U[0, 1], U[1, 1], U[2, 1]), -wp.vec3(U[0, 2], U[1, 2], U[2, 2])
-        )
-    return U * wp.transpose(V)
 
 
 @wp.func
@@ -118,9 +104,28 @@ def deformation_gradient(q: wp.array(dtype=wp.vec3), tet_indices: wp.array2d(dty
     return Ds * Dm_inv
 
 
+@wp.func
+def det_minus_one(H: wp.mat33):
+    """det(I + H) − 1 from the invariants of H, without the cancellation of forming I + H."""
+    tr = H[0, 0] + H[1, 1] + H[2, 2]
+    tr2 = wp.ddot(H, wp.transpose(H))  # tr(H H)
+    return tr + 0.5 * (tr * tr - tr2) + wp.determinant(H)
+
+
+@wp.func
+def log_one_plus(x: float):
+    """log(1 + x), accurate for small x (a series below 1e-3, where 1 + x would round)."""
+    r = float(0.0)
+    if wp.abs(x) < 1.0e-3:
+        r = x * (1.0 - x * (0.5 - x * (1.0 / 3.0 - 0.25 * x)))
+    else:
+        r = wp.log(1.0 + x)
+    return r
+
+
 @wp.kernel
 def tet_energy_gradient(
-    q: wp.array(dtype=wp.vec3),
+    u: wp.array(dtype=wp.vec3),
     tet_indices: wp.array2d(dtype=wp.int32),
     tet_Dm_inv: wp.array(dtype=wp.mat33),
     tet_rest_volume: wp.array(dtype=float),
@@ -129,16 +134,20 @@ def tet_energy_gradient(
     # outputs
     energy: wp.array(dtype=wp.float64),
     corner_gradient: wp.array2d(dtype=wp.vec3),
-    tet_cofactor: wp.array(dtype=wp.mat33),
+    tet_volume_direction: wp.array(dtype=wp.mat33),
     tet_det: wp.array(dtype=float),
     tet_twist: wp.array2d(dtype=wp.mat33),
     tet_twist_coefficient: wp.array(dtype=wp.vec3),
 ):
-    """Per tet: Ψ [J], ∂Ψ/∂x_a of its 4 corners [N], J, and what the Hessian products need:
+    """Per tet at displacements ``u`` [m] (from the rest positions the tets' Dm⁻¹ were built on):
+    Ψ [J], ∂Ψ/∂x_a of its 4 corners [N], J, and what the Hessian products need:
     √c_J cof F, the twist directions T_k and their κ_k (module docstring)."""
     t = wp.tid()
     Dm_inv = tet_Dm_inv[t]
-    F = deformation_gradient(q, tet_indices, t, Dm_inv)
+    # from displacements u = x − X: F = I + ∇u keeps ∇u's precision (positions ~0.1 m in float32
+    # would round strains at ~10⁻⁶ and leave a residual force floor far above the tolerances)
+    H = deformation_gradient(u, tet_indices, t, Dm_inv)
+    F = wp.identity(n=3, dtype=float) + H
     vol = tet_rest_volume[t]
     mu = 0.5 / tet_compliance_deviatoric[t]
     lam = 1.0 / tet_compliance_volume[t]
@@ -162,15 +171,18 @@ def tet_energy_gradient(
     tet_twist_coefficient[t] = wp.vec3(
         twist_coefficient(sigma[1] + sigma[2]), twist_coefficient(sigma[0] + sigma[2]), twist_coefficient(sigma[0] + sigma[1])
     )
-    J = wp.determinant(F)
+    j1 = det_minus_one(H)
+    J = 1.0 + j1
     cof = cofactor(F)
     # J <= 0 (an inverted trial state of the line search) gives a NaN energy, which it refuses
-    log_j = wp.log(J)
+    log_j = log_one_plus(j1)
+    if J <= 0.0:
+        log_j = wp.log(J)
     energy[t] = wp.float64(vol * (mu * wp.ddot(S, S) + 0.5 * lam * log_j * log_j))
     P = vol * (2.0 * mu * S + lam * (log_j / J) * cof)
     for a in range(4):
         corner_gradient[t, a] = P * shape_gradient(Dm_inv, a)
-    tet_cofactor[t] = cof * wp.sqrt(wp.max(0.0, (1.0 - log_j) / (J * J)))  # √c_J cof F
+    tet_volume_direction[t] = cof * wp.sqrt(wp.max(0.0, (1.0 - log_j) / (J * J)))  # √c_J cof F: the volume term's Hessian direction
     tet_det[t] = J
 
 
@@ -182,7 +194,7 @@ def tet_hessian_product(
     tet_rest_volume: wp.array(dtype=float),
     tet_compliance_volume: wp.array(dtype=float),
     tet_compliance_deviatoric: wp.array(dtype=float),
-    tet_cofactor: wp.array(dtype=wp.mat33),
+    tet_volume_direction: wp.array(dtype=wp.mat33),
     tet_twist: wp.array2d(dtype=wp.mat33),
     tet_twist_coefficient: wp.array(dtype=wp.vec3),
     # outputs
@@ -192,7 +204,7 @@ def tet_hessian_product(
     t = wp.tid()
     Dm_inv = tet_Dm_inv[t]
     dF = deformation_gradient(v, tet_indices, t, Dm_inv)
-    cof = tet_cofactor[t]
+    cof = tet_volume_direction[t]
     vol = tet_rest_volume[t]
     mu = 0.5 / tet_compliance_deviatoric[t]
     lam = 1.0 / tet_compliance_volume[t]
@@ -212,7 +224,7 @@ def tet_hessian_diagonal(
     tet_rest_volume: wp.array(dtype=float),
     tet_compliance_volume: wp.array(dtype=float),
     tet_compliance_deviatoric: wp.array(dtype=float),
-    tet_cofactor: wp.array(dtype=wp.mat33),
+    tet_volume_direction: wp.array(dtype=wp.mat33),
     tet_twist: wp.array2d(dtype=wp.mat33),
     tet_twist_coefficient: wp.array(dtype=wp.vec3),
     # outputs
@@ -222,7 +234,7 @@ def tet_hessian_diagonal(
     H_aa = V [2μ (|b_a|² I − Σ_k κ_k (T_k b_a)(T_k b_a)ᵀ) + λ (cof b_a)(cof b_a)ᵀ]."""
     t = wp.tid()
     Dm_inv = tet_Dm_inv[t]
-    cof = tet_cofactor[t]
+    cof = tet_volume_direction[t]
     vol = tet_rest_volume[t]
     mu = 0.5 / tet_compliance_deviatoric[t]
     lam = 1.0 / tet_compliance_volume[t]
@@ -562,3 +574,27 @@ def free_norm(
     if particle_inv_mass[i] > 0.0:
         r = wp.float64(wp.length(v[i]))
     out[i] = r
+
+
+@wp.kernel
+def displacement_positions(
+    rest: wp.array(dtype=wp.vec3),
+    u: wp.array(dtype=wp.vec3),
+    # outputs
+    q: wp.array(dtype=wp.vec3),
+):
+    """q = X + u."""
+    i = wp.tid()
+    q[i] = rest[i] + u[i]
+
+
+@wp.kernel
+def position_displacements(
+    rest: wp.array(dtype=wp.vec3),
+    q: wp.array(dtype=wp.vec3),
+    # outputs
+    u: wp.array(dtype=wp.vec3),
+):
+    """u = q − X."""
+    i = wp.tid()
+    u[i] = q[i] - rest[i]
