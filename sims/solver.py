@@ -356,17 +356,7 @@ def simulate_press(
         winding_number=winding_number,
         hand_samples=None if hand_sample_spacing is None else hand_surface_samples(frames[0, 0], hand_faces, spacing=hand_sample_spacing),
     )
-    control = model.control()
-    hands = []
-    for c in range(C):
-        hand = HandCollider(frames[0, c], hand_faces, device=model.device, winding_number=winding_number)
-        control.set_colliders(c, hand)
-        hands.append(hand)
-    if state is None:
-        state = model.state()
-    skin = np.concatenate([np.arange(model.skin_vertex_count) + c * model.particles_per_copy for c in range(C)])
-    rest = model.particle_q_np[skin]
-    out = np.zeros((len(frames), C, model.skin_vertex_count, 3), dtype=np.float32)
+    control, hands, state, skin, rest, out = _press_setup(model, frames, hand_faces, winding_number, state)
     prev = frames[0]
     for f in range(len(frames)):
         # hand samples near the skin at the move's end and start pose (the move is a straight
@@ -397,12 +387,10 @@ def simulate_press(
     return out[:, 0] if C == 1 else out
 
 
-def _press_static(model, frames, hand_faces, *, substeps, contact_margin, winding_number, force_tolerance, state, reports):
-    """:func:`simulate_press` with ``solver="static"``: equilibrium at every substep pose."""
-    from .static import SolverStatic
-
+def _press_setup(model, frames, hand_faces, winding_number, state):
+    """What both press paths start from: a control with one hand collider per copy at frame 0,
+    the state (rest by default), the skin particle ids, their rest positions and the output."""
     C = model.copies
-    solver = SolverStatic(model, force_tolerance=force_tolerance, contact_margin=contact_margin, winding_number=winding_number)
     control = model.control()
     hands = []
     for c in range(C):
@@ -412,8 +400,17 @@ def _press_static(model, frames, hand_faces, *, substeps, contact_margin, windin
     if state is None:
         state = model.state()
     skin = np.concatenate([np.arange(model.skin_vertex_count) + c * model.particles_per_copy for c in range(C)])
-    rest = model.particle_q_np[skin]
     out = np.zeros((len(frames), C, model.skin_vertex_count, 3), dtype=np.float32)
+    return control, hands, state, skin, model.particle_q_np[skin], out
+
+
+def _press_static(model, frames, hand_faces, *, substeps, contact_margin, winding_number, force_tolerance, state, reports):
+    """:func:`simulate_press` with ``solver="static"``: equilibrium at every substep pose."""
+    from .static import SolverStatic
+
+    C = model.copies
+    solver = SolverStatic(model, force_tolerance=force_tolerance, contact_margin=contact_margin, winding_number=winding_number)
+    control, hands, state, skin, rest, out = _press_setup(model, frames, hand_faces, winding_number, state)
     prev = frames[0]
     for f in range(len(frames)):
         report = None
