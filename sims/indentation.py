@@ -24,6 +24,7 @@ from .tissue import HandCollider, TissueModel, build_tissue_model, lame_paramete
 
 __all__ = [
     "graded_coordinates",
+    "graded_layers",
     "slab_skin",
     "build_slab",
     "sphere_mesh",
@@ -38,22 +39,36 @@ __all__ = [
 ]
 
 
+def _graded_offsets(extent: float, spacing: float, fine_extent: float, growth: float) -> np.ndarray:
+    """Offsets 0 … extent, ``spacing`` apart up to fine_extent, then each interval ``growth``
+    times the previous (the last one ends on ``extent``, merged when under half a step)."""
+    n = int(round(fine_extent / spacing))
+    side = [i * spacing for i in range(n + 1)]
+    step = spacing
+    while side[-1] < extent - 1e-12:
+        step *= growth
+        nxt = side[-1] + step
+        if nxt > extent or extent - nxt < 0.5 * step:
+            nxt = extent
+        side.append(nxt)
+    return np.asarray(side)
+
+
 def graded_coordinates(half_width: float, spacing: float, fine_half_width: float, growth: float = 1.2) -> np.ndarray:
     """Coordinates in [−half_width, half_width], ``spacing`` apart within ±fine_half_width, then
     spaced ``growth`` times wider per step (capped so the last interval ends on the edge)."""
     if not (0 < spacing <= fine_half_width <= half_width) or growth < 1.0:
         raise ValueError("graded_coordinates: expected 0 < spacing <= fine_half_width <= half_width and growth >= 1")
-    n = int(round(fine_half_width / spacing))
-    side = [i * spacing for i in range(n + 1)]
-    step = spacing
-    while side[-1] < half_width - 1e-12:
-        step *= growth
-        nxt = side[-1] + step
-        if nxt > half_width or half_width - nxt < 0.5 * step:
-            nxt = half_width
-        side.append(nxt)
-    side = np.asarray(side)
+    side = _graded_offsets(half_width, spacing, fine_half_width, growth)
     return np.concatenate([-side[:0:-1], side])
+
+
+def graded_layers(thickness: float, spacing: float, fine_depth: float, growth: float = 1.2) -> np.ndarray:
+    """Layer surfaces for :func:`build_slab` (``layers=``) as fractions of ``thickness``:
+    ``spacing`` apart down to ``fine_depth`` under the top, then ``growth`` times thicker per layer."""
+    if not (0 < spacing <= fine_depth <= thickness) or growth < 1.0:
+        raise ValueError("graded_layers: expected 0 < spacing <= fine_depth <= thickness and growth >= 1")
+    return _graded_offsets(thickness, spacing, fine_depth, growth) / thickness
 
 
 def slab_skin(xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -74,7 +89,7 @@ def build_slab(
     *,
     half_width: float = 0.03,
     thickness: float = 0.01,
-    layers: int = 10,
+    layers=10,
     spacing: float = 0.001,
     fine_half_width: float | None = None,
     growth: float = 1.2,
@@ -86,7 +101,7 @@ def build_slab(
 ) -> TissueModel:
     """A square slab of tissue (top at z = 0, base at z = −thickness bonded to the kinematic
     layer), ``spacing`` apart laterally within ±fine_half_width (default: everywhere) and graded
-    outward from there."""
+    outward from there; ``layers``: a count of equal layers or :func:`graded_layers`."""
     xs = graded_coordinates(half_width, spacing, half_width if fine_half_width is None else fine_half_width, growth)
     v, f = slab_skin(xs, xs)
     normals = np.tile([0.0, 0.0, 1.0], (len(v), 1))

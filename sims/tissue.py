@@ -326,7 +326,7 @@ class TissueBuilder:
         skin_faces,
         *,
         thickness=0.01,
-        layers: int = 2,
+        layers=2,
         youngs_modulus=2.0e4,
         poisson_ratio=0.45,
         density: float = 1000.0,
@@ -340,12 +340,21 @@ class TissueBuilder:
             raise ValueError(f"skin_faces: expected shape [F, 3], got {list(f.shape)}")
         if f.size and (f.min() < 0 or f.max() >= len(v)):
             raise ValueError(f"skin_faces: indices must lie in [0, {len(v)})")
-        if layers < 1:
-            raise ValueError(f"layers: expected >= 1, got {layers}")
+        if np.ndim(layers) == 0:
+            if int(layers) < 1:
+                raise ValueError(f"layers: expected >= 1, got {layers}")
+            fractions = np.linspace(0.0, 1.0, int(layers) + 1)
+        else:
+            fractions = np.asarray(layers, dtype=np.float64)
+            if (fractions.ndim != 1 or len(fractions) < 2 or fractions[0] != 0.0 or fractions[-1] != 1.0
+                    or np.any(np.diff(fractions) <= 0)):
+                raise ValueError("layers: expected a layer count or the layer surfaces' depths as fractions of the thickness, "
+                                 "strictly increasing from 0 (skin) to 1 (skull)")
         V = len(v)
         self.skin_vertices = v
         self.skin_faces = f
-        self.layers = int(layers)
+        self.layers = len(fractions) - 1
+        self.layer_fractions = fractions
         self.thickness = _per_vertex("thickness", thickness, V)
         if np.any(self.thickness <= 0):
             raise ValueError("thickness: must be > 0 everywhere")
@@ -371,7 +380,7 @@ class TissueBuilder:
 
         # 1. particles of one copy, layer by layer from skin (s=0) to skull (s=1)
         inner = v - self.normals * self.thickness[:, None]
-        q0 = np.concatenate([v + (inner - v) * (layer / L) for layer in range(L + 1)], 0)
+        q0 = np.concatenate([v + (inner - v) * self.layer_fractions[layer] for layer in range(L + 1)], 0)
         P0 = len(q0)
         layer_of = np.repeat(np.arange(L + 1, dtype=np.int32), V)
         free = layer_of < L
@@ -483,7 +492,7 @@ def build_tissue_model(
     skin_faces,
     *,
     thickness=0.01,
-    layers: int = 2,
+    layers=2,
     youngs_modulus=2.0e4,
     poisson_ratio=0.45,
     density: float = 1000.0,
@@ -497,7 +506,10 @@ def build_tissue_model(
         skin_vertices: skin positions [V, 3] m (the head frame), faces wound outward.
         skin_faces: triangles [F, 3] int.
         thickness: tissue depth [m], scalar or per skin vertex [V].
-        layers: prism layers between skin and skull (tets per copy = 3 · F · layers).
+        layers: prism layers between skin and skull (tets per copy = 3 · F · layers), equally
+            thick; or the depths of the layer surfaces as fractions of ``thickness``, strictly
+            increasing from 0 (skin) to 1 (skull), for layers graded in depth (thin under the skin
+            where strains concentrate, thicker towards the skull).
         youngs_modulus: [Pa], scalar or per skin vertex [V] (regions: cheek soft, forehead stiff).
         poisson_ratio: scalar or [V], in [0, 0.5); soft tissue is nearly incompressible (~0.45–0.49).
         density: [kg/m³].

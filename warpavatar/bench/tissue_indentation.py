@@ -5,8 +5,9 @@ thin-layer law (Dimitriadis et al. 2002), an independent numpy/scipy FEM of the 
 (``--reference``; minutes) and the XPBD press the priors were built with. Full size: the 6 × 6 cm,
 10 mm slab of 1 mm layers, 1 mm apart within ±12 mm of the centre (graded outward), an 8 mm
 sphere pressed 1–5 mm, E = 20 kPa, ν = 0.45. ``--quick``: 2 mm spacing, 5 layers, depths 1 and 3 mm.
-Then the material checks (force ∝ E with the dent unchanged; ν) and the sag under gravity of a
-wide slab against ρ g h² / (2 (λ + 2μ)). Prints tables; with ``--out`` also writes
+Then a thick block (10 × 10 × 10 cm, 0.5 mm elements under the sphere; ``--quick``: 1 mm)
+pressed 0.5–2 mm against Hertz, the material checks (force ∝ E with the dent unchanged; ν) and the
+sag under gravity of a wide slab against ρ g h² / (2 (λ + 2μ)). Prints tables; with ``--out`` also writes
 indentation.png (profiles and force–depth curves) and report.md.
 """
 
@@ -21,6 +22,7 @@ import numpy as np
 
 R_SPHERE = 0.008
 THICKNESS = 0.01
+BLOCK = 0.1  # the Hertz block's half width and depth [m]
 
 
 def _slab(quick: bool, device: str, **material):
@@ -66,14 +68,26 @@ def _xpbd_press(model, depths, device):
 
 
 def _row(name, depth, dent, law, residual, inverted, seconds):
+    """One table row; ``law(depth)`` the reference force, compared at the nominal depth and at the
+    skin's own displacement on the axis (the penalty contact lets the skin sit ~20 µm inside)."""
     p = dent.profile * 1e3
     return (f"{name:<10} {depth * 1e3:>5.1f} {p[0]:>7.3f} {p[1]:>7.3f} {p[2]:>7.3f} {p[3]:>7.3f} {dent.half_width * 1e3:>7.2f} "
-            f"{dent.max_dent * 1e3:>7.3f} {dent.volume_change * 100:>8.3f} {dent.force:>8.4f} {(dent.force / law - 1) * 100:>+7.1f} "
-            f"{residual:>9.2e} {inverted:>5d} {seconds:>8.1f}")
+            f"{dent.max_dent * 1e3:>7.3f} {dent.volume_change * 100:>8.3f} {dent.force:>8.4f} {(dent.force / law(depth) - 1) * 100:>+7.1f} "
+            f"{(dent.force / law(dent.profile[0]) - 1) * 100:>+7.1f} {residual:>9.2e} {inverted:>5d} {seconds:>8.1f}")
 
 
 HEADER = (f"{'solver':<10} {'depth':>5} {'r=0':>7} {'r=2':>7} {'r=5':>7} {'r=10':>7} {'w1/2':>7} {'max':>7} {'dV %':>8} "
-          f"{'F [N]':>8} {'vs law':>7} {'residual':>9} {'inv':>5} {'s':>8}")
+          f"{'F [N]':>8} {'vs law':>7} {'@axis':>7} {'residual':>9} {'inv':>5} {'s':>8}")
+
+
+def _block(quick: bool, device: str):
+    """The thick block for Hertz: 10 × 10 cm, 10 cm deep, bonded at its base; 0.5 mm elements
+    (quick: 1 mm) under the indenter, graded outward and downward."""
+    from ..sims.indentation import build_slab, graded_layers
+
+    spacing, fine, fine_depth = (0.001, 0.006, 0.003) if quick else (0.0005, 0.004, 0.002)
+    return build_slab(half_width=BLOCK, thickness=BLOCK, layers=graded_layers(BLOCK, spacing, fine_depth, 1.3), spacing=spacing,
+                      fine_half_width=fine, growth=1.3, device=device)
 
 
 def main(argv=None) -> int:
@@ -110,9 +124,13 @@ def main(argv=None) -> int:
         "inverted tets, seconds")
     say(HEADER)
     law = bonded_layer_force(depths, R_SPHERE, THICKNESS, E, nu)
+
+    def layer_law(d):
+        return float(bonded_layer_force(d, R_SPHERE, THICKNESS, E, nu))
+
     static = press_sphere_static(model, R_SPHERE, depths, force_tolerance=1e-5)
     for k, d in enumerate(depths):
-        say(_row("static", d, static.dents[k], law[k], static.residual_total[k], static.inverted[k], static.seconds[k]))
+        say(_row("static", d, static.dents[k], layer_law, static.residual_total[k], static.inverted[k], static.seconds[k]))
     results = {"static": static}
     if args.reference:
         from ..sims.fem_reference import solve_reference
@@ -125,17 +143,19 @@ def main(argv=None) -> int:
         current = 0.0
         for k, d in enumerate(depths):
             t0 = time.perf_counter()
-            steps = int(np.ceil((d - current) / 5e-4 - 1e-9))  # load steps of 0.5 mm, as the static press takes
+            # load steps of 1 mm: the frictionless hyperelastic equilibrium does not depend on the
+            # path, and Newton from the previous depth needs 15-20 iterations per step
+            steps = int(np.ceil((d - current) / 1e-3 - 1e-9))
             for s in range(steps):
                 z = current + (d - current) * (s + 1) / steps
                 r = solve_reference(model.particle_q_np, model.tet_indices_np, E, nu, free, sphere_centre=[0, 0, R_SPHERE - z],
-                                    sphere_radius=R_SPHERE, start=x)
+                                    sphere_radius=R_SPHERE, start=x, force_tolerance=1e-6)
                 x = r.positions
             current = d
             vol = np.linalg.det(np.stack([x[model.tet_indices_np[:, j]] - x[model.tet_indices_np[:, 0]] for j in (1, 2, 3)], 2)).sum() / 6.0
             dent = measure_dent(model, x[: model.skin_vertex_count], vol, -r.contact_force[2])
             ref_dents.append(dent)
-            say(_row("reference", d, dent, law[k], r.residual_max, 0, time.perf_counter() - t0) + "  (residual: max)")
+            say(_row("reference", d, dent, layer_law, r.residual_max, 0, time.perf_counter() - t0) + "  (residual: max)")
             s = static.dents[k]
             say(f"{'':<10} static vs reference: profile {np.round((s.profile[:3] / dent.profile[:3] - 1) * 100, 1)} %, "
                 f"width {(s.half_width / dent.half_width - 1) * 100:+.1f} %, force {(s.force / dent.force - 1) * 100:+.1f} %, "
@@ -145,10 +165,26 @@ def main(argv=None) -> int:
         xm = _slab(args.quick, device, youngs_modulus=E, poisson_ratio=nu)
         dents, seconds, residual, inverted = _xpbd_press(xm, depths, device)
         for k, d in enumerate(depths):
-            say(_row("xpbd", d, dents[k], law[k], residual[k], inverted[k], seconds[k]))
+            say(_row("xpbd", d, dents[k], layer_law, residual[k], inverted[k], seconds[k]))
         results["xpbd"] = dents
     say()
     say(f"laws at these depths: thin layer {np.round(law, 4).tolist()} N, Hertz (half space) {np.round(hertz_force(depths, R_SPHERE, E, nu), 4).tolist()} N")
+
+    # a thick block: the half-space limit (Hertz), beside the layer law at the block's depth
+    block = _block(args.quick, device)
+    block_depths = np.array([0.0005, 0.001]) if args.quick else np.array([0.0005, 0.001, 0.002])
+    say()
+    say(f"thick block (10 × 10 × 10 cm, {block.particle_count} particles, {block.tet_count} tets), same sphere and material, vs Hertz: "
+        "δ = the skin's displacement on the axis; a = √(R δ), Hertz's contact radius and width at half depth")
+    say(f"{'depth':>5} {'δ axis':>7} {'F [N]':>8} {'Hertz':>8} {'vs':>6} {'h = 10 cm':>9} {'vs':>6} {'w1/2':>6} {'a':>6} {'residual':>9} {'inv':>4} {'s':>6}")
+    hz = press_sphere_static(block, R_SPHERE, block_depths, force_tolerance=1e-5)
+    for k, d in enumerate(block_depths):
+        dent = hz.dents[k]
+        da = float(dent.profile[0])
+        fh, fl = float(hertz_force(da, R_SPHERE, E, nu)), float(bonded_layer_force(da, R_SPHERE, BLOCK, E, nu))
+        say(f"{d * 1e3:>5.1f} {da * 1e3:>7.3f} {dent.force:>8.5f} {fh:>8.5f} {(dent.force / fh - 1) * 100:>+5.1f}% {fl:>9.5f} "
+            f"{(dent.force / fl - 1) * 100:>+5.1f}% {dent.half_width * 1e3:>6.2f} {np.sqrt(R_SPHERE * da) * 1e3:>6.2f} "
+            f"{hz.residual_max[k]:>9.1e} {hz.inverted[k]:>4d} {hz.seconds[k]:>6.1f}")
 
     # material: force ∝ E with the same dent (displacement control); ν through the law
     say()
@@ -173,11 +209,13 @@ def main(argv=None) -> int:
         say(f"ν = {n:.2f}: sag {sag * 1e6:.3f} µm, analytic {ref * 1e6:.3f} µm ({(sag / ref - 1) * 100:+.2f} %), residual max {rep.residual_max[0]:.1e} N, {rep.seconds:.1f} s")
 
     if args.out is not None:
-        _write_outputs(args.out, depths, law, results, lines)
+        _write_outputs(args.out, depths, law, results, (hz, lambda d: hertz_force(d, R_SPHERE, E, nu)), lines)
     return 0
 
 
-def _write_outputs(out: pathlib.Path, depths, law, results, lines) -> None:
+def _write_outputs(out: pathlib.Path, depths, law, results, block, lines) -> None:
+    """indentation.png (slab: profile at the deepest press, force-depth; block: force against
+    the skin's axial displacement beside Hertz) and report.md."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -186,7 +224,7 @@ def _write_outputs(out: pathlib.Path, depths, law, results, lines) -> None:
     from ..fileio import atomic_path
 
     out.mkdir(parents=True, exist_ok=True)
-    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
     styles = {"static": "-", "reference": ":", "xpbd": "--"}
     for name, res in results.items():
         dents = res.dents if hasattr(res, "dents") else res
@@ -196,6 +234,13 @@ def _write_outputs(out: pathlib.Path, depths, law, results, lines) -> None:
     ax[1].plot(depths * 1e3, law, "k-", lw=0.8, label="thin-layer law")
     ax[0].set_xlabel("r [mm]"); ax[0].set_ylabel("dent [mm]"); ax[0].legend(); ax[0].set_title("dent profile")
     ax[1].set_xlabel("depth [mm]"); ax[1].set_ylabel("force [N]"); ax[1].legend(); ax[1].set_title("force-depth")
+    press, hertz = block
+    axial = np.array([d.profile[0] for d in press.dents])
+    fine = np.linspace(0.0, axial.max() * 1.05, 50)
+    ax[2].plot(axial * 1e3, [d.force for d in press.dents], "-o", label="static")
+    ax[2].plot(fine * 1e3, hertz(fine), "k-", lw=0.8, label="Hertz")
+    ax[2].set_xlabel("skin displacement on the axis [mm]"); ax[2].set_ylabel("force [N]"); ax[2].legend()
+    ax[2].set_title("thick block vs Hertz")
     fig.tight_layout()
     with atomic_path(out / "indentation.png") as tmp:
         fig.savefig(tmp, format="png", dpi=110)
