@@ -31,10 +31,12 @@ particle sums its own corners in a fixed order (CSR built once), so results are 
 reproducible on CPU and GPU, and a copy's result does not depend on the other copies. Per-copy
 sums (energies, dot products) go through fixed chunks in float64 for the same reason.
 
-Only warp is imported here.
+Only warp (and the hand-sample helpers of :mod:`warpavatar.kernels.pbd`) is imported here.
 """
 
 import warp as wp
+
+from . import pbd
 
 __all__ = [
     "tet_energy_gradient",
@@ -42,7 +44,14 @@ __all__ = [
     "tet_hessian_diagonal",
     "gather_corner_vectors",
     "gather_corner_blocks",
+    "smooth_penalty",
     "contact_penalty",
+    "hand_sample_pairs",
+    "hand_sample_pair_terms",
+    "gather_hand_sample_terms",
+    "hand_sample_pair_product",
+    "gather_hand_sample_product",
+    "add_blocks",
     "REDUCE_CHUNK",
     "free_dot",
     "chunk_sums",
@@ -286,6 +295,19 @@ def gather_corner_blocks(
     out[i] = total
 
 
+@wp.func
+def smooth_penalty(d: float, k: float, smoothing: float):
+    """(φ, φ', φ'') of the contact penalty at signed gap d [m] with stiffness k [N/m]: 0 above
+    d = ε/2, the cubic k (ε/2 − d)³/(6ε) down to d = −ε/2, then k/2 d² + k ε²/24 (continuous
+    with its first two derivatives; ε = ``smoothing``)."""
+    sh = 0.5 * smoothing - d  # > 0 where the contact acts
+    if sh <= 0.0:
+        return wp.vec3()
+    if sh < smoothing:
+        return wp.vec3(k * sh * sh * sh / (6.0 * smoothing), -0.5 * k * sh * sh / smoothing, k * sh / smoothing)
+    return wp.vec3(0.5 * k * d * d + k * smoothing * smoothing / 24.0, k * d, k)
+
+
 @wp.kernel
 def contact_penalty(
     q: wp.array(dtype=wp.vec3),
@@ -343,22 +365,203 @@ def contact_penalty(
                 if dist > 1.0e-9:
                     n = delta * (s / dist)
                 d = dist * s - margin
-                sh = 0.5 * smoothing - d  # > 0 where the contact acts
-                if sh > 0.0:
-                    kk = stiffness[i]
-                    if sh < smoothing:
-                        e = e + kk * sh * sh * sh / (6.0 * smoothing)
-                        g = g - (0.5 * kk * sh * sh / smoothing) * n
-                        h = h + (kk * sh / smoothing) * wp.outer(n, n)
-                    else:
-                        e = e + 0.5 * kk * d * d + kk * smoothing * smoothing / 24.0
-                        g = g + kk * d * n
-                        h = h + kk * wp.outer(n, n)
+                if d < 0.5 * smoothing:
+                    phi = smooth_penalty(d, stiffness[i], smoothing)
+                    e = e + phi[0]
+                    g = g + phi[1] * n
+                    h = h + phi[2] * wp.outer(n, n)
                     worst = wp.min(worst, d)
     energy[i] = wp.float64(e)
     gradient[i] = g
     hessian[i] = h
     gap[i] = worst
+
+
+# -- hand-surface samples against the skin's triangles ------------------------------------------
+# Points sampled on the hand push the skin triangles they are under (the complement of the
+# particle contact above: without it a finger narrower than the skin's triangles slips between
+# vertices). Each Newton iteration pairs every sample near its copy's skin with the closest skin
+# triangle (:func:`hand_sample_pairs`); within the iteration the pair's triangle, barycentric
+# weights b and normal n stay fixed, so the gap d = n · (p − Σ b_m x_m) − margin is linear in the
+# positions and the pair's energy φ(d) has the exact Hessian φ'' (b ⊗ n)(b ⊗ n)ᵀ. At the pairing
+# pose b and n are those of the closest point, where ∂d/∂x_m = −b_m n is also the true derivative
+# of the distance, so the residual measured after re-pairing is the residual of the real contact.
+
+
+@wp.kernel
+def hand_sample_pairs(
+    skin_mesh: wp.uint64,
+    q: wp.array(dtype=wp.vec3),
+    skin_indices: wp.array(dtype=wp.int32),
+    skin_particle: wp.array(dtype=wp.int32),
+    collider_ids: wp.array2d(dtype=wp.uint64),
+    sample_face: wp.array(dtype=wp.int32),
+    sample_uv: wp.array(dtype=wp.vec2),
+    box_lo: wp.vec3,
+    box_hi: wp.vec3,
+    band: float,
+    grid: int,
+    spacing: float,
+    face_ring_start: wp.array(dtype=wp.int32),
+    face_ring: wp.array(dtype=wp.int32),
+    # outputs
+    pair_particles: wp.array(dtype=wp.vec3i),
+    pair_weights: wp.array(dtype=wp.vec3),
+    pair_normal: wp.array(dtype=wp.vec3),
+    pair_point: wp.array(dtype=wp.vec3),
+    pair_found: wp.array(dtype=wp.int32),
+):
+    """Thread (copy c, collider k, sample s), as in :func:`~warpavatar.kernels.pbd.push_skin_from_hand_samples`:
+    the sample point p, the closest triangle of copy c's skin within ``band`` (chosen again in
+    the copy's own coordinates), its particles, the closest point's barycentric weights and the
+    outward normal n (along p − closest point, flipped when p is inside). ``pair_found`` = 1 when
+    p lies below the triangle's plane or above it within ``band``, not past an edge."""
+    tid = wp.tid()
+    pair_found[tid] = 0
+    skc = pbd.hand_sample_thread(tid, sample_face.shape[0], collider_ids.shape[1])
+    s = skc[0]
+    c = skc[2]
+    mesh = collider_ids[c, skc[1]]
+    if mesh == wp.uint64(0):
+        return
+    uv = sample_uv[s]
+    p0 = wp.mesh_eval_position(mesh, sample_face[s], uv[0], uv[1])
+    if not pbd.inside_box(p0, box_lo, box_hi):
+        return
+    res = wp.mesh_query_point_no_sign(skin_mesh, p0 + pbd.copy_offset(c, grid, spacing), band)
+    if not res.result:
+        return
+    f = pbd._closest_face_in_ring(p0, res.face, q, skin_indices, skin_particle, face_ring_start, face_ring)
+    i0 = skin_particle[skin_indices[3 * f]]
+    i1 = skin_particle[skin_indices[3 * f + 1]]
+    i2 = skin_particle[skin_indices[3 * f + 2]]
+    x0 = q[i0]
+    x1 = q[i1]
+    x2 = q[i2]
+    b = pbd._closest_point_barycentric(p0, x0, x1, x2)
+    delta = p0 - (b[0] * x0 + b[1] * x1 + b[2] * x2)
+    dist = wp.length(delta)
+    n_face = wp.normalize(wp.cross(x1 - x0, x2 - x0))
+    height = wp.dot(delta, n_face)
+    # past an edge (the patch's cut boundary, a fold) the offset leans more than 45° off the
+    # normal and the plane says nothing about inside or out
+    if dist > band or wp.length(delta - height * n_face) > wp.abs(height):
+        return
+    n = n_face
+    if dist > 1.0e-9:
+        n = delta / dist
+        if height < 0.0:
+            n = -n
+    pair_particles[tid] = wp.vec3i(i0, i1, i2)
+    pair_weights[tid] = b
+    pair_normal[tid] = n
+    pair_point[tid] = p0
+    pair_found[tid] = 1
+
+
+@wp.kernel
+def hand_sample_pair_terms(
+    q: wp.array(dtype=wp.vec3),
+    pair_particles: wp.array(dtype=wp.vec3i),
+    pair_weights: wp.array(dtype=wp.vec3),
+    pair_normal: wp.array(dtype=wp.vec3),
+    pair_point: wp.array(dtype=wp.vec3),
+    stiffness: wp.array(dtype=float),
+    margin: float,
+    smoothing: float,
+    # outputs
+    pair_penalty: wp.array(dtype=wp.vec3),
+    pair_gap: wp.array(dtype=float),
+):
+    """Per pair: (φ, φ', φ'') at its gap d (stiffness: the b-weighted particle stiffnesses) and d."""
+    p = wp.tid()
+    ids = pair_particles[p]
+    b = pair_weights[p]
+    x = b[0] * q[ids[0]] + b[1] * q[ids[1]] + b[2] * q[ids[2]]
+    d = wp.dot(pair_normal[p], pair_point[p] - x) - margin
+    k = b[0] * stiffness[ids[0]] + b[1] * stiffness[ids[1]] + b[2] * stiffness[ids[2]]
+    pair_penalty[p] = smooth_penalty(d, k, smoothing)
+    pair_gap[p] = d
+
+
+@wp.kernel
+def gather_hand_sample_terms(
+    entry_start: wp.array(dtype=wp.int32),
+    entry: wp.array(dtype=wp.int32),
+    pair_weights: wp.array(dtype=wp.vec3),
+    pair_normal: wp.array(dtype=wp.vec3),
+    pair_penalty: wp.array(dtype=wp.vec3),
+    # outputs
+    energy: wp.array(dtype=wp.float64),
+    gradient: wp.array(dtype=wp.vec3),
+    diagonal: wp.array(dtype=wp.mat33),
+):
+    """Particle i's share of the pairs it is a corner of (``entry`` holds 3·pair + corner, in a
+    fixed order): gradient += −φ' b_m n, its Hessian block φ'' b_m² n nᵀ into ``diagonal``
+    (overwritten), and each pair's φ added once, at its corner 0."""
+    i = wp.tid()
+    g = wp.vec3()
+    h = wp.mat33()
+    e = float(0.0)
+    for k in range(entry_start[i], entry_start[i + 1]):
+        pc = entry[k]
+        p = pc // 3
+        bm = pair_weights[p][pc % 3]
+        n = pair_normal[p]
+        phi = pair_penalty[p]
+        g = g - (phi[1] * bm) * n
+        h = h + (phi[2] * bm * bm) * wp.outer(n, n)
+        if pc % 3 == 0:
+            e = e + phi[0]
+    energy[i] = energy[i] + wp.float64(e)
+    gradient[i] = gradient[i] + g
+    diagonal[i] = h
+
+
+@wp.kernel
+def hand_sample_pair_product(
+    v: wp.array(dtype=wp.vec3),
+    pair_particles: wp.array(dtype=wp.vec3i),
+    pair_weights: wp.array(dtype=wp.vec3),
+    pair_normal: wp.array(dtype=wp.vec3),
+    pair_penalty: wp.array(dtype=wp.vec3),
+    # outputs
+    pair_scalar: wp.array(dtype=float),
+):
+    """t_p = φ'' n · Σ_m b_m v_m: the pair's Hessian applied to v is t_p b_m n on corner m."""
+    p = wp.tid()
+    ids = pair_particles[p]
+    b = pair_weights[p]
+    pair_scalar[p] = pair_penalty[p][2] * wp.dot(pair_normal[p], b[0] * v[ids[0]] + b[1] * v[ids[1]] + b[2] * v[ids[2]])
+
+
+@wp.kernel
+def gather_hand_sample_product(
+    entry_start: wp.array(dtype=wp.int32),
+    entry: wp.array(dtype=wp.int32),
+    pair_weights: wp.array(dtype=wp.vec3),
+    pair_normal: wp.array(dtype=wp.vec3),
+    pair_scalar: wp.array(dtype=float),
+    particle_inv_mass: wp.array(dtype=float),
+    # outputs
+    out: wp.array(dtype=wp.vec3),
+):
+    """out_i += Σ over particle i's pair corners of t_p b_m n_p (free particles only)."""
+    i = wp.tid()
+    if particle_inv_mass[i] == 0.0:
+        return
+    total = wp.vec3()
+    for k in range(entry_start[i], entry_start[i + 1]):
+        pc = entry[k]
+        p = pc // 3
+        total = total + (pair_scalar[p] * pair_weights[p][pc % 3]) * pair_normal[p]
+    out[i] = out[i] + total
+
+
+@wp.kernel
+def add_blocks(a: wp.array(dtype=wp.mat33), out: wp.array(dtype=wp.mat33)):
+    i = wp.tid()
+    out[i] = out[i] + a[i]
 
 
 # -- per-copy linear algebra -------------------------------------------------------------------

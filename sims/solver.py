@@ -31,7 +31,7 @@ import warp as wp
 from ..kernels import pbd
 from .tissue import HandCollider, HandSurfaceSamples, TissueControl, TissueModel, TissueState, hand_surface_samples
 
-__all__ = ["SolverXPBD", "simulate_press"]
+__all__ = ["SkinSurface", "SolverXPBD", "simulate_press"]
 
 
 def face_vertex_rings(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -52,6 +52,57 @@ def face_vertex_rings(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     start = np.zeros(F + 1, dtype=np.int32)
     start[1:] = np.cumsum([len(r) for r in rings])
     return start, np.concatenate(rings).astype(np.int32)
+
+
+class SkinSurface:
+    """The skin of every copy in one BVH, refitted as it moves, and the hand-surface samples that
+    query it: copy c's skin is shifted by ``pbd.copy_offset`` so that a query from copy c (shifted
+    the same) finds only copy c's triangles. The spacing keeps every copy's skin box, grown by
+    the query distance and room for deformation, apart from the next copy's. Used by both
+    solvers' hand-sample contact."""
+
+    def __init__(self, model: TissueModel, samples: HandSurfaceSamples, query_distance: float):
+        dev = model.device
+        C, V, P0 = model.copies, model.skin_vertex_count, model.particles_per_copy
+        self.model = model
+        rest = model.particle_q_np[:V].astype(np.float64)
+        grow = query_distance + 0.02  # the query reach plus room for the skin to move
+        lo, hi = rest.min(0) - grow, rest.max(0) + grow
+        self.spacing = float((hi - lo).max() + 2.0 * query_distance + 0.01)
+        grid = int(np.ceil(C ** (1.0 / 3.0) - 1e-9))
+        while grid**3 < C:
+            grid += 1
+        self.grid = grid
+        self.lo, self.hi = wp.vec3(*lo.tolist()), wp.vec3(*hi.tolist())
+        copies = np.repeat(np.arange(C, dtype=np.int32), V)
+        particle = (copies * P0 + np.tile(np.arange(V, dtype=np.int32), C)).astype(np.int32)
+        faces = (np.asarray(model.skin_faces, dtype=np.int64)[None] + (np.arange(C) * V)[:, None, None]).reshape(-1)
+        self.particle = wp.array(particle, dtype=wp.int32, device=dev)  # BVH point -> particle
+        self.copy = wp.array(copies, dtype=wp.int32, device=dev)
+        self.points = wp.zeros(C * V, dtype=wp.vec3, device=dev)
+        self.indices = wp.array(faces.astype(np.int32), dtype=wp.int32, device=dev)
+        self.accumulator = wp.zeros((C * V, 4), dtype=wp.int64, device=dev)
+        self.sample_face = wp.array(samples.face, dtype=wp.int32, device=dev)
+        self.sample_uv = wp.array(samples.uv, dtype=wp.vec2, device=dev)
+        self.samples = samples.count
+        ring_start, ring = face_vertex_rings(model.skin_faces)
+        self.face_ring_start = wp.array(ring_start, dtype=wp.int32, device=dev)
+        self.face_ring = wp.array(ring, dtype=wp.int32, device=dev)
+        self._gather(model.particle_q)
+        self.mesh = wp.Mesh(points=self.points, indices=self.indices)
+        self.active = None  # every (copy, collider, sample) until a selection narrows it
+        self.active_total = 0
+        self.flags = None
+
+    def _gather(self, q: wp.array) -> None:
+        m = self.model
+        wp.launch(pbd.gather_skin_surface, dim=m.copies * m.skin_vertex_count, inputs=[q, self.particle, self.copy, self.grid, self.spacing],
+                  outputs=[self.points], device=m.device)
+
+    def refresh(self, q: wp.array) -> None:
+        """Move the BVH's skin to the positions ``q`` and refit it."""
+        self._gather(q)
+        self.mesh.refit()
 
 
 class SolverXPBD:
@@ -107,56 +158,7 @@ class SolverXPBD:
         self._q_start = wp.zeros(model.particle_count, dtype=wp.vec3, device=device)
         self._lambda = wp.zeros(model.tet_count, dtype=wp.vec2, device=device)
         self._no_targets = wp.zeros(1, dtype=wp.vec3, device=device)
-        self._skin = None if hand_samples is None or hand_samples.count == 0 else self._build_skin_surface(hand_samples)
-
-    def _build_skin_surface(self, samples: HandSurfaceSamples) -> dict:
-        """The shared skin BVH of all copies (copy c shifted by ``pbd.copy_offset``) and the
-        hand-sample arrays. The spacing keeps every copy's skin box, grown by the query distance
-        and room for deformation, apart from the next copy's."""
-        m = self.model
-        dev = m.device
-        C, V, P0 = m.copies, m.skin_vertex_count, m.particles_per_copy
-        rest = m.particle_q_np[:V].astype(np.float64)
-        grow = self.query_distance + 0.02  # the query reach plus room for the skin to move
-        lo, hi = rest.min(0) - grow, rest.max(0) + grow
-        spacing = float((hi - lo).max() + 2.0 * self.query_distance + 0.01)
-        grid = int(np.ceil(C ** (1.0 / 3.0) - 1e-9))
-        while grid**3 < C:
-            grid += 1
-        copies = np.repeat(np.arange(C, dtype=np.int32), V)
-        particle = (copies * P0 + np.tile(np.arange(V, dtype=np.int32), C)).astype(np.int32)
-        faces = (np.asarray(m.skin_faces, dtype=np.int64)[None] + (np.arange(C) * V)[:, None, None]).reshape(-1)
-        skin = dict(
-            grid=grid,
-            spacing=spacing,
-            lo=wp.vec3(*lo.tolist()),
-            hi=wp.vec3(*hi.tolist()),
-            particle=wp.array(particle, dtype=wp.int32, device=dev),
-            copy=wp.array(copies, dtype=wp.int32, device=dev),
-            points=wp.zeros(C * V, dtype=wp.vec3, device=dev),
-            indices=wp.array(faces.astype(np.int32), dtype=wp.int32, device=dev),
-            accumulator=wp.zeros((C * V, 4), dtype=wp.int64, device=dev),
-            sample_face=wp.array(samples.face, dtype=wp.int32, device=dev),
-            sample_uv=wp.array(samples.uv, dtype=wp.vec2, device=dev),
-            samples=samples.count,
-        )
-        ring_start, ring = face_vertex_rings(m.skin_faces)
-        skin["face_ring_start"] = wp.array(ring_start, dtype=wp.int32, device=dev)
-        skin["face_ring"] = wp.array(ring, dtype=wp.int32, device=dev)
-        self._gather_skin_points(m.particle_q, skin)
-        skin["mesh"] = wp.Mesh(points=skin["points"], indices=skin["indices"])
-        skin["active"] = None  # every (copy, collider, sample) until select_hand_samples narrows it
-        skin["active_total"] = 0
-        return skin
-
-    def _gather_skin_points(self, q: wp.array, skin: dict) -> None:
-        m = self.model
-        wp.launch(pbd.gather_skin_surface, dim=m.copies * m.skin_vertex_count,
-                  inputs=[q, skin["particle"], skin["copy"], skin["grid"], skin["spacing"]], outputs=[skin["points"]], device=m.device)
-
-    def _refresh_skin_surface(self, q: wp.array) -> None:
-        self._gather_skin_points(q, self._skin)
-        self._skin["mesh"].refit()
+        self._skin = None if hand_samples is None or hand_samples.count == 0 else SkinSurface(model, hand_samples, self.query_distance)
 
     def select_hand_samples(self, state: TissueState, control: TissueControl, *, reset: bool = True) -> int:
         """Restrict the hand-sample contact to samples within ``query_distance`` of the skin
@@ -170,39 +172,39 @@ class SolverXPBD:
             return 0
         m, dev = self.model, self.model.device
         K = control.collider_ids.shape[1]
-        total = m.copies * K * sk["samples"]
-        if reset or sk.get("flags") is None or sk["flags"].shape[0] != total:
-            sk["flags"] = wp.zeros(total, dtype=wp.int32, device=dev)
-        self._refresh_skin_surface(state.particle_q)
+        total = m.copies * K * sk.samples
+        if reset or sk.flags is None or sk.flags.shape[0] != total:
+            sk.flags = wp.zeros(total, dtype=wp.int32, device=dev)
+        sk.refresh(state.particle_q)
         wp.launch(pbd.flag_hand_samples_near_skin, dim=total,
-                  inputs=[sk["mesh"].id, control.collider_ids, sk["sample_face"], sk["sample_uv"], sk["lo"], sk["hi"],
-                          self.query_distance, sk["grid"], sk["spacing"]],
-                  outputs=[sk["flags"]], device=dev)
-        ids = np.nonzero(sk["flags"].numpy())[0].astype(np.int32)
-        sk["active"] = wp.array(ids, dtype=wp.int32, device=dev)
-        sk["active_total"] = total
+                  inputs=[sk.mesh.id, control.collider_ids, sk.sample_face, sk.sample_uv, sk.lo, sk.hi,
+                          self.query_distance, sk.grid, sk.spacing],
+                  outputs=[sk.flags], device=dev)
+        ids = np.nonzero(sk.flags.numpy())[0].astype(np.int32)
+        sk.active = wp.array(ids, dtype=wp.int32, device=dev)
+        sk.active_total = total
         return int(len(ids))
 
     def _push_skin_from_hand(self, q: wp.array, control: TissueControl, dt: float) -> None:
         m, sk, dev = self.model, self._skin, self.model.device
         K = control.collider_ids.shape[1]
-        total = m.copies * K * sk["samples"]
-        if sk["active"] is None or sk["active_total"] != total:
-            sk["active"] = wp.array(np.arange(total, dtype=np.int32), dtype=wp.int32, device=dev)
-            sk["active_total"] = total
-        if sk["active"].shape[0] == 0:
+        total = m.copies * K * sk.samples
+        if sk.active is None or sk.active_total != total:
+            sk.active = wp.array(np.arange(total, dtype=np.int32), dtype=wp.int32, device=dev)
+            sk.active_total = total
+        if sk.active.shape[0] == 0:
             return
-        self._refresh_skin_surface(q)
+        sk.refresh(q)
         wp.launch(
             pbd.push_skin_from_hand_samples,
-            dim=sk["active"].shape[0],
-            inputs=[sk["mesh"].id, q, sk["indices"], sk["particle"], m.particle_inv_mass, control.collider_ids,
-                    sk["sample_face"], sk["sample_uv"], sk["active"], sk["lo"], sk["hi"], self._q_start, self.contact_margin,
-                    self.query_distance, self.friction, dt, sk["grid"], sk["spacing"], sk["face_ring_start"], sk["face_ring"]],
-            outputs=[sk["accumulator"]],
+            dim=sk.active.shape[0],
+            inputs=[sk.mesh.id, q, sk.indices, sk.particle, m.particle_inv_mass, control.collider_ids,
+                    sk.sample_face, sk.sample_uv, sk.active, sk.lo, sk.hi, self._q_start, self.contact_margin,
+                    self.query_distance, self.friction, dt, sk.grid, sk.spacing, sk.face_ring_start, sk.face_ring],
+            outputs=[sk.accumulator],
             device=dev,
         )
-        wp.launch(pbd.apply_skin_push, dim=m.copies * m.skin_vertex_count, inputs=[sk["particle"]], outputs=[sk["accumulator"], q], device=dev)
+        wp.launch(pbd.apply_skin_push, dim=m.copies * m.skin_vertex_count, inputs=[sk.particle], outputs=[sk.accumulator, q], device=dev)
 
     def step(self, state_in: TissueState, state_out: TissueState, control: TissueControl | None, dt: float) -> None:
         """Advance ``state_in`` by ``dt`` [s] into ``state_out`` (may be the same object)."""
@@ -327,9 +329,8 @@ def simulate_press(
         solver: "xpbd" (the steps above) or "static": each of the ``substeps`` hand poses of a
             frame's move is solved to equilibrium by :class:`~warpavatar.sims.static.SolverStatic`
             until every free particle's net force is below ``force_tolerance`` [N] (no settle
-            steps; ``iterations``, ``dt``, ``settle_*`` unused). Its contact is frictionless and
-            between skin particles and the hand (no hand samples: a finger much narrower than
-            the skin's triangles can slip between vertices).
+            steps; ``iterations``, ``dt``, ``settle_*`` unused). Its contact is frictionless,
+            with the same hand samples.
         reports: when a list, the static solver's :class:`~warpavatar.sims.static.EquilibriumReport`
             of each frame's last pose is appended to it.
 
@@ -344,7 +345,7 @@ def simulate_press(
         raise ValueError(f"hand_frames: expected shape [frames, Vh, 3] or [frames, {C}, Vh, 3], got {list(np.shape(hand_frames))}")
     if solver == "static":
         return _press_static(model, frames, hand_faces, substeps=substeps, contact_margin=contact_margin, winding_number=winding_number,
-                             force_tolerance=force_tolerance, state=state, reports=reports)
+                             hand_sample_spacing=hand_sample_spacing, force_tolerance=force_tolerance, state=state, reports=reports)
     if solver != "xpbd":
         raise ValueError(f"solver: expected 'xpbd' or 'static', got {solver!r}")
     solver = SolverXPBD(
@@ -404,12 +405,14 @@ def _press_setup(model, frames, hand_faces, winding_number, state):
     return control, hands, state, skin, model.particle_q_np[skin], out
 
 
-def _press_static(model, frames, hand_faces, *, substeps, contact_margin, winding_number, force_tolerance, state, reports):
+def _press_static(model, frames, hand_faces, *, substeps, contact_margin, winding_number, hand_sample_spacing, force_tolerance, state, reports):
     """:func:`simulate_press` with ``solver="static"``: equilibrium at every substep pose."""
     from .static import SolverStatic
 
     C = model.copies
-    solver = SolverStatic(model, force_tolerance=force_tolerance, contact_margin=contact_margin, winding_number=winding_number)
+    samples = None if hand_sample_spacing is None else hand_surface_samples(frames[0, 0], hand_faces, spacing=hand_sample_spacing)
+    solver = SolverStatic(model, force_tolerance=force_tolerance, contact_margin=contact_margin, winding_number=winding_number,
+                          hand_samples=samples)
     control, hands, state, skin, rest, out = _press_setup(model, frames, hand_faces, winding_number, state)
     prev = frames[0]
     for f in range(len(frames)):

@@ -38,7 +38,8 @@ import numpy as np
 import warp as wp
 
 from ..kernels import fem, pbd
-from .tissue import TissueControl, TissueModel, TissueState
+from .solver import SkinSurface
+from .tissue import HandSurfaceSamples, TissueControl, TissueModel, TissueState
 
 __all__ = ["SolverStatic", "EquilibriumReport"]
 
@@ -89,6 +90,12 @@ class SolverStatic:
         gravity: [m/s²] (default zero: the head carries the tissue's weight).
         min_det: line-search floor on every tet's volume ratio J = det F.
         check_every: conjugate-gradient iterations between convergence checks (host syncs).
+        hand_samples: :class:`~warpavatar.sims.tissue.HandSurfaceSamples` of the colliders' mesh
+            (every collider must share those faces): these points of the hand also push the skin
+            triangles they are under (penalty as for particles, stiffness interpolated over the
+            triangle), so a finger narrower than the skin's triangles cannot slip between its
+            vertices. Paired with their closest triangle at the start of every Newton iteration.
+        sample_band: samples farther outside the skin than this are not paired [m].
     """
 
     def __init__(
@@ -107,6 +114,8 @@ class SolverStatic:
         gravity=(0.0, 0.0, 0.0),
         min_det: float = 0.05,
         check_every: int = 8,
+        hand_samples: HandSurfaceSamples | None = None,
+        sample_band: float = 1.0e-3,
     ):
         for name, value in (("force_tolerance", force_tolerance), ("cg_tolerance", cg_tolerance), ("contact_stiffness", contact_stiffness)):
             if not value > 0:
@@ -171,6 +180,14 @@ class SolverStatic:
         k = np.trace(block, axis1=1, axis2=2) / 3.0 * float(contact_stiffness)
         self._stiffness.assign(k.astype(np.float32))
 
+        # hand samples against skin triangles: pairs fixed per Newton iteration (kernels/fem.py)
+        self.sample_band = float(sample_band)
+        self._skin = None if hand_samples is None or hand_samples.count == 0 else SkinSurface(model, hand_samples, query_distance)
+        self._pairs = 0
+        self._s_hess = wp.zeros(N, dtype=wp.mat33, device=dev)
+        self._no_entries = wp.zeros(N + 1, dtype=wp.int32, device=dev)
+        self._set_pairs(None)
+
     # -- building blocks -------------------------------------------------------------------
     def _launch(self, kernel, dim, inputs, outputs=()):
         wp.launch(kernel, dim=dim, inputs=inputs, outputs=list(outputs), device=self.model.device)
@@ -187,6 +204,71 @@ class SolverStatic:
                      [q, m.particle_inv_mass, m.particle_mass, m.particle_collide, m.particle_copy, control.collider_ids,
                       self._stiffness, self.contact_margin, self.contact_smoothing, self.query_distance, int(self.winding_number), self.gravity],
                      [self._p_energy, self._p_grad, self._p_hess, self._gap])
+
+    def _set_pairs(self, found: dict | None) -> None:
+        """Install the hand-sample pairs (``found``: the numpy output of
+        :func:`~warpavatar.kernels.fem.hand_sample_pairs` for the found ones, in thread order) and
+        each particle's (pair, corner) entries in a fixed order, for the gathers."""
+        dev, N = self.model.device, self.model.particle_count
+        if found is None or len(found["particles"]) == 0:
+            self._pairs = 0
+            self._pair_arrays = None
+            self._entry_start, self._entry = self._no_entries, self._no_entries
+            self._s_hess.zero_()
+            return
+        P = len(found["particles"])
+        corner_particle = found["particles"].reshape(-1).astype(np.int64)
+        order = np.argsort(corner_particle, kind="stable")
+        self._entry_start = wp.array(np.searchsorted(corner_particle[order], np.arange(N + 1)).astype(np.int32), dtype=wp.int32, device=dev)
+        self._entry = wp.array(order.astype(np.int32), dtype=wp.int32, device=dev)
+        self._pairs = P
+        self._pair_arrays = dict(
+            particles=wp.array(found["particles"], dtype=wp.vec3i, device=dev),
+            weights=wp.array(found["weights"], dtype=wp.vec3, device=dev),
+            normal=wp.array(found["normal"], dtype=wp.vec3, device=dev),
+            point=wp.array(found["point"], dtype=wp.vec3, device=dev),
+            penalty=wp.zeros(P, dtype=wp.vec3, device=dev),
+            gap=wp.zeros(P, dtype=float, device=dev),
+            scalar=wp.zeros(P, dtype=float, device=dev),
+            copy=self.model.particle_copy_np[found["particles"][:, 0]],
+        )
+
+    def _pair_hand_samples(self, q: wp.array, control: TissueControl) -> None:
+        """Pair every hand sample near its copy's skin (positions ``q``) with its closest triangle."""
+        sk = self._skin
+        if sk is None:
+            return
+        m, dev = self.model, self.model.device
+        total = m.copies * control.collider_ids.shape[1] * sk.samples
+        sk.refresh(q)
+        out = dict(particles=wp.zeros(total, dtype=wp.vec3i, device=dev), weights=wp.zeros(total, dtype=wp.vec3, device=dev),
+                   normal=wp.zeros(total, dtype=wp.vec3, device=dev), point=wp.zeros(total, dtype=wp.vec3, device=dev))
+        found = wp.zeros(total, dtype=wp.int32, device=dev)
+        self._launch(fem.hand_sample_pairs, total,
+                     [sk.mesh.id, q, sk.indices, sk.particle, control.collider_ids, sk.sample_face, sk.sample_uv, sk.lo, sk.hi,
+                      self.sample_band + self.contact_margin, sk.grid, sk.spacing, sk.face_ring_start, sk.face_ring],
+                     [out["particles"], out["weights"], out["normal"], out["point"], found])
+        keep = np.nonzero(found.numpy())[0]
+        self._set_pairs({k: v.numpy()[keep] for k, v in out.items()})
+
+    def _sample_terms(self, q: wp.array) -> None:
+        """Add the hand-sample pairs' energy and gradient to the particle terms; their Hessian
+        diagonal blocks into ``self._s_hess``."""
+        if self._pairs == 0:
+            return
+        m, pa = self.model, self._pair_arrays
+        self._launch(fem.hand_sample_pair_terms, self._pairs,
+                     [q, pa["particles"], pa["weights"], pa["normal"], pa["point"], self._stiffness, self.contact_margin, self.contact_smoothing],
+                     [pa["penalty"], pa["gap"]])
+        self._launch(fem.gather_hand_sample_terms, m.particle_count, [self._entry_start, self._entry, pa["weights"], pa["normal"], pa["penalty"]],
+                     [self._p_energy, self._p_grad, self._s_hess])
+
+    def _sample_penetration(self) -> np.ndarray:
+        """The deepest hand sample inside the skin per copy [m] (0 when none)."""
+        out = np.zeros(self.model.copies)
+        if self._pairs:
+            np.minimum.at(out, self._pair_arrays["copy"], self._pair_arrays["gap"].numpy().astype(np.float64))
+        return np.maximum(0.0, -out)
 
     def _per_copy_sum(self, values: wp.array, *, tets: bool) -> wp.array:
         m = self.model
@@ -211,6 +293,7 @@ class SolverStatic:
         self._launch(fem.displacement_positions, m.particle_count, [m.particle_q, u], [self._q])
         self._elastic_terms(u)
         self._contact_terms(self._q, control)
+        self._sample_terms(self._q)
         self._launch(fem.gather_corner_vectors, m.particle_count, [self._corner, self._incident_start, self._incident, self._p_grad], [self._grad])
         energy = self._per_copy_sum(self._tet_energy, tets=True)
         contact = self._per_copy_sum(self._p_energy, tets=False)
@@ -223,6 +306,8 @@ class SolverStatic:
                       self._twist_coefficient], [self._corner_block])
         self._launch(fem.gather_corner_blocks, m.particle_count,
                      [self._corner_block, self._incident_start, self._incident, self._p_hess if include_contact else self._zero_mat], [self._diag])
+        if include_contact and self._pairs:
+            self._launch(fem.add_blocks, m.particle_count, [self._s_hess], [self._diag])
         self._launch(fem.invert_blocks, m.particle_count, [self._diag, m.particle_inv_mass], [self._diag_inv])
 
     def _hessian_product(self, v: wp.array, out: wp.array) -> None:
@@ -232,6 +317,11 @@ class SolverStatic:
                       self._twist, self._twist_coefficient], [self._corner])
         self._launch(fem.gather_corner_vectors, m.particle_count, [self._corner, self._incident_start, self._incident, self._zero_vec], [out])
         self._launch(fem.add_block_product, m.particle_count, [self._p_hess, v, m.particle_inv_mass], [out])
+        if self._pairs:
+            pa = self._pair_arrays
+            self._launch(fem.hand_sample_pair_product, self._pairs, [v, pa["particles"], pa["weights"], pa["normal"], pa["penalty"]], [pa["scalar"]])
+            self._launch(fem.gather_hand_sample_product, m.particle_count,
+                         [self._entry_start, self._entry, pa["weights"], pa["normal"], pa["scalar"], m.particle_inv_mass], [out])
 
     def _residual_stats(self):
         """(largest free-particle force, sum of their magnitudes, deepest gap) per copy, numpy."""
@@ -299,11 +389,16 @@ class SolverStatic:
                      [m.particle_q, m.particle_inv_mass, m.particle_copy, control.head_transforms,
                       targets if targets is not None else self._no_targets, 0 if targets is None else 1], [q])
         self._launch(fem.position_displacements, N, [m.particle_q, q], [u])
+        self._pair_hand_samples(q, control)
         energy = self._evaluate(u, control).numpy()
         newton = np.zeros(C, dtype=np.int64)
         cg = np.zeros(C, dtype=np.int64)
         stuck = np.zeros(C, dtype=bool)
-        for _ in range(self.max_iterations):
+        for it in range(self.max_iterations):
+            if it > 0 and self._skin is not None:
+                # re-pair at the new pose: the energy changes with the pairs, so re-evaluate
+                self._pair_hand_samples(self._q, control)
+                energy = self._evaluate(u, control).numpy()
             rmax, _, _ = self._residual_stats()
             active = (rmax > self.force_tolerance) & ~stuck
             if not active.any():
@@ -338,6 +433,9 @@ class SolverStatic:
             self._launch(fem.step_positions, N, [self._u0, self._d, wp.array(final_step, dtype=wp.float64, device=dev),
                                                  m.particle_copy, m.particle_inv_mass], [u])
             energy = self._evaluate(u, control).numpy()
+        if self._skin is not None:
+            self._pair_hand_samples(self._q, control)
+            energy = self._evaluate(u, control).numpy()
         rmax, rtotal, gmin = self._residual_stats()
         wp.copy(q, self._q)
         state.particle_qd.zero_()
@@ -356,7 +454,7 @@ class SolverStatic:
             residual_total=rtotal,
             energy=energy,
             min_det=self._min_det(),
-            penetration=np.maximum(0.0, -gmin),
+            penetration=np.maximum(np.maximum(0.0, -gmin), self._sample_penetration()),
             contact_force=contact,
             support_force=support,
             seconds=time.perf_counter() - t0,

@@ -11,13 +11,16 @@ from warpavatar.sims.indentation import (
     bonded_layer_force,
     build_slab,
     graded_coordinates,
+    graded_layers,
     gravity_sag,
+    hertz_force,
     measure_dent,
     press_sphere_static,
     sphere_collider,
     sphere_mesh,
 )
 from warpavatar.sims.static import SolverStatic
+from warpavatar.sims.tissue import hand_surface_samples
 
 wp.config.quiet = True
 
@@ -51,6 +54,37 @@ def test_graded_coordinates_are_symmetric_and_fine_in_the_middle():
     assert np.allclose(xs, -xs[::-1]) and xs[0] == -0.03 and xs[-1] == 0.03
     d = np.diff(xs)
     assert np.all(d > 0) and np.allclose(d[np.abs(xs[:-1] + d / 2) < 0.012], 0.001)
+
+
+def test_graded_layers_put_the_layer_surfaces_where_asked():
+    fractions = graded_layers(0.04, 0.001, 0.003, 1.4)
+    assert fractions[0] == 0.0 and fractions[-1] == 1.0 and np.all(np.diff(fractions) > 0)
+    assert np.allclose(fractions[:4] * 0.04, [0.0, 0.001, 0.002, 0.003])
+    model = build_slab(half_width=0.004, thickness=0.04, layers=fractions, spacing=0.002)
+    assert model.layers == len(fractions) - 1
+    depth_of_layer = -model.particle_q_np[:: model.skin_vertex_count, 2][: model.layers + 1]
+    assert np.allclose(depth_of_layer, fractions * 0.04, atol=1e-7)
+    with pytest.raises(ValueError, match="layers: expected a layer count or the layer surfaces"):
+        build_slab(half_width=0.004, thickness=0.01, layers=[0.0, 0.6, 0.4, 1.0], spacing=0.002)
+
+
+def test_thick_block_follows_hertz_and_converges_with_the_mesh():
+    """Half-space limit: a 4 cm block under a 1 mm press (contact radius 2.8 mm, a/h = 0.07).
+    The reference is Hertz with the finite-thickness factor of the layer law, at the skin's own
+    axial displacement; the width at half depth is Hertz's contact radius √(R δ)."""
+    errors = []
+    for spacing, fine, fine_depth in ((0.002, 0.006, 0.004), (0.001, 0.005, 0.003)):
+        block = build_slab(half_width=0.04, thickness=0.04, layers=graded_layers(0.04, spacing, fine_depth, 1.4), spacing=spacing,
+                           fine_half_width=fine, growth=1.4)
+        press = press_sphere_static(block, R, [0.001], force_tolerance=1e-5)
+        dent = press.dents[0]
+        axial = dent.profile[0]
+        assert press.residual_max[0] < 1e-5 and press.inverted[0] == 0
+        assert dent.half_width == pytest.approx(np.sqrt(R * axial), rel=0.05)
+        errors.append(dent.force / float(bonded_layer_force(axial, R, 0.04, 2.0e4, 0.45)) - 1.0)
+    # the finite-thickness factor itself is small here: the law is within 10 % of Hertz
+    assert float(bonded_layer_force(0.001, R, 0.04, 2.0e4, 0.45) / hertz_force(0.001, R, 2.0e4, 0.45)) < 1.1
+    assert abs(errors[1]) < 0.10 and abs(errors[1]) < abs(errors[0]), errors
 
 
 @pytest.mark.parametrize("poisson", [0.1, 0.45])
@@ -192,7 +226,7 @@ def test_simulate_press_static_reports_equilibrium(pressed):
     sv, sf = sphere_mesh(R)
     frames = np.stack([sv + [0, 0, R], sv + [0, 0, R - 0.003]])
     reports = []
-    disp = simulate_press(model, frames, sf, substeps=6, solver="static", contact_margin=0.0, reports=reports)
+    disp = simulate_press(model, frames, sf, substeps=6, solver="static", contact_margin=0.0, hand_sample_spacing=None, reports=reports)
     assert len(reports) == 2 and reports[-1].converged[0]
     rest = model.particle_q_np[: model.skin_vertex_count]
     top = rest + disp[-1]
@@ -200,3 +234,102 @@ def test_simulate_press_static_reports_equilibrium(pressed):
     want = pressed[2.0e4, 0.45].dents[0]
     got = measure_dent(model, top, model.copy_volumes(model.state())[0], 0.0)
     assert np.abs(got.profile - want.profile).max() < 2e-6
+
+
+def _narrow_press(samples: bool, depth=5e-4, radius=6e-4):
+    """A sphere much narrower than the 2 mm skin triangles pressed into the middle of a grid
+    square of the coarse slab, with or without hand samples."""
+    model = build_slab(half_width=0.008, thickness=0.004, layers=2, spacing=0.002)
+    sv, sf = sphere_mesh(radius, 3)
+    centre = np.array([0.001, 0.001, radius - depth])
+    state, control = model.state(), model.control()
+    control.set_colliders(0, sphere_collider(radius, centre, subdivisions=3))
+    hs = hand_surface_samples(sv + centre, sf, spacing=2e-4) if samples else None
+    solver = SolverStatic(model, contact_margin=0.0, hand_samples=hs)
+    return model, state, control, solver, solver.solve(state, control)
+
+
+def _surface_height(points, faces, xy):
+    """z of the skin surface above ``xy``: the triangle whose projection holds it, interpolated."""
+    for f in faces:
+        a, b, c = points[f].astype(np.float64)
+        m = np.array([[b[0] - a[0], c[0] - a[0]], [b[1] - a[1], c[1] - a[1]]])
+        s, t = np.linalg.solve(m, np.asarray(xy) - a[:2])
+        if s >= -1e-9 and t >= -1e-9 and s + t <= 1 + 1e-9:
+            return a[2] + s * (b[2] - a[2]) + t * (c[2] - a[2])
+    raise AssertionError("no skin triangle above the point")
+
+
+def test_hand_samples_stop_a_finger_narrower_than_the_skin_triangles():
+    """Without hand samples a narrow sphere slips between the skin vertices and leaves the skin
+    almost flat; with them the skin triangle under it is pushed down to the press depth (up to the
+    triangle's chord below the sphere), converged, without samples left inside the skin."""
+    model, state, _, _, report = _narrow_press(False)
+    assert report.converged[0] and -model.skin_positions(state)[0][:, 2].min() < 1e-4
+    model, state, _, solver, report = _narrow_press(True)
+    assert report.converged[0] and report.penetration[0] < 5e-5
+    assert -_surface_height(model.skin_positions(state)[0], model.skin_faces, [0.001, 0.001]) == pytest.approx(5e-4, abs=1e-4)
+    assert -report.contact_force[0, 2] > 0 and solver._pairs > 0
+
+
+def test_hand_sample_gradient_and_hessian_match_finite_differences():
+    """With the pairs fixed (as within a Newton iteration) the sample term's gradient is the
+    derivative of its energy and its Hessian product the derivative of the gradient."""
+    model, state, control, solver, _ = _narrow_press(True, depth=4e-4)
+    u = (model.skin_positions(state).reshape(-1, 3) - model.particle_q_np[: model.skin_vertex_count]).astype(np.float64)
+    full = np.zeros((model.particle_count, 3))
+    full[: model.skin_vertex_count] = u
+    q = wp.array((model.particle_q_np + full).astype(np.float32), dtype=wp.vec3)
+    solver._pair_hand_samples(q, control)
+
+    def evaluate(x):
+        arr = wp.array(x.astype(np.float32), dtype=wp.vec3)
+        e = float(solver._evaluate(arr, control).numpy()[0])
+        return e, solver._grad.numpy().astype(np.float64).copy()
+
+    free = model.particle_inv_mass_np > 0
+    v = np.random.default_rng(5).normal(size=full.shape) * free[:, None]
+    _, g = evaluate(full)
+    eps = 2e-7
+    fd = (evaluate(full + eps * v)[0] - evaluate(full - eps * v)[0]) / (2 * eps)
+    assert fd == pytest.approx(float(np.sum(g * v)), rel=5e-3)
+
+    def sample_part(with_pairs):
+        # the elastic Hessian is projected (not exact away from rest): compare the sample term alone,
+        # as the difference of the runs with and without the pairs
+        if with_pairs:
+            solver._pair_hand_samples(q, control)
+        else:
+            solver._set_pairs(None)
+        evaluate(full)
+        solver._p.assign(v.astype(np.float32))
+        solver._hessian_product(solver._p, solver._hp)
+        hv = solver._hp.numpy().astype(np.float64).copy()
+        fd = (evaluate(full + eps * v)[1] - evaluate(full - eps * v)[1]) / (2 * eps)
+        return hv, fd
+
+    hv1, fd1 = sample_part(True)
+    hv0, fd0 = sample_part(False)
+    hv, fd_h = hv1 - hv0, fd1 - fd0
+    assert np.abs(hv[free]).max() > 0
+    assert np.abs((fd_h - hv)[free]).max() < 2e-2 * np.abs(hv[free]).max()
+
+
+def test_batched_copies_match_single_runs_with_hand_samples():
+    """The hand-sample pairs of each copy are found in the shared skin BVH but summed per
+    particle in a fixed order: a batched copy equals its single-copy run bitwise."""
+    radius, depths = 6e-4, [3e-4, 5e-4]
+    sv, sf = sphere_mesh(radius, 3)
+    samples = hand_surface_samples(sv, sf, spacing=2e-4)
+
+    def run(copies, which):
+        model = build_slab(half_width=0.008, thickness=0.004, layers=2, spacing=0.002, copies=copies)
+        state, control = model.state(), model.control()
+        for c, d in enumerate(which):
+            control.set_colliders(c, sphere_collider(radius, [0.001, 0.001, radius - d], subdivisions=3))
+        SolverStatic(model, contact_margin=0.0, hand_samples=samples).solve(state, control)
+        return model.skin_positions(state)
+
+    batched = run(2, depths)
+    for c, d in enumerate(depths):
+        assert np.array_equal(run(1, [d])[0], batched[c])

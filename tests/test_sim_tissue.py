@@ -10,7 +10,7 @@ import pytest
 import trimesh
 import warp as wp
 
-from warpavatar.sims.solver import SolverXPBD, face_vertex_rings, simulate_press
+from warpavatar.sims.solver import SkinSurface, SolverXPBD, face_vertex_rings, simulate_press
 from warpavatar.sims.tissue import HandCollider, build_tissue_model
 
 wp.config.quiet = True
@@ -298,19 +298,17 @@ def test_batched_copies_comparison_catches_overlapping_copies(small_head, finger
     presses = [(0, 0.008), (10, 0.004)]
     frames = press_frames(small_head, finger, presses)
     kw = dict(substeps=5, iterations=5, dt=0.01, settle_steps=10, settle_tolerance=0.0)
-    build = SolverXPBD._build_skin_surface
+    build = SkinSurface.__init__
 
-    def overlapping(self, samples):
-        skin = build(self, samples)
-        skin["spacing"] = 0.0
-        self._gather_skin_points(self.model.particle_q, skin)
-        skin["mesh"].refit()
-        return skin
+    def overlapping(self, model, samples, query_distance):
+        build(self, model, samples, query_distance)
+        self.spacing = 0.0
+        self.refresh(model.particle_q)
 
-    monkeypatch.setattr(SolverXPBD, "_build_skin_surface", overlapping)
+    monkeypatch.setattr(SkinSurface, "__init__", overlapping)
     mb = build_tissue_model(small_head.vertices, small_head.faces, thickness=THICK, layers=2, copies=2)
     broken = simulate_press(mb, frames, finger.faces, **kw)
-    monkeypatch.setattr(SolverXPBD, "_build_skin_surface", build)
+    monkeypatch.setattr(SkinSurface, "__init__", build)
     ms = build_tissue_model(small_head.vertices, small_head.faces, thickness=THICK, layers=2)
     single = simulate_press(ms, frames[:, 1], finger.faces, **kw)
     # copy 1's hand now also pushes copy 0's skin (and the reverse): 0.3 mm here, not rounding
