@@ -47,6 +47,8 @@ __all__ = [
     "smooth_penalty",
     "contact_penalty",
     "hand_sample_pairs",
+    "hand_sample_points",
+    "friction_potential",
     "hand_sample_pair_terms",
     "gather_hand_sample_terms",
     "hand_sample_pair_product",
@@ -404,20 +406,25 @@ def hand_sample_pairs(
     spacing: float,
     face_ring_start: wp.array(dtype=wp.int32),
     face_ring: wp.array(dtype=wp.int32),
+    previous_face: wp.array(dtype=wp.int32),
+    hysteresis: float,
     # outputs
     pair_particles: wp.array(dtype=wp.vec3i),
     pair_weights: wp.array(dtype=wp.vec3),
     pair_normal: wp.array(dtype=wp.vec3),
     pair_point: wp.array(dtype=wp.vec3),
     pair_found: wp.array(dtype=wp.int32),
+    pair_face: wp.array(dtype=wp.int32),
 ):
     """Thread (copy c, collider k, sample s), as in :func:`~warpavatar.kernels.pbd.push_skin_from_hand_samples`:
     the sample point p, the closest triangle of copy c's skin within ``band`` (chosen again in
     the copy's own coordinates), its particles, the closest point's barycentric weights and the
     outward normal n (along p − closest point, flipped when p is inside). ``pair_found`` = 1 when
-    p lies below the triangle's plane or above it within ``band``, not past an edge."""
+    p lies below the triangle's plane or above it within ``band``, not past an edge;
+    ``pair_face`` the triangle chosen (kept from ``previous_face`` when no skin is in reach)."""
     tid = wp.tid()
     pair_found[tid] = 0
+    pair_face[tid] = previous_face[tid]
     skc = pbd.hand_sample_thread(tid, sample_face.shape[0], collider_ids.shape[1])
     s = skc[0]
     c = skc[2]
@@ -432,6 +439,27 @@ def hand_sample_pairs(
     if not res.result:
         return
     f = pbd._closest_face_in_ring(p0, res.face, q, skin_indices, skin_particle, face_ring_start, face_ring)
+    # hysteresis: a sample keeps its previous triangle while its projection stays within that
+    # triangle grown by ``hysteresis`` (in barycentric terms). Why: a sample near a skin edge
+    # otherwise flips between the two triangles from one Newton iteration to the next, and the
+    # iteration cycles between the two pairings instead of converging (measured on finger pokes
+    # of the procedural head's 4 mm skin)
+    old = previous_face[tid]
+    if old >= 0 and old != f:
+        y0 = q[skin_particle[skin_indices[3 * old]]]
+        e1 = q[skin_particle[skin_indices[3 * old + 1]]] - y0
+        e2 = q[skin_particle[skin_indices[3 * old + 2]]] - y0
+        r = p0 - y0
+        a11 = wp.dot(e1, e1)
+        a12 = wp.dot(e1, e2)
+        a22 = wp.dot(e2, e2)
+        det = a11 * a22 - a12 * a12
+        if det > 0.0:
+            s1 = (a22 * wp.dot(r, e1) - a12 * wp.dot(r, e2)) / det
+            s2 = (a11 * wp.dot(r, e2) - a12 * wp.dot(r, e1)) / det
+            if s1 >= -hysteresis and s2 >= -hysteresis and 1.0 - s1 - s2 >= -hysteresis:
+                f = old
+    pair_face[tid] = f
     i0 = skin_particle[skin_indices[3 * f]]
     i1 = skin_particle[skin_indices[3 * f + 1]]
     i2 = skin_particle[skin_indices[3 * f + 2]]
@@ -460,27 +488,84 @@ def hand_sample_pairs(
 
 
 @wp.kernel
+def hand_sample_points(
+    collider_ids: wp.array2d(dtype=wp.uint64),
+    sample_face: wp.array(dtype=wp.int32),
+    sample_uv: wp.array(dtype=wp.vec2),
+    # outputs
+    points: wp.array(dtype=wp.vec3),
+):
+    """The point of every (copy, collider, sample) thread on its collider as it is now."""
+    tid = wp.tid()
+    skc = pbd.hand_sample_thread(tid, sample_face.shape[0], collider_ids.shape[1])
+    mesh = collider_ids[skc[2], skc[1]]
+    if mesh == wp.uint64(0):
+        return
+    uv = sample_uv[skc[0]]
+    points[tid] = wp.mesh_eval_position(mesh, sample_face[skc[0]], uv[0], uv[1])
+
+
+@wp.func
+def friction_potential(y: float, eps: float):
+    """(f0, f1 = f0', f1 / y) of the smoothed Coulomb potential at tangential slip y >= 0 [m]:
+    f0 = y²/ε − y³/(3ε²) + ε/3 below ε (sticking: a spring that yields), y above (sliding; Li et
+    al., "Incremental Potential Contact", 2020); f1 / y stays finite (2/ε) as y → 0."""
+    if y >= eps:
+        return wp.vec3(y, 1.0, 1.0 / y)
+    return wp.vec3(y * y / eps - y * y * y / (3.0 * eps * eps) + eps / 3.0, 2.0 * y / eps - y * y / (eps * eps), 2.0 / eps - y / (eps * eps))
+
+
+@wp.kernel
 def hand_sample_pair_terms(
     q: wp.array(dtype=wp.vec3),
     pair_particles: wp.array(dtype=wp.vec3i),
     pair_weights: wp.array(dtype=wp.vec3),
     pair_normal: wp.array(dtype=wp.vec3),
     pair_point: wp.array(dtype=wp.vec3),
+    pair_target: wp.array(dtype=wp.vec3),
+    pair_normal_force: wp.array(dtype=float),
     stiffness: wp.array(dtype=float),
     margin: float,
     smoothing: float,
+    friction: float,
+    friction_slip: float,
     # outputs
+    pair_energy: wp.array(dtype=wp.float64),
+    pair_force: wp.array(dtype=wp.vec3),
+    pair_stiffness: wp.array(dtype=wp.mat33),
     pair_penalty: wp.array(dtype=wp.vec3),
     pair_gap: wp.array(dtype=float),
 ):
-    """Per pair: (φ, φ', φ'') at its gap d (stiffness: the b-weighted particle stiffnesses) and d."""
+    """Per pair, at the skin point x_b = Σ b_m x_m under the sample: the normal penalty φ(d)
+    (stiffness: the b-weighted particle stiffnesses) plus lagged friction μ λ f0(|u_t|), with
+    λ = ``pair_normal_force`` (the normal force at pairing) and u_t = P_t (x_b − target) the slip
+    of the skin point against the hand since the solve began (P_t = I − n nᵀ). Writes the energy,
+    the gradient G = ∂E/∂x_b, the Hessian K = φ'' n nᵀ + μ λ (f1/y) P_t (the friction part without
+    its negative rank-one term, so K stays positive semi-definite), (φ, φ', φ'') and d."""
     p = wp.tid()
     ids = pair_particles[p]
     b = pair_weights[p]
+    n = pair_normal[p]
     x = b[0] * q[ids[0]] + b[1] * q[ids[1]] + b[2] * q[ids[2]]
-    d = wp.dot(pair_normal[p], pair_point[p] - x) - margin
+    d = wp.dot(n, pair_point[p] - x) - margin
     k = b[0] * stiffness[ids[0]] + b[1] * stiffness[ids[1]] + b[2] * stiffness[ids[2]]
-    pair_penalty[p] = smooth_penalty(d, k, smoothing)
+    phi = smooth_penalty(d, k, smoothing)
+    e = phi[0]
+    g = -phi[1] * n
+    K = phi[2] * wp.outer(n, n)
+    mu_lambda = friction * pair_normal_force[p]
+    if mu_lambda > 0.0:
+        slip = x - pair_target[p]
+        u = slip - wp.dot(slip, n) * n
+        y = wp.length(u)
+        f = friction_potential(y, friction_slip)
+        e = e + mu_lambda * f[0]
+        g = g + (mu_lambda * f[2]) * u
+        K = K + (mu_lambda * f[2]) * (wp.identity(n=3, dtype=float) - wp.outer(n, n))
+    pair_energy[p] = wp.float64(e)
+    pair_force[p] = g
+    pair_stiffness[p] = K
+    pair_penalty[p] = phi
     pair_gap[p] = d
 
 
@@ -489,31 +574,30 @@ def gather_hand_sample_terms(
     entry_start: wp.array(dtype=wp.int32),
     entry: wp.array(dtype=wp.int32),
     pair_weights: wp.array(dtype=wp.vec3),
-    pair_normal: wp.array(dtype=wp.vec3),
-    pair_penalty: wp.array(dtype=wp.vec3),
+    pair_energy: wp.array(dtype=wp.float64),
+    pair_force: wp.array(dtype=wp.vec3),
+    pair_stiffness: wp.array(dtype=wp.mat33),
     # outputs
     energy: wp.array(dtype=wp.float64),
     gradient: wp.array(dtype=wp.vec3),
     diagonal: wp.array(dtype=wp.mat33),
 ):
     """Particle i's share of the pairs it is a corner of (``entry`` holds 3·pair + corner, in a
-    fixed order): gradient += −φ' b_m n, its Hessian block φ'' b_m² n nᵀ into ``diagonal``
-    (overwritten), and each pair's φ added once, at its corner 0."""
+    fixed order): gradient += b_m G, its Hessian block b_m² K into ``diagonal`` (overwritten),
+    and each pair's energy added once, at its corner 0."""
     i = wp.tid()
     g = wp.vec3()
     h = wp.mat33()
-    e = float(0.0)
+    e = wp.float64(0.0)
     for k in range(entry_start[i], entry_start[i + 1]):
         pc = entry[k]
         p = pc // 3
         bm = pair_weights[p][pc % 3]
-        n = pair_normal[p]
-        phi = pair_penalty[p]
-        g = g - (phi[1] * bm) * n
-        h = h + (phi[2] * bm * bm) * wp.outer(n, n)
+        g = g + bm * pair_force[p]
+        h = h + (bm * bm) * pair_stiffness[p]
         if pc % 3 == 0:
-            e = e + phi[0]
-    energy[i] = energy[i] + wp.float64(e)
+            e = e + pair_energy[p]
+    energy[i] = energy[i] + e
     gradient[i] = gradient[i] + g
     diagonal[i] = h
 
@@ -523,16 +607,15 @@ def hand_sample_pair_product(
     v: wp.array(dtype=wp.vec3),
     pair_particles: wp.array(dtype=wp.vec3i),
     pair_weights: wp.array(dtype=wp.vec3),
-    pair_normal: wp.array(dtype=wp.vec3),
-    pair_penalty: wp.array(dtype=wp.vec3),
+    pair_stiffness: wp.array(dtype=wp.mat33),
     # outputs
-    pair_scalar: wp.array(dtype=float),
+    pair_product: wp.array(dtype=wp.vec3),
 ):
-    """t_p = φ'' n · Σ_m b_m v_m: the pair's Hessian applied to v is t_p b_m n on corner m."""
+    """t_p = K_p Σ_m b_m v_m: the pair's Hessian applied to v is b_m t_p on corner m."""
     p = wp.tid()
     ids = pair_particles[p]
     b = pair_weights[p]
-    pair_scalar[p] = pair_penalty[p][2] * wp.dot(pair_normal[p], b[0] * v[ids[0]] + b[1] * v[ids[1]] + b[2] * v[ids[2]])
+    pair_product[p] = pair_stiffness[p] * (b[0] * v[ids[0]] + b[1] * v[ids[1]] + b[2] * v[ids[2]])
 
 
 @wp.kernel
@@ -540,21 +623,19 @@ def gather_hand_sample_product(
     entry_start: wp.array(dtype=wp.int32),
     entry: wp.array(dtype=wp.int32),
     pair_weights: wp.array(dtype=wp.vec3),
-    pair_normal: wp.array(dtype=wp.vec3),
-    pair_scalar: wp.array(dtype=float),
+    pair_product: wp.array(dtype=wp.vec3),
     particle_inv_mass: wp.array(dtype=float),
     # outputs
     out: wp.array(dtype=wp.vec3),
 ):
-    """out_i += Σ over particle i's pair corners of t_p b_m n_p (free particles only)."""
+    """out_i += Σ over particle i's pair corners of b_m t_p (free particles only)."""
     i = wp.tid()
     if particle_inv_mass[i] == 0.0:
         return
     total = wp.vec3()
     for k in range(entry_start[i], entry_start[i + 1]):
         pc = entry[k]
-        p = pc // 3
-        total = total + (pair_scalar[p] * pair_weights[p][pc % 3]) * pair_normal[p]
+        total = total + pair_weights[pc // 3][pc % 3] * pair_product[pc // 3]
     out[i] = out[i] + total
 
 

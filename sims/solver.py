@@ -329,8 +329,8 @@ def simulate_press(
         solver: "xpbd" (the steps above) or "static": each of the ``substeps`` hand poses of a
             frame's move is solved to equilibrium by :class:`~warpavatar.sims.static.SolverStatic`
             until every free particle's net force is below ``force_tolerance`` [N] (no settle
-            steps; ``iterations``, ``dt``, ``settle_*`` unused). Its contact is frictionless,
-            with the same hand samples.
+            steps; ``iterations``, ``dt``, ``settle_*`` unused), with the same hand samples;
+            friction acts through the hand samples only (none without them).
         reports: when a list, the static solver's :class:`~warpavatar.sims.static.EquilibriumReport`
             of each frame's last pose is appended to it.
 
@@ -345,7 +345,8 @@ def simulate_press(
         raise ValueError(f"hand_frames: expected shape [frames, Vh, 3] or [frames, {C}, Vh, 3], got {list(np.shape(hand_frames))}")
     if solver == "static":
         return _press_static(model, frames, hand_faces, substeps=substeps, contact_margin=contact_margin, winding_number=winding_number,
-                             hand_sample_spacing=hand_sample_spacing, force_tolerance=force_tolerance, state=state, reports=reports)
+                             hand_sample_spacing=hand_sample_spacing, friction=friction, force_tolerance=force_tolerance, state=state,
+                             reports=reports)
     if solver != "xpbd":
         raise ValueError(f"solver: expected 'xpbd' or 'static', got {solver!r}")
     solver = SolverXPBD(
@@ -405,14 +406,15 @@ def _press_setup(model, frames, hand_faces, winding_number, state):
     return control, hands, state, skin, model.particle_q_np[skin], out
 
 
-def _press_static(model, frames, hand_faces, *, substeps, contact_margin, winding_number, hand_sample_spacing, force_tolerance, state, reports):
+def _press_static(model, frames, hand_faces, *, substeps, contact_margin, winding_number, hand_sample_spacing, friction, force_tolerance, state,
+                  reports):
     """:func:`simulate_press` with ``solver="static"``: equilibrium at every substep pose."""
     from .static import SolverStatic
 
     C = model.copies
     samples = None if hand_sample_spacing is None else hand_surface_samples(frames[0, 0], hand_faces, spacing=hand_sample_spacing)
     solver = SolverStatic(model, force_tolerance=force_tolerance, contact_margin=contact_margin, winding_number=winding_number,
-                          hand_samples=samples)
+                          hand_samples=samples, friction=friction if samples is not None else 0.0)
     control, hands, state, skin, rest, out = _press_setup(model, frames, hand_faces, winding_number, state)
     prev = frames[0]
     for f in range(len(frames)):

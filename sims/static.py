@@ -96,6 +96,13 @@ class SolverStatic:
             triangle), so a finger narrower than the skin's triangles cannot slip between its
             vertices. Paired with their closest triangle at the start of every Newton iteration.
         sample_band: samples farther outside the skin than this are not paired [m].
+        friction: Coulomb coefficient of the hand samples on the skin (0: frictionless). Lagged
+            as in incremental potential contact: each Newton iteration takes a pair's normal
+            force from the pairing pose, and the skin point under a sample may slip against the
+            hand, since the solve began (the hand's move of one substep), by ``friction_slip`` [m]
+            before it slides (the smoothed static regime).
+        pair_hysteresis: a sample keeps its triangle within a solve while its projection stays
+            inside the triangle grown by this much in barycentric terms.
     """
 
     def __init__(
@@ -116,6 +123,9 @@ class SolverStatic:
         check_every: int = 8,
         hand_samples: HandSurfaceSamples | None = None,
         sample_band: float = 1.0e-3,
+        friction: float = 0.0,
+        friction_slip: float = 1.0e-5,
+        pair_hysteresis: float = 0.2,
     ):
         for name, value in (("force_tolerance", force_tolerance), ("cg_tolerance", cg_tolerance), ("contact_stiffness", contact_stiffness)):
             if not value > 0:
@@ -182,6 +192,14 @@ class SolverStatic:
 
         # hand samples against skin triangles: pairs fixed per Newton iteration (kernels/fem.py)
         self.sample_band = float(sample_band)
+        if friction < 0 or friction_slip <= 0:
+            raise ValueError("friction: expected >= 0, friction_slip: expected > 0")
+        self.friction = float(friction)
+        self.friction_slip = float(friction_slip)
+        self._last_point = None  # each sample thread's point at the previous solve's end (the hand's last pose)
+        self._pair_face = None  # each sample thread's triangle at the last pairing (-1: none)
+        self.pair_hysteresis = float(pair_hysteresis)
+        self._q_start_np = None
         self._skin = None if hand_samples is None or hand_samples.count == 0 else SkinSurface(model, hand_samples, query_distance)
         self._pairs = 0
         self._s_hess = wp.zeros(N, dtype=wp.mat33, device=dev)
@@ -227,14 +245,21 @@ class SolverStatic:
             weights=wp.array(found["weights"], dtype=wp.vec3, device=dev),
             normal=wp.array(found["normal"], dtype=wp.vec3, device=dev),
             point=wp.array(found["point"], dtype=wp.vec3, device=dev),
+            target=wp.array(found["target"], dtype=wp.vec3, device=dev),
+            normal_force=wp.zeros(P, dtype=float, device=dev),
+            energy=wp.zeros(P, dtype=wp.float64, device=dev),
+            force=wp.zeros(P, dtype=wp.vec3, device=dev),
+            stiffness=wp.zeros(P, dtype=wp.mat33, device=dev),
             penalty=wp.zeros(P, dtype=wp.vec3, device=dev),
             gap=wp.zeros(P, dtype=float, device=dev),
-            scalar=wp.zeros(P, dtype=float, device=dev),
+            product=wp.zeros(P, dtype=wp.vec3, device=dev),
             copy=self.model.particle_copy_np[found["particles"][:, 0]],
+            thread=found["thread"],
         )
 
-    def _pair_hand_samples(self, q: wp.array, control: TissueControl) -> None:
-        """Pair every hand sample near its copy's skin (positions ``q``) with its closest triangle."""
+    def _pair_hand_samples(self, q: wp.array, control: TissueControl, *, reset: bool = False) -> None:
+        """Pair every hand sample near its copy's skin (positions ``q``) with its closest
+        triangle, or the one it had, within the hysteresis (``reset``: forget those)."""
         sk = self._skin
         if sk is None:
             return
@@ -244,24 +269,56 @@ class SolverStatic:
         out = dict(particles=wp.zeros(total, dtype=wp.vec3i, device=dev), weights=wp.zeros(total, dtype=wp.vec3, device=dev),
                    normal=wp.zeros(total, dtype=wp.vec3, device=dev), point=wp.zeros(total, dtype=wp.vec3, device=dev))
         found = wp.zeros(total, dtype=wp.int32, device=dev)
+        if reset or self._pair_face is None or self._pair_face.shape[0] != total:
+            self._pair_face = wp.array(np.full(total, -1, dtype=np.int32), dtype=wp.int32, device=dev)
+        face = wp.empty(total, dtype=wp.int32, device=dev)
         self._launch(fem.hand_sample_pairs, total,
                      [sk.mesh.id, q, sk.indices, sk.particle, control.collider_ids, sk.sample_face, sk.sample_uv, sk.lo, sk.hi,
-                      self.sample_band + self.contact_margin, sk.grid, sk.spacing, sk.face_ring_start, sk.face_ring],
-                     [out["particles"], out["weights"], out["normal"], out["point"], found])
+                      self.sample_band + self.contact_margin, sk.grid, sk.spacing, sk.face_ring_start, sk.face_ring, self._pair_face,
+                      self.pair_hysteresis],
+                     [out["particles"], out["weights"], out["normal"], out["point"], found, face])
+        self._pair_face = face
         keep = np.nonzero(found.numpy())[0]
-        self._set_pairs({k: v.numpy()[keep] for k, v in out.items()})
+        pairs = {k: v.numpy()[keep] for k, v in out.items()}
+        pairs["thread"] = keep
+        # friction's sticking target: where the skin point under the sample was when the solve
+        # began, moved with the hand since (the sample's point at the previous solve's end)
+        start = self._q_start_np if self._q_start_np is not None else q.numpy()
+        anchor = np.einsum("pm,pmk->pk", pairs["weights"], start[pairs["particles"]])
+        before = pairs["point"] if self._last_point is None or len(self._last_point) != total else self._last_point[keep]
+        pairs["target"] = (anchor + (pairs["point"] - before)).astype(np.float32)
+        self._set_pairs(pairs)
+        if self._pairs and self.friction > 0:
+            # the lagged normal force: |φ'| at the pairing pose
+            self._sample_terms(q, gather=False)
+            pa = self._pair_arrays
+            pa["normal_force"].assign(np.abs(pa["penalty"].numpy()[:, 1]).astype(np.float32))
 
-    def _sample_terms(self, q: wp.array) -> None:
+    def _remember_hand_pose(self, control: TissueControl) -> None:
+        """Keep every sample's current point: the next solve measures the hand's move from it."""
+        sk = self._skin
+        if sk is None:
+            return
+        m, dev = self.model, self.model.device
+        total = m.copies * control.collider_ids.shape[1] * sk.samples
+        points = wp.zeros(total, dtype=wp.vec3, device=dev)
+        self._launch(fem.hand_sample_points, total, [control.collider_ids, sk.sample_face, sk.sample_uv], [points])
+        self._last_point = points.numpy()
+
+    def _sample_terms(self, q: wp.array, *, gather: bool = True) -> None:
         """Add the hand-sample pairs' energy and gradient to the particle terms; their Hessian
-        diagonal blocks into ``self._s_hess``."""
+        diagonal blocks into ``self._s_hess`` (``gather=False``: the per-pair terms only)."""
         if self._pairs == 0:
             return
         m, pa = self.model, self._pair_arrays
         self._launch(fem.hand_sample_pair_terms, self._pairs,
-                     [q, pa["particles"], pa["weights"], pa["normal"], pa["point"], self._stiffness, self.contact_margin, self.contact_smoothing],
-                     [pa["penalty"], pa["gap"]])
-        self._launch(fem.gather_hand_sample_terms, m.particle_count, [self._entry_start, self._entry, pa["weights"], pa["normal"], pa["penalty"]],
-                     [self._p_energy, self._p_grad, self._s_hess])
+                     [q, pa["particles"], pa["weights"], pa["normal"], pa["point"], pa["target"], pa["normal_force"], self._stiffness,
+                      self.contact_margin, self.contact_smoothing, self.friction, self.friction_slip],
+                     [pa["energy"], pa["force"], pa["stiffness"], pa["penalty"], pa["gap"]])
+        if gather:
+            self._launch(fem.gather_hand_sample_terms, m.particle_count,
+                         [self._entry_start, self._entry, pa["weights"], pa["energy"], pa["force"], pa["stiffness"]],
+                         [self._p_energy, self._p_grad, self._s_hess])
 
     def _sample_penetration(self) -> np.ndarray:
         """The deepest hand sample inside the skin per copy [m] (0 when none)."""
@@ -319,9 +376,9 @@ class SolverStatic:
         self._launch(fem.add_block_product, m.particle_count, [self._p_hess, v, m.particle_inv_mass], [out])
         if self._pairs:
             pa = self._pair_arrays
-            self._launch(fem.hand_sample_pair_product, self._pairs, [v, pa["particles"], pa["weights"], pa["normal"], pa["penalty"]], [pa["scalar"]])
+            self._launch(fem.hand_sample_pair_product, self._pairs, [v, pa["particles"], pa["weights"], pa["stiffness"]], [pa["product"]])
             self._launch(fem.gather_hand_sample_product, m.particle_count,
-                         [self._entry_start, self._entry, pa["weights"], pa["normal"], pa["scalar"], m.particle_inv_mass], [out])
+                         [self._entry_start, self._entry, pa["weights"], pa["product"], m.particle_inv_mass], [out])
 
     def _residual_stats(self):
         """(largest free-particle force, sum of their magnitudes, deepest gap) per copy, numpy."""
@@ -389,7 +446,8 @@ class SolverStatic:
                      [m.particle_q, m.particle_inv_mass, m.particle_copy, control.head_transforms,
                       targets if targets is not None else self._no_targets, 0 if targets is None else 1], [q])
         self._launch(fem.position_displacements, N, [m.particle_q, q], [u])
-        self._pair_hand_samples(q, control)
+        self._q_start_np = q.numpy().copy() if self._skin is not None else None
+        self._pair_hand_samples(q, control, reset=True)
         energy = self._evaluate(u, control).numpy()
         newton = np.zeros(C, dtype=np.int64)
         cg = np.zeros(C, dtype=np.int64)
@@ -436,6 +494,7 @@ class SolverStatic:
         if self._skin is not None:
             self._pair_hand_samples(self._q, control)
             energy = self._evaluate(u, control).numpy()
+            self._remember_hand_pose(control)
         rmax, rtotal, gmin = self._residual_stats()
         wp.copy(q, self._q)
         state.particle_qd.zero_()

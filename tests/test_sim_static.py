@@ -236,7 +236,7 @@ def test_simulate_press_static_reports_equilibrium(pressed):
     assert np.abs(got.profile - want.profile).max() < 2e-6
 
 
-def _narrow_press(samples: bool, depth=5e-4, radius=6e-4):
+def _narrow_press(samples: bool, depth=5e-4, radius=6e-4, friction=0.0):
     """A sphere much narrower than the 2 mm skin triangles pressed into the middle of a grid
     square of the coarse slab, with or without hand samples."""
     model = build_slab(half_width=0.008, thickness=0.004, layers=2, spacing=0.002)
@@ -245,7 +245,7 @@ def _narrow_press(samples: bool, depth=5e-4, radius=6e-4):
     state, control = model.state(), model.control()
     control.set_colliders(0, sphere_collider(radius, centre, subdivisions=3))
     hs = hand_surface_samples(sv + centre, sf, spacing=2e-4) if samples else None
-    solver = SolverStatic(model, contact_margin=0.0, hand_samples=hs)
+    solver = SolverStatic(model, contact_margin=0.0, hand_samples=hs, friction=friction)
     return model, state, control, solver, solver.solve(state, control)
 
 
@@ -333,3 +333,40 @@ def test_batched_copies_match_single_runs_with_hand_samples():
     batched = run(2, depths)
     for c, d in enumerate(depths):
         assert np.array_equal(run(1, [d])[0], batched[c])
+
+
+def test_hand_sample_friction_drags_the_skin_and_its_gradient_is_exact():
+    """A finger pressed, then moved sideways by 0.3 mm: with friction the skin under it follows
+    (sticking, up to the slip the tissue's shear lets through), without friction far less; the
+    friction term's gradient matches finite differences of its energy."""
+    moved = {}
+    for mu in (0.0, 1.0):
+        model, state, control, solver, report = _narrow_press(True, depth=4e-4, friction=mu)
+        radius, sv, sf = 6e-4, *sphere_mesh(6e-4, 3)
+        centre = np.array([0.001, 0.001, radius - 4e-4])
+        before = model.skin_positions(state)[0].copy()
+        for k in range(1, 4):
+            shifted = sphere_collider(radius, centre + [1e-4 * k, 0.0, 0.0], subdivisions=3)
+            control.set_colliders(0, shifted)
+            report = solver.solve(state, control)
+            assert report.converged[0], report.residual_max
+        after = model.skin_positions(state)[0]
+        under = np.linalg.norm(model.particle_q_np[: model.skin_vertex_count, :2] - [0.001, 0.001], axis=1) < 0.0015
+        moved[mu] = float((after - before)[under, 0].mean())
+    # frictionless: only the dent's flank is pushed along (45 µm measured); sticking: most of the move
+    assert abs(moved[0.0]) < 1e-4 and 2e-4 < moved[1.0] < 3e-4, moved
+    # the gradient of the friction energy (pairs, targets and lagged normal forces fixed)
+    full = np.zeros((model.particle_count, 3))
+    full[: model.skin_vertex_count] = model.skin_positions(state)[0] - model.particle_q_np[: model.skin_vertex_count]
+
+    def evaluate(x):
+        arr = wp.array(x.astype(np.float32), dtype=wp.vec3)
+        return float(solver._evaluate(arr, control).numpy()[0]), solver._grad.numpy().astype(np.float64).copy()
+
+    assert solver._pairs > 0 and solver._pair_arrays["normal_force"].numpy().max() > 0
+    free = model.particle_inv_mass_np > 0
+    v = np.random.default_rng(6).normal(size=full.shape) * free[:, None]
+    _, g = evaluate(full)
+    eps = 2e-7
+    fd = (evaluate(full + eps * v)[0] - evaluate(full - eps * v)[0]) / (2 * eps)
+    assert fd == pytest.approx(float(np.sum(g * v)), rel=5e-3)
