@@ -342,7 +342,7 @@ def test_hand_sample_friction_drags_the_skin_and_its_gradient_is_exact():
     moved = {}
     for mu in (0.0, 1.0):
         model, state, control, solver, report = _narrow_press(True, depth=4e-4, friction=mu)
-        radius, sv, sf = 6e-4, *sphere_mesh(6e-4, 3)
+        radius = 6e-4
         centre = np.array([0.001, 0.001, radius - 4e-4])
         before = model.skin_positions(state)[0].copy()
         for k in range(1, 4):
