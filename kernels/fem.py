@@ -460,27 +460,18 @@ def hand_sample_pairs(
             if s1 >= -hysteresis and s2 >= -hysteresis and 1.0 - s1 - s2 >= -hysteresis:
                 f = old
     pair_face[tid] = f
-    i0 = skin_particle[skin_indices[3 * f]]
-    i1 = skin_particle[skin_indices[3 * f + 1]]
-    i2 = skin_particle[skin_indices[3 * f + 2]]
-    x0 = q[i0]
-    x1 = q[i1]
-    x2 = q[i2]
-    b = pbd._closest_point_barycentric(p0, x0, x1, x2)
-    delta = p0 - (b[0] * x0 + b[1] * x1 + b[2] * x2)
+    b, cp, n_face = pbd.skin_triangle_closest(p0, f, q, skin_indices, skin_particle)
+    delta = p0 - cp
     dist = wp.length(delta)
-    n_face = wp.normalize(wp.cross(x1 - x0, x2 - x0))
     height = wp.dot(delta, n_face)
-    # past an edge (the patch's cut boundary, a fold) the offset leans more than 45° off the
-    # normal and the plane says nothing about inside or out
-    if dist > band or wp.length(delta - height * n_face) > wp.abs(height):
+    if dist > band or pbd.leans_past_edge(delta, height, n_face):
         return
     n = n_face
     if dist > 1.0e-9:
         n = delta / dist
         if height < 0.0:
             n = -n
-    pair_particles[tid] = wp.vec3i(i0, i1, i2)
+    pair_particles[tid] = wp.vec3i(skin_particle[skin_indices[3 * f]], skin_particle[skin_indices[3 * f + 1]], skin_particle[skin_indices[3 * f + 2]])
     pair_weights[tid] = b
     pair_normal[tid] = n
     pair_point[tid] = p0

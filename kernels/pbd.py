@@ -328,6 +328,26 @@ def _closest_point_barycentric(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3):
 
 
 @wp.func
+def skin_triangle_closest(p: wp.vec3, f: int, q: wp.array(dtype=wp.vec3), skin_indices: wp.array(dtype=wp.int32),
+                          skin_particle: wp.array(dtype=wp.int32)):
+    """(barycentric weights, point, unit normal) of skin triangle f (of the shared skin surface)
+    closest to p, at the particle positions q."""
+    x0 = q[skin_particle[skin_indices[3 * f]]]
+    x1 = q[skin_particle[skin_indices[3 * f + 1]]]
+    x2 = q[skin_particle[skin_indices[3 * f + 2]]]
+    b = _closest_point_barycentric(p, x0, x1, x2)
+    return b, b[0] * x0 + b[1] * x1 + b[2] * x2, wp.normalize(wp.cross(x1 - x0, x2 - x0))
+
+
+@wp.func
+def leans_past_edge(delta: wp.vec3, height: float, n_face: wp.vec3):
+    """True where the offset ``delta`` of a point from its closest point on a triangle (``height``
+    along the triangle's normal) leans more than 45° off that normal: the point sits past an edge
+    (the patch's cut boundary, a fold), where the plane says nothing about inside or out."""
+    return wp.length(delta - height * n_face) > wp.abs(height)
+
+
+@wp.func
 def _closest_face_in_ring(
     p: wp.vec3,
     face: int,
@@ -426,19 +446,12 @@ def push_skin_from_hand_samples(
     j0 = skin_indices[3 * f]
     j1 = skin_indices[3 * f + 1]
     j2 = skin_indices[3 * f + 2]
-    x0 = q[skin_particle[j0]]
-    x1 = q[skin_particle[j1]]
-    x2 = q[skin_particle[j2]]
-    b = _closest_point_barycentric(p0, x0, x1, x2)
-    cp = b[0] * x0 + b[1] * x1 + b[2] * x2
-    n_face = wp.normalize(wp.cross(x1 - x0, x2 - x0))
+    b, cp, n_face = skin_triangle_closest(p0, f, q, skin_indices, skin_particle)
     delta = p0 - cp
     dist = wp.length(delta)
-    # inside = below the closest triangle's plane, and not beside it: a point whose offset from
-    # the closest point leans more than 45° off the normal sits past an edge (the patch's cut
-    # boundary, a fold), where the plane test says nothing
+    # inside = below the closest triangle's plane, and not beside it
     height = wp.dot(delta, n_face)
-    if height >= 0.0 or wp.length(delta - height * n_face) > -height:
+    if height >= 0.0 or leans_past_edge(delta, height, n_face):
         return
     sgn = -1.0
     n = n_face
