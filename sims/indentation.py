@@ -189,8 +189,9 @@ def sphere_collider(radius: float, centre, *, subdivisions: int = 5, device="cpu
 @dataclass
 class PressResult:
     """One solver's press of the slab: per depth [m] the :class:`DentMeasure`, the residual
-    force left [N] (largest on a free particle, and summed), the inverted tet count and the wall
-    seconds spent reaching that depth from the previous one."""
+    force left [N] (largest on a free particle, and summed), the inverted tet count, the wall
+    seconds spent reaching that depth from the previous one, and the particle positions [N, 3] m
+    (copy 0's model order)."""
 
     depths: np.ndarray
     dents: list
@@ -198,6 +199,7 @@ class PressResult:
     residual_total: np.ndarray
     inverted: np.ndarray
     seconds: np.ndarray
+    positions: list
 
 
 def press_sphere_static(model: TissueModel, radius: float, depths, *, max_increment: float = 5.0e-4, subdivisions: int = 5,
@@ -216,7 +218,7 @@ def press_sphere_static(model: TissueModel, radius: float, depths, *, max_increm
     sv, sf = sphere_mesh(radius, subdivisions)
     sphere = HandCollider(sv + [0.0, 0.0, radius], sf, device=model.device)
     control.set_colliders(0, sphere)
-    out = dict(dents=[], residual_max=[], residual_total=[], inverted=[], seconds=[])
+    out = dict(dents=[], residual_max=[], residual_total=[], inverted=[], seconds=[], positions=[])
     current = 0.0
     for depth in np.asarray(depths, dtype=np.float64):
         t0 = time.perf_counter()
@@ -231,4 +233,6 @@ def press_sphere_static(model: TissueModel, radius: float, depths, *, max_increm
         out["residual_max"].append(report.residual_max[0])
         out["residual_total"].append(report.residual_total[0])
         out["inverted"].append(int((model.tet_volumes(state) <= 0).sum()))
-    return PressResult(np.asarray(depths, dtype=np.float64), out["dents"], *(np.asarray(out[k]) for k in ("residual_max", "residual_total", "inverted", "seconds")))
+        out["positions"].append(state.particle_q.numpy().astype(np.float64))
+    return PressResult(np.asarray(depths, dtype=np.float64), out["dents"], *(np.asarray(out[k]) for k in ("residual_max", "residual_total", "inverted", "seconds")),
+                       out["positions"])

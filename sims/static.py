@@ -38,7 +38,7 @@ import numpy as np
 import warp as wp
 
 from ..kernels import fem, pbd
-from .solver import SkinSurface
+from .skin_surface import SkinSurface
 from .tissue import HandSurfaceSamples, TissueControl, TissueModel, TissueState
 
 __all__ = ["SolverStatic", "EquilibriumReport"]

@@ -10,7 +10,8 @@ import pytest
 import trimesh
 import warp as wp
 
-from warpavatar.sims.solver import SkinSurface, SolverXPBD, face_vertex_rings, simulate_press
+from warpavatar.sims.skin_surface import SkinSurface, face_vertex_rings
+from warpavatar.sims.solver import SolverXPBD, simulate_press
 from warpavatar.sims.tissue import HandCollider, build_tissue_model
 
 wp.config.quiet = True

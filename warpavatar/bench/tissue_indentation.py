@@ -1,8 +1,9 @@
-"""``python -m warpavatar.bench.tissue_indentation [--device cpu|cuda] [--quick] [--reference] [--out DIR]``
+"""``python -m warpavatar.bench.tissue_indentation [--device cpu|cuda] [--quick] [--reference [static|rest]] [--no-xpbd] [--out DIR]``
 
 Accuracy and time of the tissue solvers on a bonded slab pressed by a rigid sphere, against the
 thin-layer law (Dimitriadis et al. 2002), an independent numpy/scipy FEM of the same mesh
-(``--reference``; minutes) and the XPBD press the priors were built with. Full size: the 6 × 6 cm,
+(``--reference [static|rest]``: from the static answer, minutes; from rest, an hour) and the XPBD
+press the priors were built with. Full size: the 6 × 6 cm,
 10 mm slab of 1 mm layers, 1 mm apart within ±12 mm of the centre (graded outward), an 8 mm
 sphere pressed 1–5 mm, E = 20 kPa, ν = 0.45. ``--quick``: 2 mm spacing, 5 layers, depths 1 and 3 mm.
 Then a thick block (10 × 10 × 10 cm, 0.5 mm elements under the sphere; ``--quick``: 1 mm)
@@ -94,7 +95,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m warpavatar.bench.tissue_indentation", description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     parser.add_argument("--quick", action="store_true", help="coarse slab, two depths (a minute on CPU)")
-    parser.add_argument("--reference", action="store_true", help="also solve with the numpy/scipy FEM reference (slow)")
+    parser.add_argument("--reference", nargs="?", const="static", default=None, choices=["static", "rest"],
+                        help="also solve with the numpy/scipy FEM reference, started from the static solver's answer at each "
+                             "depth (default; minutes) or from rest in 0.5 mm load steps ('rest'; an hour at full size)")
     parser.add_argument("--no-xpbd", action="store_true", help="skip the XPBD rows")
     parser.add_argument("--out", type=pathlib.Path, default=None, help="write indentation.png and report.md here")
     args = parser.parse_args(argv)
@@ -134,30 +137,41 @@ def main(argv=None) -> int:
     results = {"static": static}
     if args.reference:
         from ..sims.fem_reference import solve_reference
+        from ..sims.indentation import measure_dent
 
         free = model.particle_inv_mass_np > 0
         x = model.particle_q_np.astype(np.float64)
-        from ..sims.indentation import measure_dent
-
         ref_dents = []
         current = 0.0
         for k, d in enumerate(depths):
             t0 = time.perf_counter()
-            # load steps of 1 mm: the frictionless hyperelastic equilibrium does not depend on the
-            # path, and Newton from the previous depth needs 15-20 iterations per step
-            steps = int(np.ceil((d - current) / 1e-3 - 1e-9))
-            for s in range(steps):
-                z = current + (d - current) * (s + 1) / steps
-                r = solve_reference(model.particle_q_np, model.tet_indices_np, E, nu, free, sphere_centre=[0, 0, R_SPHERE - z],
-                                    sphere_radius=R_SPHERE, start=x, force_tolerance=1e-6)
-                x = r.positions
-            current = d
+            if args.reference == "static":
+                # one solve from the static solver's answer: Newton in the reference's own float64
+                # model moves it to the reference's equilibrium (how far is printed)
+                start = static.positions[k]
+                r = solve_reference(model.particle_q_np, model.tet_indices_np, E, nu, free, sphere_centre=[0, 0, R_SPHERE - d],
+                                    sphere_radius=R_SPHERE, start=start, force_tolerance=1e-6)
+                x, iterations = r.positions, r.iterations
+            else:
+                # from rest in load steps of 0.5 mm, each from the previous equilibrium (1 mm steps
+                # stalled at 2 mm on the full slab: the stiff exact-sphere penalty)
+                start, iterations = None, 0
+                steps = int(np.ceil((d - current) / 5e-4 - 1e-9))
+                for s_ in range(steps):
+                    z = current + (d - current) * (s_ + 1) / steps
+                    r = solve_reference(model.particle_q_np, model.tet_indices_np, E, nu, free, sphere_centre=[0, 0, R_SPHERE - z],
+                                        sphere_radius=R_SPHERE, start=x, force_tolerance=1e-6)
+                    x, iterations = r.positions, iterations + r.iterations
+                current = d
             vol = np.linalg.det(np.stack([x[model.tet_indices_np[:, j]] - x[model.tet_indices_np[:, 0]] for j in (1, 2, 3)], 2)).sum() / 6.0
             dent = measure_dent(model, x[: model.skin_vertex_count], vol, -r.contact_force[2])
             ref_dents.append(dent)
-            say(_row("reference", d, dent, layer_law, r.residual_max, 0, time.perf_counter() - t0) + "  (residual: max)")
+            state_of = "" if r.residual_max <= 1e-6 else "  NOT CONVERGED"
+            moved = "" if start is None else f", moved {np.abs(x - start).max() * 1e3:.4f} mm from the static answer"
+            say(_row("reference", d, dent, layer_law, r.residual_max, 0, time.perf_counter() - t0)
+                + f"  (residual: max; {iterations} Newton iterations{moved}){state_of}")
             s = static.dents[k]
-            say(f"{'':<10} static vs reference: profile {np.round((s.profile[:3] / dent.profile[:3] - 1) * 100, 1)} %, "
+            say(f"{'':<10} static vs reference: profile {np.round((s.profile / dent.profile - 1) * 100, 1)} % at r = 0/2/5/10 mm, "
                 f"width {(s.half_width / dent.half_width - 1) * 100:+.1f} %, force {(s.force / dent.force - 1) * 100:+.1f} %, "
                 f"volume change {s.volume_change / dent.volume_change:.2f}×")
         results["reference"] = ref_dents
