@@ -1,9 +1,9 @@
-"""``python -m warpavatar.bench.tissue_indentation [--device cpu|cuda] [--quick] [--reference [static|rest]] [--no-xpbd] [--out DIR]``
+"""``python -m warpavatar.bench.tissue_indentation [--device cpu|cuda] [--quick] [--reference [rest|static]] [--no-xpbd] [--out DIR]``
 
 Accuracy and time of the tissue solvers on a bonded slab pressed by a rigid sphere, against the
 thin-layer law (Dimitriadis et al. 2002), an independent numpy/scipy FEM of the same mesh
-(``--reference [static|rest]``: from the static answer, minutes; from rest, an hour) and the XPBD
-press the priors were built with. Full size: the 6 × 6 cm,
+(``--reference [rest|static]``: from rest in load steps, or from the static answer; minutes with
+``--quick``, an hour at full size) and the XPBD press the priors were built with. Full size: the 6 × 6 cm,
 10 mm slab of 1 mm layers, 1 mm apart within ±12 mm of the centre (graded outward), an 8 mm
 sphere pressed 1–5 mm, E = 20 kPa, ν = 0.45. ``--quick``: 2 mm spacing, 5 layers, depths 1 and 3 mm.
 Then a thick block (10 × 10 × 10 cm, 0.5 mm elements under the sphere; ``--quick``: 1 mm)
@@ -95,9 +95,10 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m warpavatar.bench.tissue_indentation", description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     parser.add_argument("--quick", action="store_true", help="coarse slab, two depths (a minute on CPU)")
-    parser.add_argument("--reference", nargs="?", const="static", default=None, choices=["static", "rest"],
-                        help="also solve with the numpy/scipy FEM reference, started from the static solver's answer at each "
-                             "depth (default; minutes) or from rest in 0.5 mm load steps ('rest'; an hour at full size)")
+    parser.add_argument("--reference", nargs="?", const="rest", default=None, choices=["rest", "static"],
+                        help="also solve with the numpy/scipy FEM reference: from rest in 0.5 mm load steps (default), or from the "
+                             "static solver's answer at each depth ('static': says how far that answer is from the reference's "
+                             "equilibrium; as slow); minutes with --quick, about an hour at full size")
     parser.add_argument("--no-xpbd", action="store_true", help="skip the XPBD rows")
     parser.add_argument("--out", type=pathlib.Path, default=None, help="write indentation.png and report.md here")
     args = parser.parse_args(argv)
