@@ -14,10 +14,13 @@ a load across n elements. This solver minimises
 
 (Ψ: the same per-tet energy, :mod:`warpavatar.kernels.fem`; d: signed distance to a hand collider
 minus the contact margin; k: a penalty stiffness, ``contact_stiffness`` × the particle's own
-elastic stiffness) over the free particles, with the kinematic (skull, pinned) particles where the
-control puts them:
+elastic stiffness; the penalty is smoothed to C² over ``contact_smoothing``), plus, with
+``hand_samples``, the same penalty on points of the hand against the skin triangles they are under
+and optional lagged friction on those (:mod:`warpavatar.kernels.fem`, hand-sample section), over
+the free particles, with the kinematic (skull, pinned) particles where the control puts them:
 
-1. gradient g and a Gauss-Newton Hessian H (positive semi-definite);
+1. gradient g and a Gauss-Newton Hessian H (positive semi-definite); hand-sample pairs are made
+   afresh at the start of every iteration and held fixed within it;
 2. H d = −g by conjugate gradients with a 3×3 block-Jacobi preconditioner, to a relative residual
    ``cg_tolerance``;
 3. backtracking line search on Π (Armijo), refusing steps that take any tet below
@@ -52,7 +55,7 @@ class EquilibriumReport:
     sum of their magnitudes; ``converged``: residual_max <= the force tolerance;
     ``newton_iterations``, ``cg_iterations`` (summed over Newton iterations); ``energy`` [J];
     ``min_det``: the smallest tet volume ratio det F; ``penetration`` [m]: the deepest a particle
-    sits inside a collider beyond the contact margin; ``contact_force`` [copies, 3] N: what the
+    sits inside a collider, or a hand sample inside the skin, beyond the contact margin; ``contact_force`` [copies, 3] N: what the
     colliders push on the tissue; ``support_force`` [copies, 3] N: what the kinematic particles
     (skull, pinned rim) push on it; ``seconds``: wall time of the solve."""
 
