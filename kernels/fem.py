@@ -388,6 +388,7 @@ def contact_penalty(
 # positions and the pair's energy φ(d) has the exact Hessian φ'' (b ⊗ n)(b ⊗ n)ᵀ. At the pairing
 # pose b and n are those of the closest point, where ∂d/∂x_m = −b_m n is also the true derivative
 # of the distance, so the residual measured after re-pairing is the residual of the real contact.
+# Friction adds a lagged Coulomb potential on the same pairs (:func:`hand_sample_pair_terms`).
 
 
 @wp.kernel
