@@ -97,3 +97,32 @@ def test_demo_writes_meshes_and_picture(tmp_path):
     # the hand touches the cheek without sinking in: at most the 1 mm placement depth
     assert summary["hand_vertices_inside_head"] >= 1
     assert summary["max_penetration_mm"] <= 1.05
+
+
+def test_run_passes_depth_dir_to_preprocess_and_refuses_it_for_a_sequence(tmp_path, monkeypatch):
+    import importlib
+
+    import warpavatar.pipeline as pipeline
+    from warpavatar.errors import UserError
+
+    pre = importlib.import_module("warpavatar.data.preprocess")  # the module, not the function of that name
+
+    video = tmp_path / "clip.mp4"
+    video.write_bytes(b"not really a video")
+    seen = {}
+
+    def fake_preprocess(src, out, **kw):
+        seen.update(kw, src=src)
+        raise UserError("stop here")
+
+    monkeypatch.setattr(pre, "preprocess", fake_preprocess)
+    monkeypatch.setattr(pipeline, "run_chain", lambda *a, **k: pytest.fail("run_chain reached"))
+    args = build_parser().parse_args(["run", str(video), "--out", str(tmp_path / "out"), "--depth-dir", str(tmp_path / "d"), "--depth", "sensor"])
+    with pytest.raises(UserError, match="stop here"):
+        args.func(args)
+    assert seen["depth_dir"] == str(tmp_path / "d") and seen["src"] == video
+    seq = tmp_path / "seq"
+    seq.mkdir()
+    (seq / "sequence.json").write_text("{}")
+    proc = _run("run", str(seq), "--out", str(tmp_path / "out2"), "--depth-dir", str(tmp_path / "d"))
+    assert proc.returncode == 2 and proc.stderr.strip().startswith("warpavatar run: error: --depth-dir: only for a video")
