@@ -43,10 +43,17 @@ def _displaced(model, amplitude, seed=0):
     return (rng.normal(size=(model.particle_count, 3)) * amplitude * free[:, None]), free
 
 
-def _energy_and_gradient(solver, u):
+def _energy_and_gradient(solver, u, control=None):
     arr = wp.array(u.astype(np.float32), dtype=wp.vec3)
-    e = float(solver._evaluate(arr, solver.model.control()).numpy()[0])
+    e = float(solver._evaluate(arr, solver.model.control() if control is None else control).numpy()[0])
     return e, solver._grad.numpy().astype(np.float64).copy()
+
+
+def _directional_fd(solver, u, v, eps, control=None):
+    """(central difference of the energy along v, the gradient's v component) at u."""
+    _, g = _energy_and_gradient(solver, u, control)
+    ep, em = _energy_and_gradient(solver, u + eps * v, control)[0], _energy_and_gradient(solver, u - eps * v, control)[0]
+    return (ep - em) / (2 * eps), float(np.sum(g * v))
 
 
 def test_graded_coordinates_are_symmetric_and_fine_in_the_middle():
@@ -93,12 +100,8 @@ def test_gradient_matches_finite_differences_of_the_energy(tiny, poisson):
     solver = SolverStatic(model)
     u, free = _displaced(model, 2e-4)
     v, _ = _displaced(model, 1.0, seed=1)
-    _, g = _energy_and_gradient(solver, u)
-    eps = 1e-6
-    ep, _ = _energy_and_gradient(solver, u + eps * v)
-    em, _ = _energy_and_gradient(solver, u - eps * v)
-    fd = (ep - em) / (2 * eps)
-    assert fd == pytest.approx(float(np.sum(g * v)), rel=2e-3)
+    fd, analytic = _directional_fd(solver, u, v, 1e-6)
+    assert fd == pytest.approx(analytic, rel=2e-3)
 
 
 def test_hessian_is_exact_at_rest_symmetric_and_positive(tiny):
@@ -282,17 +285,11 @@ def test_hand_sample_gradient_and_hessian_match_finite_differences():
     q = wp.array((model.particle_q_np + full).astype(np.float32), dtype=wp.vec3)
     solver._pair_hand_samples(q, control)
 
-    def evaluate(x):
-        arr = wp.array(x.astype(np.float32), dtype=wp.vec3)
-        e = float(solver._evaluate(arr, control).numpy()[0])
-        return e, solver._grad.numpy().astype(np.float64).copy()
-
     free = model.particle_inv_mass_np > 0
     v = np.random.default_rng(5).normal(size=full.shape) * free[:, None]
-    _, g = evaluate(full)
     eps = 2e-7
-    fd = (evaluate(full + eps * v)[0] - evaluate(full - eps * v)[0]) / (2 * eps)
-    assert fd == pytest.approx(float(np.sum(g * v)), rel=5e-3)
+    fd, analytic = _directional_fd(solver, full, v, eps, control)
+    assert fd == pytest.approx(analytic, rel=5e-3)
 
     def sample_part(with_pairs):
         # the elastic Hessian is projected (not exact away from rest): compare the sample term alone,
@@ -301,11 +298,11 @@ def test_hand_sample_gradient_and_hessian_match_finite_differences():
             solver._pair_hand_samples(q, control)
         else:
             solver._set_pairs(None)
-        evaluate(full)
+        _energy_and_gradient(solver, full, control)
         solver._p.assign(v.astype(np.float32))
         solver._hessian_product(solver._p, solver._hp)
         hv = solver._hp.numpy().astype(np.float64).copy()
-        fd = (evaluate(full + eps * v)[1] - evaluate(full - eps * v)[1]) / (2 * eps)
+        fd = (_energy_and_gradient(solver, full + eps * v, control)[1] - _energy_and_gradient(solver, full - eps * v, control)[1]) / (2 * eps)
         return hv, fd
 
     hv1, fd1 = sample_part(True)
@@ -359,14 +356,8 @@ def test_hand_sample_friction_drags_the_skin_and_its_gradient_is_exact():
     full = np.zeros((model.particle_count, 3))
     full[: model.skin_vertex_count] = model.skin_positions(state)[0] - model.particle_q_np[: model.skin_vertex_count]
 
-    def evaluate(x):
-        arr = wp.array(x.astype(np.float32), dtype=wp.vec3)
-        return float(solver._evaluate(arr, control).numpy()[0]), solver._grad.numpy().astype(np.float64).copy()
-
     assert solver._pairs > 0 and solver._pair_arrays["normal_force"].numpy().max() > 0
     free = model.particle_inv_mass_np > 0
     v = np.random.default_rng(6).normal(size=full.shape) * free[:, None]
-    _, g = evaluate(full)
-    eps = 2e-7
-    fd = (evaluate(full + eps * v)[0] - evaluate(full - eps * v)[0]) / (2 * eps)
-    assert fd == pytest.approx(float(np.sum(g * v)), rel=5e-3)
+    fd, analytic = _directional_fd(solver, full, v, 2e-7, control)
+    assert fd == pytest.approx(analytic, rel=5e-3)
