@@ -455,11 +455,13 @@ class SolverStatic:
         newton = np.zeros(C, dtype=np.int64)
         cg = np.zeros(C, dtype=np.int64)
         stuck = np.zeros(C, dtype=bool)
-        for it in range(self.max_iterations):
-            if it > 0 and self._skin is not None:
+        paired_here = True  # the pairs were made at the current pose
+        for _ in range(self.max_iterations):
+            if not paired_here:
                 # re-pair at the new pose: the energy changes with the pairs, so re-evaluate
                 self._pair_hand_samples(self._q, control)
                 energy = self._evaluate(u, control).numpy()
+                paired_here = True
             rmax, _, _ = self._residual_stats()
             active = (rmax > self.force_tolerance) & ~stuck
             if not active.any():
@@ -494,9 +496,11 @@ class SolverStatic:
             self._launch(fem.step_positions, N, [self._u0, self._d, wp.array(final_step, dtype=wp.float64, device=dev),
                                                  m.particle_copy, m.particle_inv_mass], [u])
             energy = self._evaluate(u, control).numpy()
-        if self._skin is not None:
+            paired_here = self._skin is None
+        if not paired_here:
             self._pair_hand_samples(self._q, control)
             energy = self._evaluate(u, control).numpy()
+        if self._skin is not None:
             self._remember_hand_pose(control)
         rmax, rtotal, gmin = self._residual_stats()
         wp.copy(q, self._q)
