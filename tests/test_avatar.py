@@ -8,7 +8,7 @@ import pytest
 import torch
 import trimesh
 
-from warpavatar.avatar import LABEL_FACE, LABEL_HAND, AvatarConfig, FrameBatch, GeometryNetwork, HandAvatar, HeadAvatar, PositionalEncoding, RayBatch, implicit_surface_points, inverse_deform, march_rays, ray_sphere_interval, sample_rays
+from warpavatar.avatar import LABEL_FACE, LABEL_HAND, AvatarConfig, FrameBatch, GeometryNetwork, HandAvatar, HeadAvatar, PositionalEncoding, RayBatch, TemplateResidualGeometry, implicit_surface_points, inverse_deform, march_rays, ray_sphere_interval, sample_rays
 from warpavatar.camera import PinholeCamera
 from warpavatar.errors import UserError
 from warpavatar.models.procedural_head import build_procedural_head
@@ -88,6 +88,82 @@ def test_geometry_init_is_a_sphere(seed):
     assert (sdf[:, 0] < 0).all() and (sdf[:, -1] > 0).all()  # inside at the centre, outside at 2r
     crossing = radii[(sdf > 0).float().argmax(1)]
     assert (crossing - r).abs().max() < 0.4 * r
+
+
+def _residual_geometry(head, seed=0):
+    torch.manual_seed(seed)
+    verts = head.v_template.float()
+    center = 0.5 * (verts.min(0).values + verts.max(0).values)
+    rho = 1.25 * float((verts - center).norm(dim=-1).max())
+    return TemplateResidualGeometry((verts - center) / rho, head.faces, width=32, depth=3, skip=(1,), frequencies=3, feature_dim=4)
+
+
+def test_template_residual_geometry_starts_on_the_template_sdf(head):
+    net = _residual_geometry(head)
+    mesh = trimesh.Trimesh(net.template_vertices.numpy(), net.template_faces.numpy(), process=False)
+    gen = torch.Generator().manual_seed(3)
+    near = torch.as_tensor(mesh.sample(300, seed=4), dtype=torch.float32) + 0.03 * torch.randn(300, 3, generator=gen)
+    far = torch.rand(200, 3, generator=gen) * 2.0 - 1.0
+    u = torch.cat([near, far]).requires_grad_(True)
+    f, feature = net(u)
+    assert feature.shape == (500, 4)
+    # trimesh: positive inside, an independent closest-point and containment test
+    reference = -trimesh.proximity.signed_distance(mesh, u.detach().numpy())
+    assert float((f.detach() - torch.as_tensor(reference, dtype=torch.float32)).abs().max()) < 1e-5
+    # ∇f = the unit direction from the closest point (outside; into the point inside)
+    closest, distance, _ = trimesh.proximity.closest_point(mesh, u.detach().numpy())
+    (grad,) = torch.autograd.grad(f.sum(), u, create_graph=True)
+    direction = torch.as_tensor((u.detach().numpy() - closest) / distance[:, None], dtype=torch.float32) * torch.sign(f.detach())[:, None]
+    keep = torch.as_tensor(distance > 1e-3)
+    assert float((grad.detach() - direction)[keep].norm(dim=-1).max()) < 1e-3
+    # the eikonal term is satisfied at the start and differentiable again
+    assert float((grad.detach().norm(dim=-1) - 1.0).abs().max()) < 1e-5
+    with torch.no_grad():
+        assert float(net.sdf(net.template_vertices).abs().max()) < 1e-6
+
+
+def test_template_residual_eikonal_gradient_matches_finite_differences(head):
+    net = _residual_geometry(head, seed=1)
+    with torch.no_grad():  # move r off zero, so the eikonal term has something to pull
+        net.residual.output.weight[0].normal_(0.0, 0.05)
+    u = torch.rand(64, 3, generator=torch.Generator().manual_seed(5)) * 1.6 - 0.8
+    weight = net.residual.layers[1].weight
+    direction = torch.randn(weight.shape, generator=torch.Generator().manual_seed(6))
+
+    def eikonal():
+        x = u.clone().requires_grad_(True)
+        (g,) = torch.autograd.grad(net.sdf(x).sum(), x, create_graph=True)
+        return ((g.norm(dim=-1) - 1.0) ** 2).mean()
+
+    loss = eikonal()
+    (analytic,) = torch.autograd.grad(loss, weight)
+    h = 1e-3
+    with torch.no_grad():
+        weight += h * direction
+    plus = float(eikonal())
+    with torch.no_grad():
+        weight -= 2 * h * direction
+    minus = float(eikonal())
+    with torch.no_grad():
+        weight += h * direction
+    fd = (plus - minus) / (2 * h)
+    exact = float((analytic * direction).sum())
+    assert abs(exact) > 1e-4
+    assert abs(fd - exact) < 2e-2 * abs(exact)
+
+
+def test_template_residual_avatar_round_trips_its_template(head):
+    config = AvatarConfig.tiny(geometry_template_residual=True)
+    shifted = head.v_template.float() * 1.03
+    trained = HeadAvatar(head, config, canonical_template=shifted)
+    probe = trained.center + torch.randn(200, 3, generator=torch.Generator().manual_seed(2)) * 0.05
+    before = trained.canonical_sdf(probe).detach()
+    loaded = HeadAvatar(head, config)  # built on the plain template, as before a checkpoint is read
+    assert float((loaded.canonical_sdf(probe).detach() - before).abs().max()) > 1e-3
+    loaded.load_state_dict(copy.deepcopy(trained.state_dict()))
+    assert torch.allclose(loaded.canonical_sdf(probe).detach(), before, atol=1e-6)
+    with pytest.raises(ValueError, match="canonical_template: expected shape"):
+        HeadAvatar(head, config, canonical_template=shifted[:10])
 
 
 # ---------------------------------------------------------------------------------------- marching

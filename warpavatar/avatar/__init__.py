@@ -12,7 +12,7 @@ from .deformer import ContactDeformer, FrameBatch, FrameState, blend_offsets, in
 from .losses import contact_loss, contact_regulariser, eikonal_loss, lbs_loss, mask_loss, rgb_loss
 from .marching import MarchResult, implicit_surface_points, march_rays, ray_sphere_interval
 from .model import LABEL_BACKGROUND, LABEL_FACE, LABEL_HAND, HandAvatar, HeadAvatar, RayBatch, gather_pixels, sample_rays
-from .networks import DeformationNetwork, GeometryNetwork, HandTextureNetwork, PositionalEncoding, RenderingNetwork
+from .networks import DeformationNetwork, GeometryNetwork, HandTextureNetwork, PositionalEncoding, RenderingNetwork, TemplateResidualGeometry
 from .fit_config import PARAM_SOURCES, PRIOR_KINDS, CONTACT_GAP, FitConfig
 from .frames import FrameData, resolve_params, build_models, frame_data_from_params, contact_site_mask, hand_in_head_frame, contact_gate, contact_centre, canonical_template
 from .prior_choice import fit_prior
@@ -35,6 +35,7 @@ __all__ = [
     "ContactDeformer",
     "PositionalEncoding",
     "GeometryNetwork",
+    "TemplateResidualGeometry",
     "DeformationNetwork",
     "RenderingNetwork",
     "HandTextureNetwork",

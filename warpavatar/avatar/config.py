@@ -45,6 +45,9 @@ class AvatarConfig:
     softplus_beta: float = 100.0  # sharpness of the softplus activations (IDR)
     init_radius: float | None = None  # radius [m] of the initial sphere; None: mean template radius
     bound_margin: float = 1.25  # normalisation radius = margin x the template's bounding radius
+    # the canonical SDF is the head-model template's signed distance plus a learned residual
+    # (networks.TemplateResidualGeometry), not a free MLP. Why: docs/fit.md, "Template residual"
+    geometry_template_residual: bool = False
 
     # ---- deformation network at the deformed point x_d, conditioned on (pose, expression)
     deformer_width: int = 128

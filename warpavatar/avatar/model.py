@@ -33,7 +33,7 @@ from . import losses as L
 from .config import AvatarConfig
 from .deformer import ContactDeformer, FrameBatch, FrameState, blend_offsets, blended_rotation, inverse_deform, prepare_frame_state
 from .marching import implicit_surface_points, march_rays, ray_sphere_interval
-from .networks import DeformationNetwork, GeometryNetwork, HandTextureNetwork, RenderingNetwork
+from .networks import DeformationNetwork, GeometryNetwork, HandTextureNetwork, RenderingNetwork, TemplateResidualGeometry
 
 __all__ = ["HeadAvatar", "HandAvatar", "RayBatch", "sample_rays", "LABEL_BACKGROUND", "LABEL_FACE", "LABEL_HAND"]
 
@@ -178,9 +178,14 @@ class HeadAvatar(nn.Module):
             (then the N-vs-basis term is off). Its first ``config.contact_components`` vectors
             are used.
         hand: a :class:`HandAvatar`, or None for sequences without a hand.
+        canonical_template: [V, 3] m, the canonical head the template-residual geometry starts
+            from (``config.geometry_template_residual``; e.g. the template with the fit's shape
+            blend, :func:`~warpavatar.avatar.frames.canonical_template`); None: the head model's
+            template. Unused otherwise.
     """
 
-    def __init__(self, head_model, config: AvatarConfig, *, prior=None, hand: HandAvatar | None = None):
+    def __init__(self, head_model, config: AvatarConfig, *, prior=None, hand: HandAvatar | None = None,
+                 canonical_template: torch.Tensor | None = None):
         super().__init__()
         self.config = config
         self.head_model = head_model
@@ -196,11 +201,21 @@ class HeadAvatar(nn.Module):
         self.expression_count = int(n_e)
         J = head_model.joint_count
         cond = 3 * J + n_e
-        self.geometry = GeometryNetwork(
-            width=config.geometry_width, depth=config.geometry_depth, skip=config.geometry_skip,
-            frequencies=config.geometry_frequencies, feature_dim=config.geometry_feature,
-            radius=self.init_radius / radius, beta=config.softplus_beta,
-        )  # fmt: skip
+        if config.geometry_template_residual:
+            canonical = template if canonical_template is None else canonical_template.float()
+            if canonical.shape != template.shape:
+                raise ValueError(f"canonical_template: expected shape {list(template.shape)}, got {list(canonical.shape)}")
+            self.geometry = TemplateResidualGeometry(
+                (canonical.to(center) - center) / radius, head_model.faces, width=config.geometry_width,
+                depth=config.geometry_depth, skip=config.geometry_skip, frequencies=config.geometry_frequencies,
+                feature_dim=config.geometry_feature, beta=config.softplus_beta,
+            )  # fmt: skip
+        else:
+            self.geometry = GeometryNetwork(
+                width=config.geometry_width, depth=config.geometry_depth, skip=config.geometry_skip,
+                frequencies=config.geometry_frequencies, feature_dim=config.geometry_feature,
+                radius=self.init_radius / radius, beta=config.softplus_beta,
+            )  # fmt: skip
         self.deformer = DeformationNetwork(
             condition_dim=cond, expression_count=n_e, pose_feature_count=(J - 1) * 9, joint_count=J,
             width=config.deformer_width, depth=config.deformer_depth, frequencies=config.deformer_frequencies,

@@ -2,7 +2,8 @@
 
 Every network works in *normalised* coordinates (metres divided by the head's normalisation
 radius, see :class:`~warpavatar.avatar.model.HeadAvatar`); the modules here know nothing about
-metres, cameras or head models.
+metres, cameras or head models (:class:`TemplateResidualGeometry` holds a triangle mesh, in
+normalised units, handed to it).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from torch import nn
 __all__ = [
     "PositionalEncoding",
     "GeometryNetwork",
+    "TemplateResidualGeometry",
     "DeformationNetwork",
     "RenderingNetwork",
     "HandTextureNetwork",
@@ -141,6 +143,69 @@ class GeometryNetwork(nn.Module):
             x = self.activation(layer(x))
         out = self.output(x)
         return out[..., 0], out[..., 1:]
+
+    def sdf(self, u: torch.Tensor) -> torch.Tensor:
+        return self.forward(u)[0]
+
+
+class TemplateResidualGeometry(nn.Module):
+    """Canonical SDF f(u) = T(u) + r(u): the signed distance T of a fixed template mesh plus a
+    learned residual r, and the residual network's feature vector.
+
+    Why: a free MLP warm-started on the template's SDF does not hold the template's detail (the
+    tiny preset's 4 octaves left bands at the hairline and brows and a cheek sunk by tenths of a
+    mm before the first step), so the fit starts below the template it was meant to refine. Here
+    the fit starts exactly on the template (r's SDF output starts at zero) and learns only what
+    the images and depth add to it.
+
+    ``template_vertices`` [V, 3] (normalised units) and ``faces`` [F, 3] (counter-clockwise seen
+    from outside) are buffers, saved with the weights. T is the Warp mesh SDF
+    (:func:`warpavatar.ops.mesh_sdf.mesh_sdf`, winding-number sign) and enters autograd
+    *linearised*: its value, and ∇T (the unit direction from the closest surface point) as a
+    constant, so ∇f = ∇T + ∇r is differentiable again (the eikonal term, the rendering normals)
+    without the curvature of T: the dropped term is d∇T/du = H_T, the template's curvature
+    (|H_T| ~ 1/R of its surface), which moves no parameter (T has none) and is missing only
+    where a normal is differentiated w.r.t. the point it sits at.
+    The residual network is a :class:`GeometryNetwork` (same sizes and skip layout).
+
+    ``forward(u [..., 3]) -> (sdf [...], feature [..., feature_dim])``.
+    """
+
+    def __init__(self, template_vertices: torch.Tensor, faces: torch.Tensor, *, width: int, depth: int,
+                 skip: tuple[int, ...] = (), frequencies: int = 6, feature_dim: int = 256, beta: float = 100.0):
+        super().__init__()
+        if template_vertices.ndim != 2 or template_vertices.shape[1] != 3:
+            raise ValueError(f"template_vertices: expected shape [V, 3], got {list(template_vertices.shape)}")
+        self.register_buffer("template_vertices", template_vertices.detach().float().clone())
+        self.register_buffer("template_faces", faces.detach().long().clone())
+        mean_radius = float(self.template_vertices.norm(dim=-1).mean())
+        self.residual = GeometryNetwork(width=width, depth=depth, skip=skip, frequencies=frequencies,
+                                        feature_dim=feature_dim, radius=mean_radius, beta=beta)
+        with torch.no_grad():  # r ≡ 0 at the start: f is the template's SDF
+            self.residual.output.weight[0].zero_()
+            self.residual.output.bias[0].zero_()
+        self.feature_dim = self.residual.feature_dim
+        self._meshes = None  # the template's BVH, built on first use on the buffers' device
+
+    def template_sdf(self, u: torch.Tensor) -> torch.Tensor:
+        """T(u) [...] (normalised units, negative inside), linearised for autograd (see the class)."""
+        from ..ops.mesh_sdf import MeshSequence, mesh_sdf
+
+        verts = self.template_vertices
+        if self._meshes is None or self._meshes.device != verts.device:
+            self._meshes = MeshSequence(verts, self.template_faces)
+        flat = u.reshape(-1, 3)
+        with torch.no_grad():
+            res = mesh_sdf(flat.detach().float(), verts, self.template_faces, meshes=self._meshes)
+        value = res.sdf.to(u.dtype)
+        if flat.requires_grad:
+            # value unchanged (the bracket is zero); gradient ∇T, constant under further differentiation
+            value = value + ((flat - flat.detach()) * res.normal.to(u.dtype)).sum(-1)
+        return value.reshape(u.shape[:-1])
+
+    def forward(self, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        r, feature = self.residual(u)
+        return self.template_sdf(u) + r, feature
 
     def sdf(self, u: torch.Tensor) -> torch.Tensor:
         return self.forward(u)[0]

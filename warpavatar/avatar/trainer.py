@@ -38,7 +38,7 @@ from ..interop import cpu_threads
 from ..progress import ProgressBar
 from ..viz import plot_loss_curve
 from .fit_config import FitConfig
-from .frames import FrameData, build_models, contact_gate
+from .frames import FrameData, build_models, canonical_template, contact_gate
 from .prior_choice import fit_prior
 from .provenance import check_model_belongs, check_resume, file_sha256
 from .render import normal_image, render_frame
@@ -92,7 +92,8 @@ def build_avatar(config: FitConfig, frame_count: int, head, hand_faces, hand_can
     prior, prior_info = fit_prior(config, head, data)
     torch.manual_seed(int(config.seed))
     hand = None if hand_faces is None else HandAvatar(hand_faces, hand_canonical, cfg)
-    avatar = HeadAvatar(head, cfg, prior=prior, hand=hand)
+    canonical = None if data is None or not cfg.geometry_template_residual else canonical_template(head, data, "cpu")
+    avatar = HeadAvatar(head, cfg, prior=prior, hand=hand, canonical_template=canonical)
     avatar.prior_info = prior_info
     if data is not None:
         gate = contact_gate(head, data, config.contact_gate)
@@ -189,7 +190,8 @@ class Trainer:
             # the warm starts are fits too: at torch's default thread count two fits sharing a 2-core
             # CPU took 322 s for 1000 geometry steps instead of 21 s
             with cpu_threads(config.cpu_threads, config.device):
-                if config.geometry_warmup > 0:
+                # a template-residual geometry starts on the template already: nothing to warm
+                if config.geometry_warmup > 0 and not self.avatar.config.geometry_template_residual:
                     self.geometry_warmup_info = warm_start_geometry(self.avatar, data, steps=config.geometry_warmup,
                                                                     samples=config.geometry_warmup_samples,
                                                                     jitter=config.geometry_warmup_jitter, seed=config.seed)
@@ -479,6 +481,7 @@ def load_run(run, *, device: str = "cpu", checkpoint=None, force: bool = False):
 
         known = {f.name for f in dataclasses.fields(AvatarConfig)} - {"latent_count"}
         fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in saved.items() if k in known}
+        fields.setdefault("geometry_template_residual", False)  # a run from before the template residual
         config = dataclasses.replace(config, avatar_overrides=fields)
     head = build_models(data.hand_side)[0]
     avatar = build_avatar(config, data.frame_count, head, data.hand_faces, data.hand_canonical, data=data)

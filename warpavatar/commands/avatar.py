@@ -30,6 +30,9 @@ def register(subparsers) -> None:
                    help="steps of the geometry warm start on the template's SDF (preset default: tiny 1000, full 0; 0: off)")
     p.add_argument("--main-lr-final", type=finite_float, default=None,
                    help="the main learning rate's cosine decay ends at this fraction of it (default 0.05; 1: constant)")
+    p.add_argument("--geometry", default=None, choices=["template-residual", "free"],
+                   help="the canonical SDF: the head-model template's signed distance plus a learned residual, or a free network "
+                   "warm-started on it (preset default: see docs/fit.md)")
     p.add_argument("--no-contact-gate", action="store_true",
                    help="let every frame deform (default: frames whose hand stays over 2 mm off the head get no contact deformation)")
     p.add_argument("--depth", default="none", choices=["none", "sensor", "estimate"],
@@ -150,7 +153,9 @@ def _cmd_fit(args: argparse.Namespace) -> None:
     if args.depth_weight is not None:
         if args.depth_weight < 0:
             raise UserError(f"--depth-weight: expected a number >= 0, got {args.depth_weight}")
-        overrides["avatar_overrides"] = {"depth_weight": float(args.depth_weight)}
+        overrides.setdefault("avatar_overrides", {})["depth_weight"] = float(args.depth_weight)
+    if args.geometry is not None:
+        overrides.setdefault("avatar_overrides", {})["geometry_template_residual"] = args.geometry == "template-residual"
     if args.anchor_weight is not None:
         if args.anchor_weight < 0:
             raise UserError(f"--anchor-weight: expected >= 0, got {args.anchor_weight}")
