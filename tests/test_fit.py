@@ -555,6 +555,46 @@ def test_geometry_warm_start_fits_the_template_sdf(seq_dir, tmp_path):
             assert torch.equal(a, b), name
 
 
+def test_template_residual_fit_starts_on_the_template_and_reloads(seq_dir, fitted, tmp_path):
+    """fit --geometry template-residual: no geometry warm start (nothing to warm), f = 0 on the
+    canonical template before the first step, the template travels with the run; a run saved
+    before the option (no key in fit_config.json's avatar) still loads as the free network."""
+    import shutil
+
+    from warpavatar.avatar import TemplateResidualGeometry
+    from warpavatar.avatar.trainer import Trainer, load_run
+    from warpavatar.avatar.frames import build_models, canonical_template, frame_data_from_params, resolve_params
+    from warpavatar.pipeline import fit_sequence
+
+    config = _config(geometry_warmup=300, iterations=3, checkpoint_every=3, image_every=3,
+                     avatar_overrides={**SMALL, "geometry_template_residual": True})
+    seq = load_sequence(seq_dir)
+    head, hand = build_models("right")
+    data = frame_data_from_params(seq, resolve_params(seq, "estimate"), head, hand)
+    canon = canonical_template(head, data, "cpu")
+    start = Trainer(data, config, tmp_path / "start", head=head)
+    assert start.geometry_warmup_info is None and isinstance(start.avatar.geometry, TemplateResidualGeometry)
+    with torch.no_grad():
+        assert float(start.avatar.canonical_sdf(canon).abs().max()) < 1e-7
+
+    trainer = fit_sequence(seq_dir, tmp_path / "run", config)
+    avatar, _, info = load_run(tmp_path / "run")
+    assert info["avatar"]["geometry_template_residual"] is True
+    assert torch.allclose(avatar.geometry.template_vertices, avatar.normalise(canon), atol=1e-6)
+    probe = canon[::40] + 0.004 * torch.randn(canon[::40].shape, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        assert torch.allclose(avatar.canonical_sdf(probe), trainer.avatar.canonical_sdf(probe), atol=1e-6)
+
+    old_run, _ = fitted
+    old = tmp_path / "old"
+    shutil.copytree(old_run, old)
+    record = json.loads((old / "fit_config.json").read_text())
+    record["avatar"].pop("geometry_template_residual", None)
+    (old / "fit_config.json").write_text(json.dumps(record))
+    avatar, _, _ = load_run(old)
+    assert not isinstance(avatar.geometry, TemplateResidualGeometry)
+
+
 def test_resume_skips_the_warm_starts_and_keeps_their_records(seq_dir, tmp_path, monkeypatch):
     import json
 

@@ -270,14 +270,18 @@ def _prior_note(rows: list[dict]) -> str:
 def run_fit_ablation(sequence_path, out, *, preset: str = "tiny", iterations: int | None = None, device: str = "cpu",
                      tracked=None, gt_params: bool = False, export_resolution: int | None = None, variants=None,
                      track_iterations: int | None = None, prior_kind: str | None = None, prior_path=None,
-                     prior_contact_kind: str | None = None, seeds=None, simulate: bool = True) -> dict:
+                     prior_contact_kind: str | None = None, seeds=None, simulate: bool = True, depth: str = "none",
+                     geometry: str | None = None) -> dict:
     """Fit, export and evaluate every variant of ``ABLATIONS`` on one sequence (same parameters:
     ``tracked``, else the tracker is run once into OUT/track unless ``gt_params``).
     ``prior_kind`` / ``prior_path`` / ``prior_contact_kind``: the FitConfig prior of every variant
     that uses one (None: the FitConfig defaults). ``seeds``: fit each variant once per seed
     (FitConfig.seed; default [0]) into OUT/<variant> (one seed) or OUT/<variant>_seed<S>; a row
     then holds the mean of its seeds' metrics, their standard deviation (``spread``) and each
-    seed's (``per_seed``). ``simulate``: the evaluation's PBD re-simulation (B_N vs PBD)."""
+    seed's (``per_seed``). ``simulate``: the evaluation's PBD re-simulation (B_N vs PBD).
+    ``depth``: every variant's FitConfig.depth (and, as in :func:`run_chain`, "sensor" tracks with
+    the metric maps too); ``geometry``: "template-residual" or "free" for every variant (None: the
+    preset's)."""
     from .avatar.evaluate import evaluate_run, headline
     from .avatar.export import export_run
     from .fileio import atomic_path, write_json
@@ -294,8 +298,8 @@ def run_fit_ablation(sequence_path, out, *, preset: str = "tiny", iterations: in
         from .tracking.outputs import track_sequence_to_folder
 
         if not (out / "track" / "tracked_params.json").exists():
-            track_sequence_to_folder(seq, out / "track", config=_config("full", track_iterations), device=device,
-                                     source=str(sequence_path), video=False)
+            cfg = _config("full", track_iterations, "sensor" if depth == "sensor" else "estimate")
+            track_sequence_to_folder(seq, out / "track", config=cfg, device=device, source=str(sequence_path), video=False)
         tracked = out / "track"
     rows = []
     names = variants or list(ABLATIONS)
@@ -306,7 +310,9 @@ def run_fit_ablation(sequence_path, out, *, preset: str = "tiny", iterations: in
         if name not in ABLATIONS:
             raise UserError(f"--variants: unknown {name!r}; choose from {', '.join(ABLATIONS)}")
     for name in names:
-        overrides = dict(ABLATIONS[name], device=device)
+        overrides = dict(ABLATIONS[name], device=device, depth=depth)
+        if geometry is not None:
+            overrides["avatar_overrides"] = {"geometry_template_residual": geometry == "template-residual"}
         if prior_kind is not None:
             overrides["prior_kind"] = prior_kind
         if prior_path is not None:
@@ -338,7 +344,7 @@ def run_fit_ablation(sequence_path, out, *, preset: str = "tiny", iterations: in
     pairs = paired_comparison(rows)
     result = {"format": "warpavatar.fit_ablation", "sequence": str(sequence_path), "preset": preset,
               "iterations": rows[0]["iterations"] if rows else None, "params": "ground_truth" if gt_params else "tracked",
-              "device": device, "seeds": seeds, "prior_kind": prior_kind, "prior_path": None if prior_path is None else str(prior_path),
+              "device": device, "seeds": seeds, "depth": depth, "geometry": geometry, "prior_kind": prior_kind, "prior_path": None if prior_path is None else str(prior_path),
               "load_average_start": load0, "load_average_end": _loadavg(),
               "seconds": time.perf_counter() - t_start, "rows": rows, "paired": pairs}
     write_json(out / "ablation.json", result)
@@ -346,7 +352,8 @@ def run_fit_ablation(sequence_path, out, *, preset: str = "tiny", iterations: in
         seeds_note = f"seed {seeds[0]}" if len(seeds) == 1 else f"mean ± standard deviation over seeds {', '.join(map(str, seeds))}"
         dirs = [r["variant"] if len(seeds) == 1 else f"{r['variant']}_seed{seeds[0]}" for r in rows]
         tmp.write_text(f"# Fit ablation on `{sequence_path}`\n\npreset {preset}, {result['iterations']} iterations, "
-                       f"parameters: {result['params']}, device {device}, {seeds_note}, prior {_prior_note(rows)}\n\n{table}\n\n"
+                       f"parameters: {result['params']}, device {device}, {seeds_note}, depth {depth}, "
+                       f"geometry {geometry or 'preset'}, prior {_prior_note(rows)}\n\n{table}\n\n"
                        + (f"Seed by seed against full (d = variant − full at the same seed; tie: |d| ≤ {PAIRED_TIE_MM} mm):\n\n"
                           f"{format_paired_comparison(pairs)}\n\n" if pairs else "")
                        + "Per-variant reports: " + ", ".join(f"[{r['variant']}]({d}/report.md)" for r, d in zip(rows, dirs)) + "\n")

@@ -99,6 +99,8 @@ def register(subparsers) -> None:
     p.add_argument("--seeds", nargs="+", type=int, default=None,
                    help="fit every variant once per seed; the table gives mean ± standard deviation (default: seed 0 only)")
     p.add_argument("--no-sim", action="store_true", help="skip the evaluation's PBD re-simulation of the learned deformation")
+    p.add_argument("--depth", default="none", choices=["none", "sensor", "estimate"], help="every variant's depth supervision (as fit --depth)")
+    p.add_argument("--geometry", default=None, choices=["template-residual", "free"], help="every variant's canonical SDF (as fit --geometry)")
     _prior_args(p)
     p.add_argument("--export-resolution", type=int, default=None, help="marching-cubes resolution")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch/Warp device")
@@ -268,7 +270,7 @@ def _cmd_ablation(args: argparse.Namespace) -> None:
     r = run_fit_ablation(args.sequence, args.out, preset=args.preset, iterations=args.iterations, device=args.device, tracked=args.tracked,
                          gt_params=args.gt_params, export_resolution=args.export_resolution, variants=args.variants,
                          prior_kind=args.prior_kind, prior_path=args.prior_path, prior_contact_kind=args.prior_contact_kind,
-                         seeds=args.seeds, simulate=not args.no_sim)
+                         seeds=args.seeds, simulate=not args.no_sim, depth=args.depth, geometry=args.geometry)
     from ..pipeline import _prior_note
 
     print(f"preset {r['preset']}, {r['iterations']} iterations, parameters {r['params']}, {r['seconds']:.0f} s, "
