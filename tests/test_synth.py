@@ -257,9 +257,9 @@ def test_sequence_json_separates_estimate_and_ground_truth(tmp_path, cli_sequenc
 
 
 def test_hard_subjects_carry_relief_beyond_the_shape_space():
-    """--difficulty hard: with the subject's own shape coefficients (ground-truth parameters) the
-    posed template stays >= 1.5 mm from the face (easy subjects: < 1 mm); everything else of the
-    seed (shape, wrinkles, skin tone, hand) is the easy subject's."""
+    """--difficulty hard (the default): with the subject's own shape coefficients (ground-truth
+    parameters) the posed template stays >= 1.5 mm from the face (easy subjects: < 1 mm);
+    everything else of the seed (shape, wrinkles, skin tone, hand) is the easy subject's."""
     from warpavatar.avatar.evaluate import face_region_mask
     from warpavatar.data.subject import make_subject
     from warpavatar.ops.metrics import mesh_metrics
@@ -274,8 +274,12 @@ def test_hard_subjects_carry_relief_beyond_the_shape_space():
             m = mesh_metrics(template.float(), s.base_head.faces.long(), gt.float(), s.head.faces.long(), samples=20000,
                              region_gt=face_region_mask(s.base_head, s.base_head.vertex_count), generator=torch.Generator().manual_seed(0))
             cds[difficulty] = m["chamfer_mm"]
-        easy, hard = make_subject(seed), make_subject(seed, difficulty="hard")
+        easy, hard = make_subject(seed, difficulty="easy"), make_subject(seed)
         assert cds["hard"] >= 1.5 and cds["easy"] < 1.0, (seed, cds)
-        assert torch.equal(easy.shape, hard.shape) and torch.equal(easy.hand_colors, hard.hand_colors) and hard.difficulty == "hard"
+        assert torch.equal(easy.shape, hard.shape) and torch.equal(easy.hand_colors, hard.hand_colors)
+        assert hard.difficulty == "hard" and easy.difficulty == "easy"  # hard is the default (synth, the demo)
+    from warpavatar.pipeline import DEMO
+
+    assert DEMO["difficulty"] == "hard" and DEMO["subject"] in (0, 1, 2)
     with pytest.raises(ValueError, match="difficulty"):
         make_subject(0, difficulty="medium")

@@ -34,7 +34,7 @@ ABLATIONS = {
     "no_contact_net": {"contact_net": False},
 }
 
-DEMO = {"subject": 0, "sequence": "index_cheek", "frames": 4, "resolution": 64, "seed": 0}
+DEMO = {"subject": 0, "difficulty": "hard", "sequence": "index_cheek", "frames": 4, "resolution": 64, "seed": 0}
 
 
 def _load_sequence(path):
@@ -164,7 +164,7 @@ def synthetic_demo(out, *, preset: str = "tiny", iterations: int | None = None, 
     t0 = time.perf_counter()
     load0 = _loadavg()
     if not (seq_dir / "sequence.json").exists():
-        seq = generate_sequence(make_subject(DEMO["subject"]), DEMO["sequence"], frames=frames or DEMO["frames"],
+        seq = generate_sequence(make_subject(DEMO["subject"], difficulty=DEMO["difficulty"]), DEMO["sequence"], frames=frames or DEMO["frames"],
                                 resolution=resolution or DEMO["resolution"], seed=DEMO["seed"], device=device)
         save_sequence(seq, seq_dir, overwrite=False)
     synth_s = time.perf_counter() - t0

@@ -210,5 +210,10 @@ class AvatarConfig:
             # surface at one of three seeds); 1 mm left none inside the learned surface (0.16 mm on
             # the mesh at one seed) and lowered the contact CD (docs/fit.md, "Contact margin")
             contact_margin=0.001,
+            # the free 4x64 network warm-started on the template missed it by 0.8 mm (mean at its
+            # vertices, 1-2 mm at cheeks, nose and ears) before the first step; with the template
+            # residual the fitted face CD fell to 0.15-0.27 x the posed template's on hard subjects
+            # (docs/fit.md, "Template residual")
+            geometry_template_residual=True,
         )
         return replace(base, **overrides)

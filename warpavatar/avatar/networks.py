@@ -17,6 +17,7 @@ __all__ = [
     "PositionalEncoding",
     "GeometryNetwork",
     "TemplateResidualGeometry",
+    "is_closed_surface",
     "DeformationNetwork",
     "RenderingNetwork",
     "HandTextureNetwork",
@@ -148,6 +149,20 @@ class GeometryNetwork(nn.Module):
         return self.forward(u)[0]
 
 
+def is_closed_surface(faces: torch.Tensor) -> bool:
+    """Whether triangles [F, 3] form a closed, consistently oriented surface: every directed edge
+    (a, b) occurs exactly once and its reverse (b, a) exactly once (no boundary, no flipped face)."""
+    f = faces.long().reshape(-1, 3)
+    a = torch.cat([f[:, 0], f[:, 1], f[:, 2]])
+    b = torch.cat([f[:, 1], f[:, 2], f[:, 0]])
+    n = int(f.max()) + 1 if f.numel() else 1
+    key, reverse = a * n + b, b * n + a
+    unique = torch.unique(key)
+    if len(unique) != len(key):  # a directed edge twice: a flipped neighbour or a non-manifold edge
+        return False
+    return bool(torch.isin(reverse, unique).all())
+
+
 class TemplateResidualGeometry(nn.Module):
     """Canonical SDF f(u) = T(u) + r(u): the signed distance T of a fixed template mesh plus a
     learned residual r, and the residual network's feature vector.
@@ -160,7 +175,9 @@ class TemplateResidualGeometry(nn.Module):
 
     ``template_vertices`` [V, 3] (normalised units) and ``faces`` [F, 3] (counter-clockwise seen
     from outside) are buffers, saved with the weights. T is the Warp mesh SDF
-    (:func:`warpavatar.ops.mesh_sdf.mesh_sdf`, winding-number sign) and enters autograd
+    (:func:`warpavatar.ops.mesh_sdf.mesh_sdf`; its sign from the angle-weighted pseudo-normal when
+    the template is closed and consistently wound, else from the winding number, which cost 4x
+    as much per point near the surface on one CPU core) and enters autograd
     *linearised*: its value, and ∇T (the unit direction from the closest surface point) as a
     constant, so ∇f = ∇T + ∇r is differentiable again (the eikonal term, the rendering normals)
     without the curvature of T: the dropped term is d∇T/du = H_T, the template's curvature
@@ -185,6 +202,7 @@ class TemplateResidualGeometry(nn.Module):
             self.residual.output.weight[0].zero_()
             self.residual.output.bias[0].zero_()
         self.feature_dim = self.residual.feature_dim
+        self.sign = "normal" if is_closed_surface(self.template_faces) else "winding"
         self._meshes = None  # the template's BVH, built on first use on the buffers' device
 
     def template_sdf(self, u: torch.Tensor) -> torch.Tensor:
@@ -196,7 +214,7 @@ class TemplateResidualGeometry(nn.Module):
             self._meshes = MeshSequence(verts, self.template_faces)
         flat = u.reshape(-1, 3)
         with torch.no_grad():
-            res = mesh_sdf(flat.detach().float(), verts, self.template_faces, meshes=self._meshes)
+            res = mesh_sdf(flat.detach().float(), verts, self.template_faces, meshes=self._meshes, sign=self.sign)
         value = res.sdf.to(u.dtype)
         if flat.requires_grad:
             # value unchanged (the bracket is zero); gradient ∇T, constant under further differentiation

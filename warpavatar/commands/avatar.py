@@ -27,12 +27,13 @@ def register(subparsers) -> None:
     p.add_argument("--anchor-weight", type=finite_float, default=None,
                    help="template anchor weight (preset default: tiny 5, full 1; 0: off, the paper's losses only)")
     p.add_argument("--geometry-warmup", type=int, default=None,
-                   help="steps of the geometry warm start on the template's SDF (preset default: tiny 1000, full 0; 0: off)")
+                   help="steps of the geometry warm start on the template's SDF, for --geometry free (preset default: tiny 1000, "
+                   "full 0; 0: off)")
     p.add_argument("--main-lr-final", type=finite_float, default=None,
                    help="the main learning rate's cosine decay ends at this fraction of it (default 0.05; 1: constant)")
     p.add_argument("--geometry", default=None, choices=["template-residual", "free"],
                    help="the canonical SDF: the head-model template's signed distance plus a learned residual, or a free network "
-                   "warm-started on it (preset default: see docs/fit.md)")
+                   "warm-started on it (preset default: tiny template-residual, full free)")
     p.add_argument("--no-contact-gate", action="store_true",
                    help="let every frame deform (default: frames whose hand stays over 2 mm off the head get no contact deformation)")
     p.add_argument("--depth", default="none", choices=["none", "sensor", "estimate"],

@@ -16,9 +16,10 @@ def register(subparsers) -> None:
     )
     p.add_argument("--out", required=True, help="output sequence folder (must not exist unless --overwrite)")
     p.add_argument("--subject", type=int, default=0, help="subject seed (identity, texture, hand shape); default 0")
-    p.add_argument("--difficulty", default="easy", choices=["easy", "hard"],
-                   help="hard: add person-specific relief the head model's shape space cannot express (brow ridge, cheekbones, "
-                   "jaw line, ...; the posed template then scores a face CD of 1.5-2.1 mm instead of 0.2-0.6; docs/sequence_format.md)")
+    p.add_argument("--difficulty", default="hard", choices=["easy", "hard"],
+                   help="hard (default): person-specific relief the head model's shape space cannot express (brow ridge, "
+                   "cheekbones, jaw line, ...; the posed template scores a face CD of 1.5-2.1 mm); easy: without it (0.2-0.6 mm; "
+                   "docs/sequence_format.md)")
     p.add_argument("--sequence", default="index_cheek", help=f"interaction type: {', '.join(SEQUENCE_CHOICES)} (default index_cheek)")
     p.add_argument("--frames", type=int, default=8, help="number of frames, >= 3 (default 8)")
     p.add_argument("--resolution", type=int, default=256, help="image side in pixels (default 256)")

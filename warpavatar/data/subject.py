@@ -196,16 +196,17 @@ def _person_heights(p, rng):
     return h
 
 
-def make_subject(seed: int, *, hand_side: str = "right", shape_scale: float = 0.7, difficulty: str = "easy") -> Subject:
+def make_subject(seed: int, *, hand_side: str = "right", shape_scale: float = 0.7, difficulty: str = "hard") -> Subject:
     """A synthetic person, deterministic in ``seed``.
 
     Args:
         seed: identity seed (any int).
         hand_side: "right" or "left", the touching hand.
         shape_scale: standard deviation of the head shape coefficients (unit-variance basis).
-        difficulty: "easy" (wrinkles, nose and ears, hair: the posed template with ground-truth
-            parameters scores a face CD of ~0.4 mm) or "hard" (that plus :func:`_person_heights`,
-            the large person-specific relief the shape space cannot express; measured CD in docs/).
+        difficulty: "hard" (the default: :func:`_person_heights`, the person-scale relief the
+            shape space cannot express, on top of the easy detail; the posed template with
+            ground-truth parameters scores a face CD of 1.5-2.1 mm) or "easy" (wrinkles, nose and
+            ears, hair only: ~0.4 mm; the benchmark before 2026-12-22). Measured CDs in docs/.
 
     Returns:
         a :class:`Subject` (CPU tensors, float32 models).
