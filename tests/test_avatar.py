@@ -154,10 +154,10 @@ def test_template_residual_eikonal_gradient_matches_finite_differences(head):
     h = 1e-3
     with torch.no_grad():
         weight += h * direction
-    plus = float(eikonal())
+    plus = float(eikonal().detach())
     with torch.no_grad():
         weight -= 2 * h * direction
-    minus = float(eikonal())
+    minus = float(eikonal().detach())
     with torch.no_grad():
         weight += h * direction
     fd = (plus - minus) / (2 * h)
