@@ -16,6 +16,11 @@ Rows:
   device synchronisation on both sides (so their sum is a little above the plain step). The
   reference column is the same phase of the old step.
 
+* ``tiny_step:template_residual``: median wall time of a step of the tiny preset (its 256
+  rays, the CPU fit's size) with the template-residual geometry (the preset's default); the
+  reference is the same step with the free geometry network (``--geometry free``), two trainers
+  on the same frames, timed alternately.
+
 Also printed to stderr: the loss of one old and one new step from the same trainer state
 (they must agree to float rounding).
 """
@@ -130,7 +135,7 @@ def _phases(trainer, device: str) -> dict:
 # ---- the cases ---------------------------------------------------------------------------------
 
 
-def _trainer(device: str, rays: int, resolution: int):
+def _trainer(device: str, rays: int | None, resolution: int, *, preset: str = "full", overrides: dict | None = None):
     from ..data.subject import make_subject
     from ..data.synth import generate_sequence
     from ..avatar.fit_config import FitConfig
@@ -141,8 +146,12 @@ def _trainer(device: str, rays: int, resolution: int):
     seq = generate_sequence(make_subject(0), "index_cheek", frames=3, resolution=resolution, seed=0)
     head, hand = build_models("right")
     data = frame_data_from_params(seq, resolve_params(seq, "ground_truth"), head, hand)
-    cfg = FitConfig.full(device=device, cpu_threads=None, progress=False, checkpoint_every=0, image_every=0,
-                         avatar_overrides={"rays_per_frame": int(rays)})  # fmt: skip
+    avatar = dict(overrides or {})
+    if rays is not None:
+        avatar["rays_per_frame"] = int(rays)
+    # no warm starts: they only set weights, and a step costs the same from any weights
+    cfg = FitConfig.preset_named(preset, device=device, cpu_threads=None, progress=False, checkpoint_every=0, image_every=0,
+                                 geometry_warmup=0, prior_warmup=0, avatar_overrides=avatar)  # fmt: skip
     return Trainer(data, cfg, tempfile.mkdtemp(prefix="warpavatar_bench_fit_"), head=head)
 
 
@@ -215,4 +224,21 @@ def _cases(device: str, quick: bool, cuda: bool) -> list[BenchRow]:
     new = _phases(trainer, device)
     for phase in PHASES:
         rows.append(BenchRow(f"fit_step:{phase}", size, rays, max(new[phase], 1e-9), "same phase before", max(old[phase], 1e-9)))
+    rows.append(_tiny_geometry_row(device, resolution, repeats))
     return rows
+
+
+def _tiny_geometry_row(device: str, resolution: int, repeats: int) -> BenchRow:
+    """The tiny preset's step with the template-residual geometry against the free network."""
+    residual = _trainer(device, None, resolution, preset="tiny", overrides={"geometry_template_residual": True})
+    free = _trainer(device, None, resolution, preset="tiny", overrides={"geometry_template_residual": False})
+    for trainer in (residual, free):  # warm-up: Warp module loads, BVHs
+        trainer.step()
+    t_residual, t_free = [], []
+    for _ in range(3 * repeats):  # the tiny step is short: more samples for a stable median
+        t_residual.append(_timed_step(residual, device))
+        t_free.append(_timed_step(free, device))
+    rays = residual.avatar.config.rays_per_frame
+    size = f"R={rays} S={residual.avatar.config.march_steps} {resolution}px tiny"
+    return BenchRow("tiny_step:template_residual", size, rays, sorted(t_residual)[len(t_residual) // 2],
+                    "free geometry network (--geometry free)", sorted(t_free)[len(t_free) // 2])
