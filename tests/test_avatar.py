@@ -466,7 +466,8 @@ def test_contact_samples_find_a_small_penetration(head):
     was 0 on most steps while L_reg shrank B_N on every step (B_N stayed ~0 in fits)."""
     torch.manual_seed(0)
     # the paper's loss (no clearance): the regression is about which samples see the penetration
-    cfg = AvatarConfig.tiny(contact_samples=64, contact_margin=0.0)
+    # the free geometry's initial sphere: _fingertip_hand's scene is built around it
+    cfg = AvatarConfig.tiny(contact_samples=64, contact_margin=0.0, geometry_template_residual=False)
     av = HeadAvatar(head, cfg)
     verts, faces = _fingertip_hand(av, _frame(head, _camera(), image=False))
     av.hand = HandAvatar(faces, verts, cfg)
@@ -509,7 +510,8 @@ def test_contact_margin_adds_at_most_the_clearance(head):
     relu(m - f) - relu(-f) lies in [0, m], so L(m) - L(0) does too (normalised units); it is
     strictly positive where the hand's surface comes within m of the face."""
     torch.manual_seed(0)
-    cfg = AvatarConfig.tiny(contact_samples=64, contact_margin=0.0)
+    # the free geometry's initial sphere: _fingertip_hand's scene is built around it
+    cfg = AvatarConfig.tiny(contact_samples=64, contact_margin=0.0, geometry_template_residual=False)
     av = HeadAvatar(head, cfg)
     verts, faces = _fingertip_hand(av, _frame(head, _camera(), image=False))
     av.hand = HandAvatar(faces, verts, cfg)
@@ -543,7 +545,7 @@ def test_contact_attachment_is_the_depth_of_the_pressed_patch(head):
     for a hand off the face; only the contact deformer gets gradients, and a few contact steps
     on L_contact + L_attach lower both."""
     torch.manual_seed(0)
-    cfg = AvatarConfig.tiny(contact_samples=64, attach_weight=100.0)
+    cfg = AvatarConfig.tiny(contact_samples=64, attach_weight=100.0, geometry_template_residual=False)  # the initial sphere, as above
     av = HeadAvatar(head, cfg)
     torch.nn.init.zeros_(av.contact.coefficient_net[-1].weight)  # B_N = 0
     torch.nn.init.zeros_(av.contact.coefficient_net[-1].bias)

@@ -21,6 +21,7 @@ import torch
 from warpavatar.data.sequence import load_sequence, save_sequence
 
 SMALL = {"rays_per_frame": 64, "lbs_samples": 64, "contact_samples": 64, "eikonal_samples": 64, "march_steps": 16}
+FREE = {**SMALL, "geometry_template_residual": False}  # the free geometry network: the one the geometry warm start fits
 
 
 @pytest.fixture(scope="module")
@@ -534,9 +535,9 @@ def test_geometry_warm_start_fits_the_template_sdf(seq_dir, tmp_path):
         with torch.no_grad():
             return 1000.0 * float(avatar.geometry.sdf(avatar.normalise(canon)).abs().mean()) * float(avatar.norm_radius)
 
-    cold = Trainer(data, _config(), tmp_path / "cold", head=head)
+    cold = Trainer(data, _config(avatar_overrides=FREE), tmp_path / "cold", head=head)
     assert cold.geometry_warmup_info is None
-    warm = Trainer(data, _config(geometry_warmup=300), tmp_path / "warm", head=head)
+    warm = Trainer(data, _config(geometry_warmup=300, avatar_overrides=FREE), tmp_path / "warm", head=head)
     info = warm.geometry_warmup_info
     assert info["steps"] == 300 and info["template_abs_sdf_mm"] == pytest.approx(abs_sdf_mm(warm.avatar), rel=1e-5)
     assert info["template_abs_sdf_mm"] < 0.25 * abs_sdf_mm(cold.avatar)
@@ -555,12 +556,10 @@ def test_geometry_warm_start_fits_the_template_sdf(seq_dir, tmp_path):
             assert torch.equal(a, b), name
 
 
-def test_template_residual_fit_starts_on_the_template_and_reloads(seq_dir, fitted, tmp_path):
+def test_template_residual_fit_starts_on_the_template_and_reloads(seq_dir, tmp_path):
     """fit --geometry template-residual: no geometry warm start (nothing to warm), f = 0 on the
     canonical template before the first step, the template travels with the run; a run saved
     before the option (no key in fit_config.json's avatar) still loads as the free network."""
-    import shutil
-
     from warpavatar.avatar import TemplateResidualGeometry
     from warpavatar.avatar.trainer import Trainer, load_run
     from warpavatar.avatar.frames import build_models, canonical_template, frame_data_from_params, resolve_params
@@ -585,9 +584,8 @@ def test_template_residual_fit_starts_on_the_template_and_reloads(seq_dir, fitte
     with torch.no_grad():
         assert torch.allclose(avatar.canonical_sdf(probe), trainer.avatar.canonical_sdf(probe), atol=1e-6)
 
-    old_run, _ = fitted
     old = tmp_path / "old"
-    shutil.copytree(old_run, old)
+    fit_sequence(seq_dir, old, _config(iterations=1, checkpoint_every=1, image_every=1, avatar_overrides=FREE))
     record = json.loads((old / "fit_config.json").read_text())
     record["avatar"].pop("geometry_template_residual", None)
     (old / "fit_config.json").write_text(json.dumps(record))
@@ -602,7 +600,7 @@ def test_resume_skips_the_warm_starts_and_keeps_their_records(seq_dir, tmp_path,
     from warpavatar.avatar.frames import build_models, frame_data_from_params, resolve_params
     from warpavatar.pipeline import fit_sequence
 
-    cfg = _config(geometry_warmup=20, prior_warmup=10, prior_warmup_samples=64)
+    cfg = _config(geometry_warmup=20, prior_warmup=10, prior_warmup_samples=64, avatar_overrides=FREE)
     seq = load_sequence(seq_dir)
     head, hand = build_models("right")
     data = frame_data_from_params(seq, resolve_params(seq, "estimate"), head, hand)

@@ -186,7 +186,10 @@ def test_export_writes_a_rig_that_reproduces_every_frame(fitted_run, tmp_path):
     from warpavatar.avatar.rig import pose_rig
     from warpavatar.avatar.rig_files import read_glb
 
-    proc = cli_in_process(["export", str(fitted_run), "--resolution", "48", "--no-video", "--format", "glb", "--format", "usdz"], tmp_path)
+    # 64 cells: the template-residual surface keeps the template's sharp features (ears, nose), where
+    # the marching-cubes meshes of the canonical and of the deformed SDF differ by up to about half a
+    # cell (max 2.4 mm at 48 cells, 1.3 at 64, 0.8 at 96 on this run; the mean 0.2 / 0.1 / 0.05 mm)
+    proc = cli_in_process(["export", str(fitted_run), "--resolution", "64", "--no-video", "--format", "glb", "--format", "usdz"], tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
     ex = fitted_run / "export"
     summary = json.loads((ex / "rig" / "rig.json").read_text())
