@@ -212,8 +212,8 @@ class AvatarConfig:
             contact_margin=0.001,
             # the free 4x64 network warm-started on the template missed it by 0.8 mm (mean at its
             # vertices, 1-2 mm at cheeks, nose and ears) before the first step; with the template
-            # residual the fitted face CD fell to 0.15-0.27 x the posed template's on hard subjects
-            # (docs/fit.md, "Template residual")
+            # residual the fitted face CD is 0.11-0.33 x the posed template's on 15 hard sequences
+            # (free: 0.19-0.39 x; docs/fit.md, "Template residual")
             geometry_template_residual=True,
         )
         return replace(base, **overrides)

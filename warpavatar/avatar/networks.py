@@ -168,8 +168,9 @@ class TemplateResidualGeometry(nn.Module):
     learned residual r, and the residual network's feature vector.
 
     Why: a free MLP warm-started on the template's SDF does not hold the template's detail (the
-    tiny preset's 4 octaves left bands at the hairline and brows and a cheek sunk by tenths of a
-    mm before the first step), so the fit starts below the template it was meant to refine. Here
+    tiny preset's 4 × 64 network with 4 octaves missed it by 0.8 mm on average and 1-2 mm on the
+    cheeks, nose and ears before the first step), so the fit starts off the template it was meant
+    to refine. Here
     the fit starts exactly on the template (r's SDF output starts at zero) and learns only what
     the images and depth add to it.
 
