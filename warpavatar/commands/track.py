@@ -24,6 +24,7 @@ def register(subparsers) -> None:
     p.add_argument("--frames", type=int, default=6, help="frames per generated sequence")
     p.add_argument("--resolution", type=int, default=96, help="image side of generated sequences [px]")
     p.add_argument("--subjects", type=int, nargs="*", default=[1, 2], help="subject seeds of generated sequences")
+    p.add_argument("--difficulty", default="hard", choices=["easy", "hard"], help="relief of the generated subjects (as synth --difficulty)")
     p.add_argument("--types", nargs="*", default=["index_cheek", "palm_cheek", "chin_rest", "jaw_slide"], help="interaction types of generated sequences")
     p.add_argument("--iterations", type=int, default=None, help="total iterations per run (split 1:2 between the stages)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch/Warp device")
@@ -65,5 +66,6 @@ def _cmd_ablation(args: argparse.Namespace) -> None:
     if args.iterations is not None:
         config_overrides = {"iterations_stage1": args.iterations // 3, "iterations_stage2": args.iterations - args.iterations // 3}
     table = run_ablation(out=args.out, sequences=args.sequences, frames=args.frames, resolution=args.resolution,
-                         subjects=args.subjects, types=args.types, device=args.device, config_overrides=config_overrides)
+                         subjects=args.subjects, types=args.types, device=args.device, config_overrides=config_overrides,
+                         difficulty=args.difficulty)
     print(table)

@@ -14,7 +14,7 @@ from .outputs import _models
 __all__ = ["format_table", "run_ablation"]
 
 
-def _generate_set(folder: pathlib.Path, types, subjects, frames, resolution, device):
+def _generate_set(folder: pathlib.Path, types, subjects, frames, resolution, device, difficulty="hard"):
     """The small benchmark set, generated in memory (and saved under ``folder`` for inspection)."""
     from ..data.sequence import save_sequence
     from ..data.subject import make_subject
@@ -22,7 +22,7 @@ def _generate_set(folder: pathlib.Path, types, subjects, frames, resolution, dev
 
     seqs = []
     for s in subjects:
-        subject = make_subject(int(s))
+        subject = make_subject(int(s), difficulty=difficulty)
         for kind in types:
             seq = generate_sequence(subject, kind, frames=frames, resolution=resolution, seed=0, device=device)
             name = f"{kind}_s{s}"
@@ -66,10 +66,11 @@ def _pool(summaries: list[dict], per_frame: list[dict]) -> dict:
 
 
 def run_ablation(*, out, sequences=None, frames=6, resolution=96, subjects=(1, 2), types=("index_cheek", "palm_cheek", "chin_rest", "jaw_slide"),
-                 device="cpu", config_overrides=None) -> str:
+                 device="cpu", config_overrides=None, difficulty="hard") -> str:
     """Run the ablation ladder (initial, landmarks only, + smoothness, + contact, + depth order, full)
     on each sequence; write ``table.md`` and ``table.json`` into ``out``; return the Markdown table.
-    Medians are over all frames of all sequences; contact P/R pooled over all (frame, fingertip)."""
+    Medians are over all frames of all sequences; contact P/R pooled over all (frame, fingertip).
+    ``difficulty``: the generated subjects' (:func:`warpavatar.data.subject.make_subject`)."""
     from ..data.sequence import load_sequence
     from ..fileio import write_json
     from .tracker import ABLATION, HandFaceTracker, config_preset, evaluate_params, initial_params
@@ -80,7 +81,7 @@ def run_ablation(*, out, sequences=None, frames=6, resolution=96, subjects=(1, 2
     if sequences:
         seqs = [(pathlib.Path(p).name, load_sequence(p)) for p in sequences]
     else:
-        seqs = _generate_set(out / "sequences", types, subjects, frames, resolution, device)
+        seqs = _generate_set(out / "sequences", types, subjects, frames, resolution, device, difficulty)
     for name, seq in seqs:
         if seq.ground_truth is None:
             raise UserError(f"{name}: the ablation needs sequences with ground truth (synthetic)")
@@ -108,6 +109,7 @@ def run_ablation(*, out, sequences=None, frames=6, resolution=96, subjects=(1, 2
     rows = [{"method": k, **_pool(*v)} for k, v in per_method.items()]
     table = format_table(rows)
     setup = {"sequences": [n for n, _ in seqs], "frames": [s.frame_count for _, s in seqs], "resolution": [s.width for _, s in seqs],
+             "subject_difficulty": None if sequences else difficulty,  # given folders carry theirs in sequence.json
              "config": config_preset("full", **overrides).to_dict(), "device": device, "wall_s": time.perf_counter() - t0}
     (out / "table.md").write_text(table)
     write_json(out / "table.json", {"rows": rows, "per_sequence": per_seq, "setup": setup})
