@@ -122,18 +122,10 @@ def test_template_residual_geometry_starts_on_the_template_sdf(head):
         assert float(net.sdf(net.template_vertices).abs().max()) < 1e-6
 
 
-def test_closed_surface_check_agrees_with_trimesh(head):
-    from warpavatar.avatar.networks import is_closed_surface
+def test_template_residual_uses_the_pseudo_normal_sign_on_a_closed_template(head):
+    from warpavatar.ops.mesh_sdf import is_closed_surface
 
-    faces = head.faces.long()
-    flipped = faces.clone()
-    flipped[7] = flipped[7].flip(0)
-    sphere = trimesh.creation.icosphere(subdivisions=1)
-    for f, verts in ((faces, head.v_template), (faces[1:], head.v_template), (flipped, head.v_template),
-                     (torch.as_tensor(sphere.faces), torch.as_tensor(sphere.vertices))):
-        mesh = trimesh.Trimesh(verts.numpy(), f.numpy(), process=False)
-        assert is_closed_surface(f) == (mesh.is_watertight and mesh.is_winding_consistent)
-    assert is_closed_surface(faces) and _residual_geometry(head).sign == "normal"
+    assert is_closed_surface(head.faces) and _residual_geometry(head).sign == "normal"
 
 
 def test_template_residual_eikonal_gradient_matches_finite_differences(head):

@@ -11,7 +11,7 @@ import pytest
 import torch
 import trimesh
 
-from warpavatar.ops.mesh_sdf import MeshSequence, mesh_occupancy, mesh_sdf
+from warpavatar.ops.mesh_sdf import MeshSequence, is_closed_surface, mesh_occupancy, mesh_sdf
 
 
 # ---------------------------------------------------------------- references and helpers
@@ -420,3 +420,19 @@ def test_points_beyond_max_distance_are_far_outside_with_zero_gradient(device):
     torch.testing.assert_close(points.grad, torch.tensor([[0.0, 0, 0], [1.0, 0, 0], [0.0, 0, 0]], device=device))
     # the middle point's closest point is (0.1, 0, 0) on the +x face: the face's vertices move it
     assert vertices.grad[:, 0].sum().item() == pytest.approx(-1.0, abs=1e-5)
+
+
+def test_closed_surface_check_agrees_with_trimesh():
+    from warpavatar.models.procedural_head import build_procedural_head
+
+    head = build_procedural_head()
+    faces = head.faces.long()
+    flipped = faces.clone()
+    flipped[7] = flipped[7].flip(0)
+    sphere = trimesh.creation.icosphere(subdivisions=1)
+    for f, verts in ((faces, head.v_template), (faces[1:], head.v_template), (flipped, head.v_template),
+                     (torch.as_tensor(sphere.faces), torch.as_tensor(sphere.vertices))):
+        mesh = trimesh.Trimesh(verts.numpy(), f.numpy(), process=False)
+        assert is_closed_surface(f) == (mesh.is_watertight and mesh.is_winding_consistent)
+        assert is_closed_surface(f.numpy()) == is_closed_surface(f)  # arrays too
+    assert is_closed_surface(faces)

@@ -15,7 +15,8 @@ import warp as wp
 
 from warpavatar.prior import scenarios
 from warpavatar.models.procedural_hand import build_procedural_hand
-from warpavatar.ops.mesh_sdf import MeshSequence
+import warpavatar.ops.mesh_sdf as mesh_sdf_module
+from warpavatar.ops.mesh_sdf import MeshSequence, is_closed_surface
 from warpavatar.prior.scenarios import SCENARIO_KINDS, offset_for_depth, offsets_for_depth, sample_scenario, scenario_hand_frames, scenario_hand_frames_many
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
@@ -76,7 +77,7 @@ def test_batched_equals_single_and_reaches_the_depths(sphere, hand, events):
 def test_closed_surface_shortcuts_equal_the_dense_search(sphere, hand, events, monkeypatch):
     few = events[::3]  # two of every kind
     fast = scenario_hand_frames_many(few, sphere, hand)
-    monkeypatch.setattr(scenarios, "_is_closed_surface", lambda faces: False)
+    monkeypatch.setattr(mesh_sdf_module, "is_closed_surface", lambda faces: False)
     dense = scenario_hand_frames_many(few, sphere, hand)
     for a, b in zip(fast, dense):
         assert np.abs(a - b).max() < 1e-6
@@ -84,11 +85,11 @@ def test_closed_surface_shortcuts_equal_the_dense_search(sphere, hand, events, m
 
 def test_is_closed_surface(sphere):
     f = sphere.faces
-    assert scenarios._is_closed_surface(f)
-    assert not scenarios._is_closed_surface(f[1:])  # a hole
+    assert is_closed_surface(f)
+    assert not is_closed_surface(f[1:])  # a hole
     flipped = f.copy()
     flipped[0] = flipped[0, ::-1]
-    assert not scenarios._is_closed_surface(flipped)  # inconsistent orientation
+    assert not is_closed_surface(flipped)  # inconsistent orientation
 
 
 def test_unplaceable_event_names_the_event_and_depth(sphere, hand, events):

@@ -17,7 +17,6 @@ __all__ = [
     "PositionalEncoding",
     "GeometryNetwork",
     "TemplateResidualGeometry",
-    "is_closed_surface",
     "DeformationNetwork",
     "RenderingNetwork",
     "HandTextureNetwork",
@@ -149,20 +148,6 @@ class GeometryNetwork(nn.Module):
         return self.forward(u)[0]
 
 
-def is_closed_surface(faces: torch.Tensor) -> bool:
-    """Whether triangles [F, 3] form a closed, consistently oriented surface: every directed edge
-    (a, b) occurs exactly once and its reverse (b, a) exactly once (no boundary, no flipped face)."""
-    f = faces.long().reshape(-1, 3)
-    a = torch.cat([f[:, 0], f[:, 1], f[:, 2]])
-    b = torch.cat([f[:, 1], f[:, 2], f[:, 0]])
-    n = int(f.max()) + 1 if f.numel() else 1
-    key, reverse = a * n + b, b * n + a
-    unique = torch.unique(key)
-    if len(unique) != len(key):  # a directed edge twice: a flipped neighbour or a non-manifold edge
-        return False
-    return bool(torch.isin(reverse, unique).all())
-
-
 class TemplateResidualGeometry(nn.Module):
     """Canonical SDF f(u) = T(u) + r(u): the signed distance T of a fixed template mesh plus a
     learned residual r, and the residual network's feature vector.
@@ -203,6 +188,8 @@ class TemplateResidualGeometry(nn.Module):
             self.residual.output.weight[0].zero_()
             self.residual.output.bias[0].zero_()
         self.feature_dim = self.residual.feature_dim
+        from ..ops.mesh_sdf import is_closed_surface
+
         self.sign = "normal" if is_closed_surface(self.template_faces) else "winding"
         self._meshes = None  # the template's BVH, built on first use on the buffers' device
 

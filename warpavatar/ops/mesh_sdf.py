@@ -20,7 +20,7 @@ from torch.autograd.function import once_differentiable
 
 from warpavatar.interop import WarpMesh, init_warp, to_warp, torch_stream, warp_device
 
-__all__ = ["MeshSequence", "SdfResult", "mesh_sdf", "mesh_occupancy"]
+__all__ = ["MeshSequence", "SdfResult", "mesh_sdf", "mesh_occupancy", "is_closed_surface"]
 
 # Below this distance [m] the offset x - c is float32 rounding noise; the face normal is used as
 # the gradient instead (1 µm is ~10 ulp at a 1 m scale, far below any geometric detail we model).
@@ -53,6 +53,25 @@ def _check_faces(faces: torch.Tensor) -> None:
         raise ValueError(f"faces: expected an integer tensor of shape [F, 3], got dtype {faces.dtype}")
     if faces.shape[0] == 0:
         raise ValueError("faces: expected shape [F, 3] with F >= 1, got F = 0")
+
+
+def is_closed_surface(faces) -> bool:
+    """Whether triangles [F, 3] (tensor or array) close up consistently: every directed edge (a, b)
+    occurs exactly once and so does its reverse (b, a): no boundary, no flipped face, no
+    non-manifold edge. Then both sign modes of :func:`mesh_sdf` are exact (the pseudo-normal one
+    needs it), the winding-number sign flips only on the surface and the signed distance is
+    1-Lipschitz in the query point (on an open mesh it jumps across the holes' caps)."""
+    f = torch.as_tensor(faces).long().reshape(-1, 3)
+    if f.numel() == 0:
+        return False
+    a = f.reshape(-1)
+    b = f[:, [1, 2, 0]].reshape(-1)
+    n = int(f.max()) + 1
+    key = a * n + b
+    unique = torch.unique(key)
+    if len(unique) != len(key):  # a directed edge twice: a flipped neighbour or a non-manifold edge
+        return False
+    return bool(torch.isin(b * n + a, unique).all())
 
 
 class MeshSequence:

@@ -371,17 +371,6 @@ def hand_penetration_depth(hand_points, head_vertices, head_faces, *, meshes=Non
     return _penetration(pts.to(meshes.device), verts, faces, meshes, _FULL_RADIUS).cpu().numpy()
 
 
-def _is_closed_surface(faces) -> bool:
-    """Whether the triangles close up consistently: every directed edge occurs once and so does
-    its reverse. Then the winding-number sign flips only on the surface and the signed distance
-    is 1-Lipschitz in the query point (on an open mesh it jumps across the holes' caps)."""
-    f = np.asarray(torch.as_tensor(faces).cpu().numpy(), dtype=np.int64)
-    e = f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    n = int(f.max()) + 1
-    key = e[:, 0] * n + e[:, 1]
-    return len(np.unique(key)) == len(key) and bool(np.isin(e[:, 1] * n + e[:, 0], key).all())
-
-
 def _depth_search(points, directions, job_set, job_depth, V_t, faces, meshes, *, lo, hi, job_names=None, closed=None) -> np.ndarray:
     """Offsets s [J] [m] such that point set ``job_set[j]`` moved by s·direction penetrates the
     head by ``job_depth[j]`` [m]: the first crossing from outside of a scan of ``_SCAN_OFFSETS``
@@ -411,7 +400,9 @@ def _depth_search(points, directions, job_set, job_depth, V_t, faces, meshes, *,
     dev = points.device
     S, N, J = int(points.shape[0]), int(points.shape[1]), int(job_set.shape[0])
     K = _SCAN_OFFSETS
-    closed = _is_closed_surface(faces) if closed is None else bool(closed)
+    from ..ops.mesh_sdf import is_closed_surface
+
+    closed = is_closed_surface(faces) if closed is None else bool(closed)
     ss = torch.as_tensor(np.linspace(lo, hi, K), dtype=torch.float64, device=dev)
     reach = (float(ss[1] - ss[0]) * directions.norm(dim=1)).clamp(min=1e-12)  # [S]
     radius = _FULL_RADIUS
