@@ -13,7 +13,6 @@ import torch
 import trimesh
 import warp as wp
 
-from warpavatar.prior import scenarios
 from warpavatar.models.procedural_hand import build_procedural_hand
 import warpavatar.ops.mesh_sdf as mesh_sdf_module
 from warpavatar.ops.mesh_sdf import MeshSequence, is_closed_surface
