@@ -337,3 +337,55 @@ def test_head_fit_is_not_pulled_by_landmarks_the_hand_displaces():
     assert np.median(np.linalg.norm(got[others] - uv[0, others], axis=-1)) < 1.5
     # the displaced points are followed far less than the 29 px they were moved
     assert np.median(np.linalg.norm(got[cheek] - moved[0, cheek], axis=-1)) > 10.0
+
+
+def test_preprocess_finds_the_hand_of_a_filmed_press_and_scores_it(tmp_path):
+    # the front end against ground truth (warpavatar.bench.preprocess_accuracy at a small size):
+    # a two-finger press filmed with the "scene" framing, only its RGB frames given to preprocess.
+    # The hand comes from the full frame (the head's crop shows only the fingers on the face).
+    # Measured: face 3/3, hand 3/3 of visible, face 2-D 1.8 px, hand 2-D 4.5 px, face IoU 0.96
+    from warpavatar.bench.preprocess_accuracy import _to_full, format_table, run
+    from warpavatar.data.preprocess import _crop
+
+    # the score's crop-to-frame mapping inverts the crop's: a marked pixel lands where it was
+    frame = np.zeros((40, 60), np.uint8)
+    frame[13, 37] = 255
+    box = (30.0, 20.0, 32.0)
+    crop = _crop(frame, box, 64, nearest=True)[0]
+    v, u = np.argwhere(crop == 255).mean(0) + 0.5  # continuous centre of the marked crop pixels
+    assert np.allclose(_to_full(np.array([u, v]), box, 64), [37.5, 13.5], atol=0.3)
+
+    rows = run(["two_finger_press"], [1], frames=3, resolution=256, framing="scene", out=tmp_path, log=lambda line: None)
+    (row,) = rows
+    assert row["face_found"] == 3 and row["hand_visible"] == 3 and row["hand_found_visible"] >= 2, row
+    assert row["face_px"] < 4.0 and row["hand_px"] < 10.0 and row["face_iou"] > 0.85, row
+    assert (tmp_path / "two_finger_press_s1.png").is_file()
+    assert "two_finger_press s1" in format_table(rows)
+
+
+def test_ground_truth_carried_into_the_camera_frame_poses_the_same_models():
+    # the bench scores a preprocessed sequence (world = its camera's frame, frames = crops) against
+    # the synthetic truth moved there: the moved hand parameters pose the hand onto the moved gt
+    # vertices, the moved head parameters put its joints where the camera sees them, and the 2-D
+    # points land where the crop puts the frame's pixels
+    import types
+
+    from warpavatar.bench.preprocess_accuracy import _pose, ground_truth_in_camera
+    from warpavatar.data.subject import make_subject
+    from warpavatar.data.synth import generate_sequence
+
+    syn = generate_sequence(make_subject(2), "palm_cheek", frames=3, resolution=48, seed=2)
+    boxes = [[20.0, 22.0, 30.0], [21.0, 22.5, 31.0], [22.0, 23.0, 32.0]]
+    prep = types.SimpleNamespace(meta={"crop_boxes": boxes}, width=64)
+    moved = ground_truth_in_camera(syn, prep)
+    cam = syn.cameras[0]
+    Rc, tc = cam.R.numpy(), cam.t.numpy()
+    hand = _pose(syn.subject.hand, moved.hand, 3, hand=True).vertices.double().numpy()
+    assert np.abs(hand - moved.hand_vertices).max() < 2e-5
+    assert np.abs(moved.hand_vertices - (syn.ground_truth.hand_vertices @ Rc.T + tc)).max() < 1e-5
+    joints_world = _pose(syn.subject.head, syn.ground_truth.face, 3, hand=False).joints.double().numpy()
+    joints_cam = _pose(syn.subject.head, moved.face, 3, hand=False).joints.double().numpy()
+    assert np.abs(joints_cam - (joints_world @ Rc.T + tc)).max() < 2e-5
+    t, (cu, cv, side) = 1, boxes[1]
+    expect = (syn.ground_truth.landmarks_face_2d[t] - [cu - side / 2, cv - side / 2]) * (64 / side)
+    assert np.allclose(moved.landmarks_face_2d[t], expect)

@@ -128,3 +128,34 @@ def test_offsets_for_depth_ragged_sets(sphere):
         offsets_for_depth(sets, dirs, np.array([0.002, 0.5, 0.002]), V, F, meshes)
     with pytest.raises(ValueError, match="depths"):
         offsets_for_depth(sets, dirs, np.zeros(2), V, F, meshes)
+
+
+def test_a_filmed_event_turns_the_hand_toward_the_camera(sphere, hand):
+    # with a camera position, pokes and presses turn the back of the hand (+y of the hand frame)
+    # toward the camera, where without one it faces up; a filmed chin rest comes up from in front,
+    # so its palm (-y) faces away from the camera; every event still reaches its depth
+    camera = np.array([0.0, 0.0, 0.62])
+    for kind in ("index_poke", "two_finger_press", "chin_rest"):
+        for i in range(4):
+            plain = sample_scenario(kind, sphere, hand, np.random.default_rng([21, i]))
+            filmed = sample_scenario(kind, sphere, hand, np.random.default_rng([21, i]), camera_position=camera)
+            assert plain.view is None
+            assert filmed.target_vertex == plain.target_vertex and filmed.depth == plain.depth  # the view draws nothing
+            view = np.asarray(filmed.view)
+            target = sphere.vertices[filmed.target_vertex]
+            assert np.allclose(view, (camera - target) / np.linalg.norm(camera - target))
+            (_, info_plain), (frames, info) = (scenario_hand_frames(p, sphere, hand, return_info=True) for p in (plain, filmed))
+            back, back_plain = info["rotation"] @ [0.0, 1.0, 0.0], info_plain["rotation"] @ [0.0, 1.0, 0.0]
+            if kind == "chin_rest":
+                assert back @ view > back_plain @ view + 0.3, (back @ view, back_plain @ view)
+            else:
+                # the back stays perpendicular to the approach d: it faces the camera as far as d allows,
+                # turned by the event's roll about d (the hand's own axes are orthogonal only to ~0.15)
+                def facing(direction, d, roll):  # how far the back can face ``direction``, less the tolerance
+                    return np.cos(roll) * np.linalg.norm(direction - (direction @ d) * d) - 0.15
+
+                up = np.array([0.0, 1.0, 0.0])
+                assert back @ view > facing(view, info["direction"], filmed.roll), (back @ view, filmed.roll)
+                assert back_plain @ up > facing(up, info_plain["direction"], plain.roll), (back_plain @ up, plain.roll)
+            surf_mesh = trimesh.Trimesh(sphere.vertices, sphere.faces, process=False)
+            assert abs(_penetration_trimesh(frames[filmed.press_frame].astype(np.float64), surf_mesh) - filmed.depth) < 2e-4

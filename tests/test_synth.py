@@ -283,3 +283,28 @@ def test_hard_subjects_carry_relief_beyond_the_shape_space():
     assert DEMO["difficulty"] == "hard" and DEMO["subject"] in (0, 1, 2)
     with pytest.raises(ValueError, match="difficulty"):
         make_subject(0, difficulty="medium")
+
+
+def test_scene_framing_keeps_head_and_hand_in_the_picture(subject):
+    # "scene": a 60 deg phone view, widened until every head and hand vertex of every frame lies
+    # 6 % of the side inside the border; "head" (default) keeps the old 31 deg camera, whose
+    # poke leaves the hand's wrist out of the picture
+    from warpavatar.errors import UserError
+
+    res = 64
+    seqs = {f: generate_sequence(subject, "index_cheek", frames=3, resolution=res, seed=1, framing=f) for f in ("head", "scene")}
+    assert seqs["head"].cameras[0].fx == pytest.approx(1.8 * res)
+    assert seqs["scene"].cameras[0].fx <= 0.5 * res / np.tan(np.radians(30.0)) + 1e-9
+    inside = {}
+    for f, seq in seqs.items():
+        gt, cam = seq.ground_truth, seq.cameras[0]
+        pts = torch.as_tensor(np.concatenate([gt.face_vertices.reshape(-1, 3), gt.hand_vertices.reshape(-1, 3)]), dtype=torch.float64)
+        uv, z = cam.project(pts)
+        uv = uv.numpy()
+        inside[f] = ((uv > 0.06 * res - 1e-6) & (uv < 0.94 * res + 1e-6)).all(1) & (z.numpy() > 0)
+        assert seq.meta["framing"] == f
+    assert inside["scene"].all() and not inside["head"].all()
+    # the same event and ground truth, only the camera differs
+    assert np.array_equal(seqs["head"].ground_truth.hand_vertices, seqs["scene"].ground_truth.hand_vertices)
+    with pytest.raises(UserError, match="framing"):
+        generate_sequence(subject, "index_cheek", frames=3, resolution=res, seed=1, framing="wide")

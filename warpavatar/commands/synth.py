@@ -25,6 +25,9 @@ def register(subparsers) -> None:
     p.add_argument("--resolution", type=int, default=256, help="image side in pixels (default 256)")
     p.add_argument("--seed", type=int, default=0, help="seed of the motion, contact event and estimate noise (default 0)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch/Warp device (default cpu)")
+    p.add_argument("--framing", default="head", choices=["head", "scene"],
+                   help="head (default): a ~31 deg view of the head, the hand may leave the picture; scene: the view widened "
+                   "until head and hand stay in every frame, as a phone filming the touch would (what the video front end is scored on)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     p.set_defaults(func=_run)
 
@@ -64,7 +67,8 @@ def _run(args: argparse.Namespace) -> None:
 
     subject = make_subject(args.subject, difficulty=args.difficulty)
     progress("subject")
-    seq = generate_sequence(subject, args.sequence, frames=args.frames, resolution=args.resolution, seed=args.seed, device=args.device, progress=progress)
+    seq = generate_sequence(subject, args.sequence, frames=args.frames, resolution=args.resolution, seed=args.seed, device=args.device,
+                             framing=args.framing, progress=progress)
     save_sequence(seq, out, overwrite=args.overwrite)
     elapsed = time.perf_counter() - t0
     print(file=sys.stderr)

@@ -7,11 +7,13 @@ Per frame, in order:
    (``crop_scale`` × the landmarks' extent), smoothed over time by a centred moving median and
    mean so that the crop follows the head without jitter, is resized to ``resolution``; frames
    without a face take the crop interpolated from their neighbours;
-3. in the crop, the face (478 points, mapped to iBUG-68) and the hand (21 OpenPose points) are
-   detected again at the working resolution;
+3. in the crop, the face (478 points, mapped to iBUG-68) is detected again at the working
+   resolution; the hand (21 OpenPose points) is taken from the full frame, which shows all of it,
+   mapped into the crop (its points may fall outside), and detected in the crop only where the
+   full frame found none;
 4. masks: the face mask is the head's silhouette by GrabCut seeded from the face-oval polygon,
-   the hand the filled convex hull of its 21 points grown by a fifth of the palm's width
-   (fingers have width); hand pixels are removed from the face mask;
+   the hand by GrabCut inside the grown convex hull of its 21 points, seeded from its bones;
+   hand pixels are removed from the face mask;
 5. cameras: OpenCV pinhole with ``focal`` [px of the full frame], or ``fov`` [deg, horizontal],
    else an estimate (a horizontal field of view of 60°, a phone camera's typical one), recorded
    in ``meta.intrinsics``; each frame's crop shifts and scales the principal point and focal;
@@ -126,24 +128,48 @@ def _head_mask(image: np.ndarray, oval: np.ndarray) -> np.ndarray:
 
 def _masks(lm, image: np.ndarray):
     """(head mask, hand mask) [H, W] bool of one crop: the head silhouette by :func:`_head_mask`
-    and the hand's convex hull grown by a fifth of the palm's width (fingers have width). The
-    caller removes the hand's pixels from the head's once the hand detection is accepted."""
-    import cv2
-
+    and the hand by :func:`_hand_mask`. The caller removes the hand's pixels from the head's once
+    the hand detection is accepted."""
     from .detect import FACE_OVAL
 
+    empty = np.zeros(image.shape[:2], bool)
+    face = empty if lm.face is None else _head_mask(image, lm.face[list(FACE_OVAL)])
+    return face, empty.copy() if lm.hand is None else _hand_mask(image, lm.hand)
+
+
+# OpenPose-21 bones: each finger from the wrist, base to tip
+HAND_BONES = tuple((0 if k % 4 == 0 else k, k + 1) for k in range(20))
+
+
+def _hand_mask(image: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """The hand's pixels by GrabCut inside the keypoints' convex hull grown by a fifth of the
+    palm's width (outside it: background): the bones drawn thin are certainly hand, drawn at a
+    quarter of the palm's width (with the palm polygon) probably hand, the rest of the hull
+    probably background. The hull alone (what this replaced) takes the background between spread
+    fingers for hand; where the colour model cannot separate the hand from skin behind it the
+    answer stays within the grown hull. ``points`` [21, 2] crop pixels (may lie outside)."""
+    import cv2
+
     H, W = image.shape[:2]
-    face = np.zeros((H, W), bool)
-    hand = np.zeros((H, W), np.uint8)
-    if lm.face is not None:
-        face = _head_mask(image, lm.face[list(FACE_OVAL)])
-    if lm.hand is not None:
-        hull = cv2.convexHull(np.round(lm.hand).astype(np.float32)).astype(np.int32)
-        cv2.fillPoly(hand, [hull], 1)
-        palm = float(np.linalg.norm(lm.hand[5] - lm.hand[17]))  # index base to pinky base
-        grow = max(1, int(round(0.2 * palm)))
-        hand = cv2.dilate(hand, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1)))
-    return face, hand.astype(bool)
+    palm = float(np.linalg.norm(points[5] - points[17]))  # index base to pinky base
+    grow = max(1, int(round(0.2 * palm)))
+    hull = np.zeros((H, W), np.uint8)
+    cv2.fillPoly(hull, [cv2.convexHull(np.round(points).astype(np.float32)).astype(np.int32)], 1)
+    hull = cv2.dilate(hull, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1)))
+    seeds = np.where(hull > 0, cv2.GC_PR_BGD, cv2.GC_BGD).astype(np.uint8)
+    pts = np.round(points).astype(np.int32)
+    cv2.fillPoly(seeds, [pts[[0, 1, 5, 9, 13, 17]]], cv2.GC_PR_FGD)
+    for width, label in ((max(2, int(round(0.25 * palm))), cv2.GC_PR_FGD), (max(1, int(round(0.05 * palm))), cv2.GC_FGD)):
+        for a, b in HAND_BONES:
+            cv2.line(seeds, tuple(int(x) for x in pts[a]), tuple(int(x) for x in pts[b]), int(label), width)
+    seeds[hull == 0] = cv2.GC_BGD
+    if (seeds == cv2.GC_BGD).any() and ((seeds == cv2.GC_FGD) | (seeds == cv2.GC_PR_FGD)).any():
+        background, foreground = np.zeros((1, 65)), np.zeros((1, 65))
+        try:
+            cv2.grabCut(np.ascontiguousarray(image[..., ::-1]), seeds, None, background, foreground, 5, cv2.GC_INIT_WITH_MASK)
+        except cv2.error:  # a degenerate colour model: the seeds stand
+            pass
+    return ((seeds == cv2.GC_FGD) | (seeds == cv2.GC_PR_FGD)) & (hull > 0)
 
 
 def _pnp(model_points: np.ndarray, image_points: np.ndarray, K: np.ndarray):
@@ -243,9 +269,11 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
 
     bar = ProgressBar(2 * T, label="preprocess", enabled=progress)
     with LandmarkDetector(models_dir=models_dir) as detector:
-        full_faces = []
+        full_faces, full_hands = [], []
         for t, img in enumerate(frames.images):
-            full_faces.append(detector.detect(img).face)
+            lm = detector.detect(img)
+            full_faces.append(lm.face)
+            full_hands.append(lm)
             bar.update(t + 1, text="finding the face")
         if all(f is None for f in full_faces):
             raise UserError(f"{input_path}: no face found in any of the {T} frames")
@@ -256,6 +284,11 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
         for t, img in enumerate(frames.images):
             crop, s, u0, v0 = _crop(img, boxes[t], resolution)
             lm = detector.detect(crop)
+            if full_hands[t].hand is not None:
+                # the full frame shows the whole hand; the head's crop often cuts it to the fingers
+                # on the face (measured on synthetic pokes: found in the frame, missed in the crop)
+                lm.hand = (full_hands[t].hand - np.array([u0, v0])) * s
+                lm.hand_world, lm.handedness = full_hands[t].hand_world, full_hands[t].handedness
             fm, hm = _masks(lm, crop)
             images.append(crop)
             face_masks.append(fm)

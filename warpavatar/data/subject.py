@@ -196,6 +196,30 @@ def _person_heights(p, rng):
     return h
 
 
+NAIL_COLOUR = (0.95, 0.80, 0.78)  # linear RGB the nail plate tends to (pink-white over the nail bed)
+
+
+def _hand_colors(hand, tone, rng) -> np.ndarray:
+    """Per-vertex linear RGB [Vh, 3] of the hand: the skin tone a little less red-yellow, lighter
+    palms, nails on the back of each fingertip and darker skin over the knuckles' creases, so that
+    the hand reads as a hand (and not a tube) to a detector at 256 px."""
+    hv = hand.v_template.double().numpy()
+    hand_tone = np.asarray(tone) * np.array([0.97, 0.94, 0.93])
+    col = hand_tone[None] * (1.0 + 0.05 * _value_noise(hv, rng, octaves=2, base_freq=30.0))[:, None]
+    back = np.zeros(len(hv), dtype=bool)
+    back[hand.regions["back"].numpy()] = True
+    col = col * np.where(back, 1.0, 1.06)[:, None]  # palms are lighter
+    tips = np.zeros(len(hv), dtype=bool)
+    tips[hand.regions["fingertips"].numpy()] = True
+    nail = tips & back
+    col[nail] = 0.35 * col[nail] + 0.65 * np.asarray(NAIL_COLOUR)
+    joints = hand.j_regressor.double().numpy() @ hv
+    near = np.linalg.norm(hv[:, None] - joints[None, 1:], axis=2).min(1)  # finger joints (not the wrist)
+    crease = back & ~nail & (near < 0.007)
+    col[crease] *= 0.86
+    return np.clip(col, 0.0, 1.0)
+
+
 def make_subject(seed: int, *, hand_side: str = "right", shape_scale: float = 0.7, difficulty: str = "hard") -> Subject:
     """A synthetic person, deterministic in ``seed``.
 
@@ -245,15 +269,7 @@ def make_subject(seed: int, *, hand_side: str = "right", shape_scale: float = 0.
 
     hand = build_procedural_hand(side=hand_side)
     hand_shape = torch.from_numpy(np.clip(rng.normal(0.0, 0.5, hand.shape_count), -1.0, 1.0)).float()
-    hv = hand.v_template.double().numpy()
-    hand_tone = np.asarray(tone) * np.array([0.97, 0.94, 0.93])  # hands are a little less red-yellow
-    hand_col = hand_tone[None] * (1.0 + 0.05 * _value_noise(hv, rng, octaves=2, base_freq=30.0))[:, None]
-    palm = np.zeros(len(hv))
-    palm[hand.regions["palm"].numpy()] = 1.0
-    back = np.zeros(len(hv))
-    back[hand.regions["back"].numpy()] = 1.0
-    hand_col = hand_col * (1.0 + 0.06 * (1.0 - back))[:, None]  # palms are lighter
-    hand_colors = torch.from_numpy(np.clip(hand_col, 0, 1)).float()
+    hand_colors = torch.from_numpy(_hand_colors(hand, tone, rng)).float()
     return Subject(
         seed=int(seed),
         head=head,

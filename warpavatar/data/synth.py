@@ -164,7 +164,7 @@ def _scenario(kind: str, head_model, hand_model, neutral: np.ndarray, frames: in
     if kind in ("index_poke", "two_finger_press"):  # the benchmark's finger presses are on the cheeks
         region = str(rng.choice(["cheek_left", "cheek_right"]))
     params = scenarios.sample_scenario(
-        kind, surf, hand_model, rng, region=region, depth_range=(0.002, 0.007), approach_frames=approach,
+        kind, surf, hand_model, rng, region=region, depth_range=(0.002, 0.007), approach_frames=approach, camera_position=CAMERA_EYE,
         slide_frames=slide, hold_frames=hold,
     )
     if kind == "jaw_slide":
@@ -274,9 +274,31 @@ def _expressions(head, contact_ids: np.ndarray, T: int, rng, *, active: int = 8,
     return coeffs
 
 
-def _camera(resolution: int) -> PinholeCamera:
-    fx = 1.8 * resolution
-    return PinholeCamera.look_at((0.0, 0.0, 0.62), (0.0, -0.035, 0.0), (0.0, 1.0, 0.0), width=resolution, height=resolution, fx=fx)
+CAMERA_EYE = (0.0, 0.0, 0.62)  # the camera's position [m] in the world (= the head's rest frame)
+_CAMERA_TARGET = (0.0, -0.035, 0.0)
+_HEAD_FX = 1.8  # focal length / image side of the "head" framing (a ~31 deg field of view)
+# "scene" framing: a phone camera's field of view (60 deg horizontal, preprocess's estimate when no
+# intrinsics are given), widened further where the hand would come closer than the margin (a
+# fraction of the image side) to the picture's border
+_SCENE_FX = 0.5 / math.tan(math.radians(30.0))
+_SCENE_MARGIN = 0.06
+FRAMINGS = ("head", "scene")
+
+
+def _camera(resolution: int, *, framing: str = "head", points: np.ndarray | None = None) -> PinholeCamera:
+    """The sequence's camera. "head" frames the head (the hand may leave the picture); "scene" is a
+    phone's 60 deg view from the same place, widened where needed until every point of ``points``
+    [N, 3] (head and hand over the whole sequence, world frame) lies inside the image,
+    ``_SCENE_MARGIN`` from its border: a person filming their own touch keeps the hand in view."""
+    fx = _HEAD_FX * resolution
+    camera = PinholeCamera.look_at(CAMERA_EYE, _CAMERA_TARGET, (0.0, 1.0, 0.0), width=resolution, height=resolution, fx=fx)
+    if framing == "scene" and points is not None and len(points):
+        fx = _SCENE_FX * resolution
+        cam = camera.world_to_camera(torch.as_tensor(np.asarray(points), dtype=torch.float64)).numpy()
+        reach = np.abs(cam[:, :2] / np.maximum(cam[:, 2:3], 1e-6)).max()  # largest tangent off the optical axis
+        fx = min(fx, (0.5 - _SCENE_MARGIN) * resolution / max(reach, 1e-9))
+        camera = PinholeCamera.look_at(CAMERA_EYE, _CAMERA_TARGET, (0.0, 1.0, 0.0), width=resolution, height=resolution, fx=fx)
+    return camera
 
 
 def depth_estimate_from_depth(depth: np.ndarray, masks: np.ndarray, rng, *, resolution: int, noise: dict = NOISE):
@@ -402,6 +424,7 @@ def generate_sequence(
     resolution: int = 256,
     seed: int = 0,
     device: str = "cpu",
+    framing: str = "head",
     progress=None,
 ) -> SyntheticSequence:
     """Render one synthetic hand-face interaction sequence with ground truth.
@@ -414,6 +437,9 @@ def generate_sequence(
         resolution: image side R [pixels] (R x R images).
         seed: randomness of the scenario, motion, expressions and estimates.
         device: "cpu" or "cuda" (torch and Warp device of rendering and simulation).
+        framing: "head" (a ~31 deg field of view on the head; fingers and wrist may leave the
+            picture) or "scene" (the field of view widened until head and hand stay in the picture
+            in every frame; what the video front end is scored on).
         progress: optional callable(stage: str) called as stages finish.
 
     Returns:
@@ -432,6 +458,8 @@ def generate_sequence(
         raise UserError(f"resolution: expected at least 16 pixels, got {resolution}")
     if device not in ("cpu", "cuda") and not str(device).startswith("cuda:"):
         raise UserError(f"device: expected 'cpu' or 'cuda', got {device!r}")
+    if framing not in FRAMINGS:
+        raise UserError(f"framing: expected one of {', '.join(FRAMINGS)}, got {framing!r}")
     if str(device).startswith("cuda") and not torch.cuda.is_available():
         raise UserError("device: cuda requested but no CUDA device is available")
     scenario_kind = kinds[kind]
@@ -527,7 +555,7 @@ def generate_sequence(
 
     # 5. render
     t0 = time.perf_counter()
-    camera = _camera(R)
+    camera = _camera(R, framing=framing, points=torch.cat([face_v.reshape(-1, 3), hand_v.reshape(-1, 3)]).double().numpy())
     cameras = [camera] * T
     face_n = vertex_normals(face_v, head.faces)
     hand_n = vertex_normals(hand_v, hand.faces)
@@ -592,6 +620,7 @@ def generate_sequence(
         "subject_seed": int(subject.seed),
         "subject_difficulty": getattr(subject, "difficulty", "easy"),
         "seed": int(seed),
+        "framing": framing,
         "simulator": sim_name,
         "landmarks": {"face": "ibug68", "hand": "openpose21"},
         "max_contact_displacement_mm": float(np.linalg.norm(contact, axis=2).max() * 1000.0),

@@ -53,7 +53,11 @@ class ScenarioParams:
     pose: hand pose [48] (axis-angle, within the hand's limits, global part zero).
     slide_length, slide_sign: jaw_slide only (0 otherwise). approach_frames: frames from the
     hover frame to the press frame (press_frame = approach_frames). slide_frames, hold_frames:
-    after the press. seed: the draw's seed (for the metadata).
+    after the press. seed: the draw's seed (for the metadata). view: unit direction (head frame)
+    from the target toward the camera that films the event, or None (the prior's events, filmed by
+    no camera). With a view, pokes and presses turn the back of the hand toward the camera instead
+    of up, and a chin rest comes up from in front of the chin, its back toward the camera: the
+    hand is seen as a hand, not edge-on (a palm on the cheek already shows its back).
     """
 
     kind: str
@@ -71,6 +75,7 @@ class ScenarioParams:
     slide_frames: int = 0
     hold_frames: int = 1
     seed: int = 0
+    view: list | None = None
 
     @property
     def press_frame(self) -> int:
@@ -225,8 +230,12 @@ def sample_scenario(
     approach_frames: int = 3,
     hold_frames: int = 1,
     slide_frames: int = 3,
+    camera_position=None,
 ) -> ScenarioParams:
     """Draw a random event of ``kind`` on ``head`` (a head ParametricModel or :class:`HeadSurface`).
+
+    ``camera_position`` [3] (head frame, m): where the camera that films the event stands; it sets
+    the event's ``view`` (see :class:`ScenarioParams`) and draws nothing from the generator.
 
     ``rng``: a ``numpy.random.Generator`` or an int seed. ``pose_jitter``: uniform noise on the
     finger pose, as a fraction of each joint's range (clamped to the limits). Depth is uniform in
@@ -254,6 +263,8 @@ def sample_scenario(
         params = _draw_event(kind, surf, hand, g, options, region is not None, seed, depth_range=depth_range, max_tilt=max_tilt,
                              pose_jitter=pose_jitter, slide_range=slide_range, approach_frames=approach_frames,
                              hold_frames=hold_frames, slide_frames=slide_frames)
+        if camera_position is not None:
+            params.view = [float(x) for x in _unit(np.asarray(camera_position, dtype=np.float64) - surf.vertices[params.target_vertex])]
         if kind != "palm_cheek" or presses_target(params, surf, hand):
             return params
         if first is None:
@@ -557,14 +568,28 @@ _UP = np.array([0.0, 1.0, 0.0])
 
 def _approach_direction(params: ScenarioParams, n_t) -> np.ndarray:
     """Unit approach direction (inward) at a target of smoothed normal ``n_t``, tilted."""
-    base_dir = _unit(0.3 * -n_t + _UP) if params.kind == "chin_rest" else -n_t  # chin_rest: mostly upward
+    base_dir = -n_t
+    if params.kind == "chin_rest":  # mostly upward; filmed, from in front so the back of the hand faces the camera
+        base_dir = _unit(0.3 * -n_t + _UP - (_CHIN_REST_VIEW_TILT * _horizontal(params.view) if params.view is not None else 0.0))
     tangent = _frame(base_dir, _UP)
     axis = np.cos(params.tilt_azimuth) * tangent[:, 1] + np.sin(params.tilt_azimuth) * tangent[:, 2]
     return _rodrigues(axis, params.tilt) @ base_dir
 
 
-def _scene_secondary(kind: str, hand, p_t) -> np.ndarray:
+# how far a filmed chin rest's approach leans away from the camera (per unit of the upward part):
+# the back of the hand then faces the camera at ~50 deg instead of edge-on
+_CHIN_REST_VIEW_TILT = 0.8
+
+
+def _horizontal(v) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float64)
+    return _unit(v - (v @ _UP) * _UP)
+
+
+def _scene_secondary(kind: str, hand, p_t, view=None) -> np.ndarray:
     """The head-frame direction the hand's secondary axis turns toward."""
+    if kind in ("index_poke", "two_finger_press") and view is not None:
+        return np.asarray(view, dtype=np.float64)  # filmed pokes and presses: the back of the hand toward the camera
     if kind in ("index_poke", "two_finger_press", "palm_cheek"):
         return _UP  # pokes and presses: the back of the hand up; palm_cheek: fingers up the face
     if kind == "chin_rest":  # fingers across, wrist on the hand's side
@@ -588,7 +613,7 @@ def _place_event(params: ScenarioParams, surf: HeadSurface, normals, hand, verts
     d = _approach_direction(params, n_t)
     # hand orientation: hand direction a_h → d, hand secondary → scene secondary, then the roll
     c_h, a_h, s_h = _contact_geometry(params.kind, hand, verts, joints)
-    R = _rodrigues(d, params.roll) @ _frame(d, _scene_secondary(params.kind, hand, p_t)) @ _frame(a_h, s_h).T
+    R = _rodrigues(d, params.roll) @ _frame(d, _scene_secondary(params.kind, hand, p_t, params.view)) @ _frame(a_h, s_h).T
     placed = (verts - c_h) @ R.T + p_t
     slid = np.zeros((0,) + placed.shape)
     if params.slide_frames:
