@@ -16,7 +16,7 @@ import warp as wp
 from warpavatar.models.procedural_hand import build_procedural_hand
 import warpavatar.ops.mesh_sdf as mesh_sdf_module
 from warpavatar.ops.mesh_sdf import MeshSequence, is_closed_surface
-from warpavatar.prior.scenarios import SCENARIO_KINDS, offset_for_depth, offsets_for_depth, sample_scenario, scenario_hand_frames, scenario_hand_frames_many
+from warpavatar.prior.scenarios import SCENARIO_KINDS, offset_for_depth, offsets_for_depth, pressed_vertex, sample_scenario, scenario_hand_frames, scenario_hand_frames_many
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from sphere_heads import R, sphere_head  # noqa: E402
@@ -140,7 +140,10 @@ def test_a_filmed_event_turns_the_hand_toward_the_camera(sphere, hand):
             plain = sample_scenario(kind, sphere, hand, np.random.default_rng([21, i]))
             filmed = sample_scenario(kind, sphere, hand, np.random.default_rng([21, i]), camera_position=camera)
             assert plain.view is None
-            assert filmed.target_vertex == plain.target_vertex and filmed.depth == plain.depth  # the view draws nothing
+            if kind != "chin_rest":  # the view draws nothing (a filmed chin rest is redrawn until it presses the chin)
+                assert filmed.target_vertex == plain.target_vertex and filmed.depth == plain.depth
+            else:
+                assert pressed_vertex(filmed, sphere, hand) in set(sphere.regions["chin"].tolist())
             view = np.asarray(filmed.view)
             target = sphere.vertices[filmed.target_vertex]
             assert np.allclose(view, (camera - target) / np.linalg.norm(camera - target))

@@ -308,3 +308,23 @@ def test_scene_framing_keeps_head_and_hand_in_the_picture(subject):
     assert np.array_equal(seqs["head"].ground_truth.hand_vertices, seqs["scene"].ground_truth.hand_vertices)
     with pytest.raises(UserError, match="framing"):
         generate_sequence(subject, "index_cheek", frames=3, resolution=res, seed=1, framing="wide")
+
+
+def test_a_filmed_chin_rest_presses_the_chin():
+    # turned toward the camera, a chin rest's thumb reaches the nose or its palm the cheek before
+    # the chin in 6 of 8 draws (subject seeds 1-8, measured); synth's events are redrawn until the
+    # chin is what the hand presses first (these two seeds both failed before)
+    import copy
+
+    from warpavatar.data.synth import CAMERA_EYE
+    from warpavatar.prior import scenarios
+
+    for seed in (1, 2):
+        subj = make_subject(seed)
+        with torch.no_grad():
+            neutral = subj.head.v_template + torch.einsum("vkc,c->vk", subj.head.shapedirs, subj.shape)
+        surf = scenarios.HeadSurface.from_model(subj.head, neutral.double())
+        hand = copy.deepcopy(subj.hand)
+        params = scenarios.sample_scenario("chin_rest", surf, hand, np.random.default_rng([seed, 5]), depth_range=(0.002, 0.007),
+                                           camera_position=CAMERA_EYE)
+        assert scenarios.pressed_vertex(params, surf, hand) in set(surf.regions["chin"].tolist())

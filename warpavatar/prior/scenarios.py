@@ -244,8 +244,9 @@ def sample_scenario(
     ``palm_cheek`` draws again (up to :data:`PALM_ATTEMPTS` times, from the same generator) until
     the placed palm's deepest point at the press frame lies on the target cheek: a flat palm set
     on a lateral cheek reaches the ear, the scalp or the brow before the cheek (about half of the
-    draws without this), and such an event presses skin that is not the cheek it names. Where no
-    draw does, the first one is returned with a warning."""
+    draws without this), and such an event presses skin that is not the cheek it names. A filmed
+    ``chin_rest`` (``camera_position`` given) draws again until it presses the chin first. Where
+    no draw does, the first one is returned with a warning."""
     from ..errors import UserError
 
     if kind not in SCENARIO_KINDS:
@@ -259,22 +260,26 @@ def sample_scenario(
     if not options:
         raise UserError(f"{kind}: the head has none of the regions {list(_KIND_REGIONS[kind])}")
     first = None
-    for _ in range(PALM_ATTEMPTS if kind == "palm_cheek" else 1):
+    # redrawn until the hand presses its target first: every palm on the cheek, and a filmed chin
+    # rest (turned toward the camera, its thumb reaches the nose or its palm the cheek first in
+    # about half of the draws; the prior's unfilmed chin rests keep their draws, see issue notes)
+    checked = kind == "palm_cheek" or (kind == "chin_rest" and camera_position is not None)
+    for _ in range(PALM_ATTEMPTS if checked else 1):
         params = _draw_event(kind, surf, hand, g, options, region is not None, seed, depth_range=depth_range, max_tilt=max_tilt,
                              pose_jitter=pose_jitter, slide_range=slide_range, approach_frames=approach_frames,
                              hold_frames=hold_frames, slide_frames=slide_frames)
         if camera_position is not None:
             params.view = [float(x) for x in _unit(np.asarray(camera_position, dtype=np.float64) - surf.vertices[params.target_vertex])]
-        if kind != "palm_cheek" or presses_target(params, surf, hand):
+        if not checked or presses_target(params, surf, hand):
             return params
         if first is None:
             first = params
-    warnings.warn(f"palm_cheek (seed {seed}): no palm of {PALM_ATTEMPTS} draws pressed the target cheek first; "
+    warnings.warn(f"{kind} (seed {seed}): no hand of {PALM_ATTEMPTS} draws pressed the target {first.region} first; "
                   "keeping the first draw", stacklevel=2)
     return first
 
 
-PALM_ATTEMPTS = 32  # draws of a palm_cheek event before sample_scenario keeps the first one
+PALM_ATTEMPTS = 32  # draws of a checked event (palm_cheek, filmed chin_rest) before sample_scenario keeps the first one
 
 
 def _draw_event(kind, surf, hand, g, options, named, seed, *, depth_range, max_tilt, pose_jitter, slide_range, approach_frames,
@@ -577,8 +582,9 @@ def _approach_direction(params: ScenarioParams, n_t) -> np.ndarray:
 
 
 # how far a filmed chin rest's approach leans away from the camera (per unit of the upward part):
-# the back of the hand then faces the camera at ~50 deg instead of edge-on
-_CHIN_REST_VIEW_TILT = 0.8
+# the back of the hand then faces the camera at ~35 deg instead of edge-on. Measured (synth
+# scene framing, seeds 1-3, 18 frames): MediaPipe found the hand in 17 at 1.6, 10 at 0.8
+_CHIN_REST_VIEW_TILT = 1.6
 
 
 def _horizontal(v) -> np.ndarray:
