@@ -1,4 +1,4 @@
-"""``python -m warpavatar.bench.preprocess_accuracy [--kinds K ...] [--seeds S ...] [--frames T] [--resolution R] [--framing head|scene] [--out DIR]``
+"""``python -m warpavatar.bench.preprocess_accuracy [--kinds K ...] [--seeds S ...] [--frames T] [--resolution R] [--framing head|scene] [--out DIR] [--run [--iterations N]]``
 
 The video front end scored against ground truth: synthetic sequences of each interaction kind are
 rendered, only their RGB frames are written as a folder of PNGs, ``warpavatar preprocess`` runs on
@@ -289,9 +289,9 @@ def run(kinds, seeds, *, frames: int, resolution: int, framing: str, out: pathli
                     prep_gt = dataclasses.replace(prep, ground_truth=ground_truth_in_camera(syn, prep))
                     save_sequence(prep_gt, base / "preprocessed_sequence", overwrite=True)
                     save_sequence(syn, base / "synthetic_sequence", overwrite=True)
-                    for source, folder in (("preprocessed", "preprocessed_sequence"), ("emulated", "synthetic_sequence")):
+                    for source, seq_dir in (("preprocessed", "preprocessed_sequence"), ("emulated", "synthetic_sequence")):
                         with contextlib.redirect_stderr(io.StringIO()):
-                            info = run_chain(base / folder, base / f"run_{source}", iterations=iterations)
+                            info = run_chain(base / seq_dir, base / f"run_{source}", iterations=iterations)
                         row[source] = _run_means(info)
                         log(f"{row['name']}: run on the {source} sequence: {row[source]}")
                 log(f"{row['name']}: face {row['face_found']}/{row['frames']}, hand {row['hand_found_visible']}/{row['hand_visible']} "

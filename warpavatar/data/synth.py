@@ -438,8 +438,8 @@ def generate_sequence(
         seed: randomness of the scenario, motion, expressions and estimates.
         device: "cpu" or "cuda" (torch and Warp device of rendering and simulation).
         framing: "head" (a ~31 deg field of view on the head; fingers and wrist may leave the
-            picture) or "scene" (the field of view widened until head and hand stay in the picture
-            in every frame; what the video front end is scored on).
+            picture) or "scene" (a phone's 60 deg view, widened where needed until head and hand
+            stay in the picture in every frame; what the video front end is scored on).
         progress: optional callable(stage: str) called as stages finish.
 
     Returns:

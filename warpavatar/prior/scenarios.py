@@ -262,7 +262,8 @@ def sample_scenario(
     first = None
     # redrawn until the hand presses its target first: every palm on the cheek, and a filmed chin
     # rest (turned toward the camera, its thumb reaches the nose or its palm the cheek first in
-    # about half of the draws; the prior's unfilmed chin rests keep their draws, see issue notes)
+    # about half of the draws; the prior's unfilmed chin rests keep their draws, from which the
+    # shipped priors were built)
     checked = kind == "palm_cheek" or (kind == "chin_rest" and camera_position is not None)
     for _ in range(PALM_ATTEMPTS if checked else 1):
         params = _draw_event(kind, surf, hand, g, options, region is not None, seed, depth_range=depth_range, max_tilt=max_tilt,
