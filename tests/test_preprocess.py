@@ -370,9 +370,10 @@ def test_ground_truth_carried_into_the_camera_frame_poses_the_same_models():
     # points land where the crop puts the frame's pixels
     import types
 
-    from warpavatar.bench.preprocess_accuracy import _pose, ground_truth_in_camera
+    from warpavatar.bench.preprocess_accuracy import ground_truth_in_camera
     from warpavatar.data.subject import make_subject
     from warpavatar.data.synth import generate_sequence
+    from warpavatar.tracking.tracker import pose_models
 
     syn = generate_sequence(make_subject(2), "palm_cheek", frames=3, resolution=48, seed=2)
     boxes = [[20.0, 22.0, 30.0], [21.0, 22.5, 31.0], [22.0, 23.0, 32.0]]
@@ -380,11 +381,15 @@ def test_ground_truth_carried_into_the_camera_frame_poses_the_same_models():
     moved = ground_truth_in_camera(syn, prep)
     cam = syn.cameras[0]
     Rc, tc = cam.R.numpy(), cam.t.numpy()
-    hand = _pose(syn.subject.hand, moved.hand, 3, hand=True).vertices.double().numpy()
+    models = (syn.subject.head, syn.subject.hand)
+    with torch.no_grad():
+        head_world, _ = pose_models(*models, {"face": syn.ground_truth.face, "hand": syn.ground_truth.hand})
+        head_cam, hand_cam = pose_models(*models, {"face": moved.face, "hand": moved.hand})
+    hand = hand_cam["vertices"].double().numpy()
     assert np.abs(hand - moved.hand_vertices).max() < 2e-5
     assert np.abs(moved.hand_vertices - (syn.ground_truth.hand_vertices @ Rc.T + tc)).max() < 1e-5
-    joints_world = _pose(syn.subject.head, syn.ground_truth.face, 3, hand=False).joints.double().numpy()
-    joints_cam = _pose(syn.subject.head, moved.face, 3, hand=False).joints.double().numpy()
+    joints_world = head_world["joints"].double().numpy()
+    joints_cam = head_cam["joints"].double().numpy()
     assert np.abs(joints_cam - (joints_world @ Rc.T + tc)).max() < 2e-5
     t, (cu, cv, side) = 1, boxes[1]
     expect = (syn.ground_truth.landmarks_face_2d[t] - [cu - side / 2, cv - side / 2]) * (64 / side)

@@ -61,27 +61,15 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.logical_and(a, b).sum() / union) if union else float("nan")
 
 
-def _pose(model, params: dict, T: int, hand: bool):
-    import torch
-
-    f32 = torch.float32
-    kw = {"shape": torch.as_tensor(np.asarray(params["shape"]), dtype=f32)[None].expand(T, -1)}
-    if hand:
-        kw["pose"] = torch.as_tensor(np.concatenate([np.asarray(params["rotation"]), np.asarray(params["pose"])], 1), dtype=f32)
-    else:
-        kw["pose"] = torch.as_tensor(np.asarray(params["pose"]), dtype=f32)
-        kw["expression"] = torch.as_tensor(np.asarray(params["expression"]), dtype=f32)
-    kw["translation"] = torch.as_tensor(np.asarray(params["translation"]), dtype=f32)
-    with torch.no_grad():
-        return model(skinning="torch", **kw)
-
-
 def score(synthetic, prep) -> dict:
     """Metrics (see the module docstring) of preprocessed sequence ``prep`` against ``synthetic``
     (a :class:`~warpavatar.data.synth.SyntheticSequence` whose frames went in)."""
+    import torch
+
     from ..data.preprocess import _crop
     from ..models.procedural_hand import build_procedural_hand
     from ..models.procedural_head import build_procedural_head
+    from ..tracking.tracker import pose_models
 
     gt, T, R = synthetic.ground_truth, synthetic.frame_count, prep.width
     boxes = np.asarray(prep.meta["crop_boxes"], dtype=np.float64)
@@ -97,25 +85,24 @@ def score(synthetic, prep) -> dict:
     # 3-D: the truth in its camera's frame, the estimate in preprocess's (the camera's) frame
     cam = synthetic.cameras[0]
     Rc, tc = cam.R.numpy(), cam.t.numpy()
-    gt_head = _pose(synthetic.subject.head, gt.face, T, hand=False)
-    head = build_procedural_head()
-    hand = build_procedural_hand(side=prep.meta.get("hand_side", "right"))
-    est_head = _pose(head, prep.estimate["face"], T, hand=False)
-    est_hand = _pose(hand, prep.estimate["hand"], T, hand=True)
-    R_gt = np.einsum("ij,tjk->tik", Rc, gt_head.transforms[:, 1, :3, :3].double().numpy())
-    R_est = est_head.transforms[:, 1, :3, :3].double().numpy()
+    with torch.no_grad():
+        gt_head, _ = pose_models(synthetic.subject.head, synthetic.subject.hand, {"face": gt.face, "hand": gt.hand})
+        est_head, est_hand = pose_models(build_procedural_head(), build_procedural_hand(side=prep.meta.get("hand_side", "right")),
+                                         prep.estimate)
+    R_gt = np.einsum("ij,tjk->tik", Rc, gt_head["rotations"][:, 1].double().numpy())
+    R_est = est_head["rotations"][:, 1].double().numpy()
     rot_err = _rotation_angle_deg(R_est, R_gt)
 
     def in_cam(x):
         return x @ Rc.T + tc
 
-    neck_gt = in_cam(gt_head.joints[:, 1].double().numpy())
-    neck_est = est_head.joints[:, 1].double().numpy()
+    neck_gt = in_cam(gt_head["joints"][:, 1].double().numpy())
+    neck_est = est_head["joints"][:, 1].double().numpy()
     lm_gt = in_cam(gt.landmarks_face_3d)
-    lm_est = est_head.landmarks.double().numpy()
+    lm_est = est_head["landmarks"].double().numpy()
     scale = float((lm_est * lm_gt).sum() / (lm_est * lm_est).sum())
     kp_gt = in_cam(gt.landmarks_hand_3d) - neck_gt[:, None]
-    kp_est = scale * (est_hand.landmarks.double().numpy() - neck_est[:, None])
+    kp_est = scale * (est_hand["landmarks"].double().numpy() - neck_est[:, None])
     hand_mm = np.linalg.norm(kp_est - kp_gt, axis=-1).mean(-1) * 1000.0
 
     face_iou, hand_iou = [], []

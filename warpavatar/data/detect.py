@@ -150,8 +150,8 @@ class LandmarkDetector:
         if hand_path is not None:
             self.model_files["hand_landmarker.task"] = MODEL_FILES["hand_landmarker.task"]
 
-    def detect(self, image: np.ndarray) -> Landmarks:
-        """Landmarks of one RGB uint8 image [H, W, 3]."""
+    def detect(self, image: np.ndarray, *, hand: bool = True) -> Landmarks:
+        """Landmarks of one RGB uint8 image [H, W, 3]; ``hand=False`` skips the hand landmarker."""
         from ..interop import native_stderr_filtered
 
         H, W = image.shape[:2]
@@ -159,7 +159,7 @@ class LandmarkDetector:
         out = Landmarks()
         with native_stderr_filtered(_chatter):
             face = self._face.detect(mp_image)
-            hands = self._hand.detect(mp_image) if self._hand is not None else None
+            hands = self._hand.detect(mp_image) if hand and self._hand is not None else None
         if face.face_landmarks:
             pts = face.face_landmarks[0]
             out.face = np.array([[p.x * W, p.y * H] for p in pts], dtype=np.float64)

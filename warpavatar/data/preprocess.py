@@ -269,12 +269,11 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
 
     bar = ProgressBar(2 * T, label="preprocess", enabled=progress)
     with LandmarkDetector(models_dir=models_dir) as detector:
-        full_faces, full_hands = [], []
+        full = []  # the full frames' detections: the face for the crop, the hand for itself
         for t, img in enumerate(frames.images):
-            lm = detector.detect(img)
-            full_faces.append(lm.face)
-            full_hands.append(lm)
+            full.append(detector.detect(img))
             bar.update(t + 1, text="finding the face")
+        full_faces = [lm.face for lm in full]
         if all(f is None for f in full_faces):
             raise UserError(f"{input_path}: no face found in any of the {T} frames")
         boxes = _crop_boxes(full_faces, (H, W), crop_scale, smooth_window)
@@ -283,12 +282,12 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
         found = {"face": 0, "hand": 0}
         for t, img in enumerate(frames.images):
             crop, s, u0, v0 = _crop(img, boxes[t], resolution)
-            lm = detector.detect(crop)
-            if full_hands[t].hand is not None:
-                # the full frame shows the whole hand; the head's crop often cuts it to the fingers
-                # on the face (measured on synthetic pokes: found in the frame, missed in the crop)
-                lm.hand = (full_hands[t].hand - np.array([u0, v0])) * s
-                lm.hand_world, lm.handedness = full_hands[t].hand_world, full_hands[t].handedness
+            # the full frame shows the whole hand; the head's crop often cuts it to the fingers on
+            # the face (measured on synthetic pokes: found in the frame, missed in the crop)
+            lm = detector.detect(crop, hand=full[t].hand is None)
+            if full[t].hand is not None:
+                lm.hand = (full[t].hand - np.array([u0, v0])) * s
+                lm.hand_world, lm.handedness = full[t].hand_world, full[t].handedness
             fm, hm = _masks(lm, crop)
             images.append(crop)
             face_masks.append(fm)

@@ -194,7 +194,8 @@ def hand_side_of(sequence, default: str = "right") -> str:
 
 def pose_models(head, hand, params: dict, *, skinning: str = "torch", dtype=torch.float32, device="cpu"):
     """Posed meshes of a params dict (numpy or tensors). Returns (face ModelOutput-like dict, hand dict)
-    with ``vertices``, ``landmarks``, ``root`` [T, 3] (root joint, world) — scale about the root."""
+    with ``vertices``, ``landmarks``, ``joints``, ``root`` [T, 3] (root joint, world) — scale about
+    the root — and ``rotations`` [T, J, 3, 3] (each joint's world rotation)."""
 
     def t(x):
         return torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x, dtype=dtype, device=device)
@@ -222,7 +223,8 @@ def _pose_one(model, *, shape, expression, pose, translation, scale, skinning):
     tr = translation[:, None]
     verts = s * (out.vertices - root) + root + tr
     lmk = s * (out.landmarks - root) + root + tr
-    return {"vertices": verts, "landmarks": lmk, "root": (root + tr)[:, 0], "joints": s * (out.joints - root) + root + tr}
+    return {"vertices": verts, "landmarks": lmk, "root": (root + tr)[:, 0], "joints": s * (out.joints - root) + root + tr,
+            "rotations": out.transforms[:, :, :3, :3]}
 
 
 def _project(cameras, points: torch.Tensor) -> torch.Tensor:
