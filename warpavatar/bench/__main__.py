@@ -13,7 +13,7 @@ import sys
 from .common import BenchRow
 
 # benchmark modules in warpavatar/bench/, each with cases(device, quick) -> list[BenchRow]
-SUITES = {"ops": ["ops_sdf", "ops_lbs", "ops_raycast", "ops_contact"], "sim": ["sim_tissue"], "fit": ["fit_step"],
+SUITES = {"ops": ["ops_sdf", "ops_lbs", "ops_raycast", "ops_contact", "ops_hash_grid"], "sim": ["sim_tissue"], "fit": ["fit_step"],
           "preprocess": ["preprocess_stages"]}
 
 
