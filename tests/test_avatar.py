@@ -365,6 +365,54 @@ def test_training_steps_lower_the_loss(head):
     print(f"total loss {start:.4f} -> {end:.4f} after 30 steps")
 
 
+def test_hash_grid_encoding_starts_on_the_same_field_and_trains_its_tables(head):
+    # geometry_encoding / render_encoding "hashgrid" (small tables): at the start the hash features'
+    # weights are zero, so the SDF is the frequency-only network's with the same weights; training
+    # (eikonal term included: second derivatives through the Warp kernels) moves the tables and
+    # lowers the loss as the frequency-only network does
+    from warpavatar.avatar.networks import GeometryNetwork
+    from warpavatar.ops.hash_grid import HashGridEncoding
+
+    torch.manual_seed(0)
+    plain = GeometryNetwork(width=32, depth=3, skip=(2,), frequencies=2, feature_dim=4)
+    torch.manual_seed(0)
+    grid = HashGridEncoding(levels=4, features=2, log2_table_size=10, base_resolution=4, max_resolution=32)
+    hashed = GeometryNetwork(width=32, depth=3, skip=(2,), frequencies=2, feature_dim=4, hash_grid=grid)
+    pe = plain.encoding.out_dim
+    assert torch.all(hashed.layers[0].weight[:, pe:] == 0) and torch.all(hashed.layers[2].weight[:, 32 + pe:] == 0)
+    with torch.no_grad():  # the same weights on the inputs both networks have
+        for a, b in zip(plain.layers, hashed.layers):
+            b.weight[:, : a.weight.shape[1]] = a.weight
+            b.bias.copy_(a.bias)
+        hashed.output.load_state_dict(plain.output.state_dict())
+        u = torch.rand(64, 3) - 0.5
+        f_plain, f_hashed = plain(u), hashed(u)
+    assert torch.allclose(f_plain[0], f_hashed[0], atol=1e-6) and torch.allclose(f_plain[1], f_hashed[1], atol=1e-6)
+    assert hashed.encode(u).shape == (64, pe + grid.out_dim)
+
+    cfg = dict(geometry_encoding="hashgrid", render_encoding="hashgrid", hash_levels=4, hash_log2_table=10,
+               hash_base_resolution=4, hash_max_resolution=64)
+    torch.manual_seed(0)
+    av = HeadAvatar(head, AvatarConfig.tiny(**cfg))
+    tables = [av.geometry.residual.hash_grid.table, av.rendering.hash_grid.table]
+    start_tables = [t.detach().clone() for t in tables]
+    frame = _frame(head, _camera())
+    rays = sample_rays(frame)
+
+    def total():
+        return float(av.losses(frame, rays, generator=torch.Generator().manual_seed(0))["total"].detach())
+
+    start = total()
+    opts = av.make_optimizers()
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(30):
+        assert math.isfinite(av.training_step(frame, opts, generator=gen)["total"])
+    assert total() < 0.8 * start
+    assert all(not torch.equal(t.detach(), s) for t, s in zip(tables, start_tables))
+    with pytest.raises(UserError, match="geometry_encoding: expected one of frequency, hashgrid"):
+        AvatarConfig.tiny(geometry_encoding="hash")
+
+
 def test_hand_in_front_takes_the_pixel(head):
     torch.manual_seed(0)
     cfg = AvatarConfig.tiny()

@@ -21,11 +21,13 @@ _POSITIVE_INTS = (
     "geometry_width", "geometry_depth", "geometry_feature", "deformer_width", "deformer_depth", "render_width",
     "render_depth", "hand_width", "hand_depth", "contact_latent", "contact_components", "contact_width",
     "contact_depth", "coefficient_width", "rays_per_frame", "march_steps", "chunk_size", "lbs_samples",
-    "contact_samples", "contact_candidates", "eikonal_samples", "latent_count",
+    "contact_samples", "contact_candidates", "eikonal_samples", "latent_count", "hash_levels", "hash_features",
+    "hash_log2_table", "hash_base_resolution", "hash_max_resolution",
 )
 _NON_NEGATIVE_INTS = ("geometry_frequencies", "deformer_frequencies", "render_frequencies", "hand_frequencies",
                       "contact_frequencies", "secant_steps")
-_POSITIVE_FLOATS = ("softplus_beta", "bound_margin", "bound_scale", "mask_alpha", "learning_rate", "depth_scale")
+_POSITIVE_FLOATS = ("softplus_beta", "bound_margin", "bound_scale", "mask_alpha", "learning_rate", "depth_scale", "hash_bound")
+ENCODINGS = ("frequency", "hashgrid")
 _NON_NEGATIVE_FLOATS = (
     "rgb_weight", "mask_weight", "lbs_weight", "lambda_expression", "lambda_pose", "lambda_skinning",
     "lambda_contact_basis", "lbs_jitter", "contact_weight", "contact_margin", "reg_weight", "reg_margin",
@@ -48,6 +50,10 @@ class AvatarConfig:
     # the canonical SDF is the head-model template's signed distance plus a learned residual
     # (networks.TemplateResidualGeometry), not a free MLP. Why: docs/fit.md, "Template residual"
     geometry_template_residual: bool = False
+    # "frequency": the positional encoding alone; "hashgrid": also a multi-resolution hash-grid
+    # encoding of the canonical point (warpavatar.ops.hash_grid; issue 24), its first-layer
+    # weights starting at zero so the geometric initialisation holds
+    geometry_encoding: str = "frequency"
 
     # ---- deformation network at the deformed point x_d, conditioned on (pose, expression)
     deformer_width: int = 128
@@ -59,6 +65,17 @@ class AvatarConfig:
     render_width: int = 512
     render_depth: int = 4
     render_frequencies: int = 0  # positional-encoding octaves of x_c for the colour network
+    render_encoding: str = "frequency"  # "hashgrid": also the hash-grid encoding of x_c (its own table)
+
+    # ---- the hash-grid encodings (geometry_encoding / render_encoding "hashgrid"): levels of
+    # hash_features features, 2^hash_log2_table rows per level, hash_base_resolution to
+    # hash_max_resolution cells per side over the cube of half side hash_bound (normalised units)
+    hash_levels: int = 16
+    hash_features: int = 2
+    hash_log2_table: int = 19
+    hash_base_resolution: int = 16
+    hash_max_resolution: int = 2048
+    hash_bound: float = 1.0
 
     # ---- hand texture network (hand-canonical point, normal) -> RGB
     hand_width: int = 128
@@ -155,6 +172,13 @@ class AvatarConfig:
                 bad(name, "a number >= 0")
         if self.depth_mode not in DEPTH_MODES:
             bad("depth_mode", f"one of {', '.join(DEPTH_MODES)}")
+        for name in ("geometry_encoding", "render_encoding"):
+            if getattr(self, name) not in ENCODINGS:
+                bad(name, f"one of {', '.join(ENCODINGS)}")
+        if self.hash_log2_table > 26:
+            bad("hash_log2_table", "at most 26 (2^26 rows per level)")
+        if self.hash_max_resolution < self.hash_base_resolution:
+            bad("hash_max_resolution", f"at least hash_base_resolution ({self.hash_base_resolution})")
         for name in ("init_radius", "contact_learning_rate"):
             if getattr(self, name) is not None and not getattr(self, name) > 0:
                 bad(name, "None or a number > 0")

@@ -52,7 +52,6 @@ class RayBatch:
 
 def sample_rays(frame: FrameBatch, count: int | None = None, *, generator: torch.Generator | None = None) -> RayBatch:
     """``count`` random pixels per frame (without replacement), or every pixel when None."""
-    B = frame.batch_size
     dev = frame.device
     H, W = frame.cameras[0].height, frame.cameras[0].width
     pix, ori, dirs = [], [], []
@@ -81,6 +80,18 @@ def _device_generator(generator, device):
     if generator is None or torch.device(generator.device).type != torch.device(device).type:
         return None
     return generator
+
+
+def _hash_grid(config: AvatarConfig, network: str):
+    """The hash-grid encoding of ``network`` ("geometry" or "render") when its config asks for
+    one (``geometry_encoding`` / ``render_encoding``), else None. Each network gets its own."""
+    if getattr(config, f"{network}_encoding") != "hashgrid":
+        return None
+    from ..ops.hash_grid import HashGridEncoding
+
+    return HashGridEncoding(levels=config.hash_levels, features=config.hash_features, log2_table_size=config.hash_log2_table,
+                            base_resolution=config.hash_base_resolution, max_resolution=config.hash_max_resolution,
+                            bound=config.hash_bound)
 
 
 def _normaliser(vertices: torch.Tensor, margin: float):
@@ -208,13 +219,13 @@ class HeadAvatar(nn.Module):
             self.geometry = TemplateResidualGeometry(
                 (canonical.to(center) - center) / radius, head_model.faces, width=config.geometry_width,
                 depth=config.geometry_depth, skip=config.geometry_skip, frequencies=config.geometry_frequencies,
-                feature_dim=config.geometry_feature, beta=config.softplus_beta,
+                feature_dim=config.geometry_feature, beta=config.softplus_beta, hash_grid=_hash_grid(config, "geometry"),
             )  # fmt: skip
         else:
             self.geometry = GeometryNetwork(
                 width=config.geometry_width, depth=config.geometry_depth, skip=config.geometry_skip,
                 frequencies=config.geometry_frequencies, feature_dim=config.geometry_feature,
-                radius=self.init_radius / radius, beta=config.softplus_beta,
+                radius=self.init_radius / radius, beta=config.softplus_beta, hash_grid=_hash_grid(config, "geometry"),
             )  # fmt: skip
         self.deformer = DeformationNetwork(
             condition_dim=cond, expression_count=n_e, pose_feature_count=(J - 1) * 9, joint_count=J,
@@ -222,7 +233,7 @@ class HeadAvatar(nn.Module):
         )  # fmt: skip
         self.rendering = RenderingNetwork(
             condition_dim=cond, feature_dim=config.geometry_feature, width=config.render_width,
-            depth=config.render_depth, frequencies=config.render_frequencies,
+            depth=config.render_depth, frequencies=config.render_frequencies, hash_grid=_hash_grid(config, "render"),
         )  # fmt: skip
         self.contact = ContactDeformer(
             frame_count=config.latent_count, latent_dim=config.contact_latent, components=config.contact_components,

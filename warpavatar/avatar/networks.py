@@ -1,4 +1,5 @@
-"""The avatar's neural fields (torch): positional encoding and the MLPs.
+"""The avatar's neural fields (torch): positional encoding and the MLPs (the hash-grid encoding
+they may add is :mod:`warpavatar.ops.hash_grid`).
 
 Every network works in *normalised* coordinates (metres divided by the head's normalisation
 radius, see :class:`~warpavatar.avatar.model.HeadAvatar`); the modules here know nothing about
@@ -73,6 +74,10 @@ class GeometryNetwork(nn.Module):
     start: hidden weights N(0, 2/width), the encoded (non-raw) inputs' weights zero, the output
     weight N(sqrt(pi / width), 1e-4²) with bias −radius.
 
+    ``hash_grid``: a :class:`~warpavatar.ops.hash_grid.HashGridEncoding` whose features join the
+    encoded input (and its re-injections), their weights starting at zero like the other
+    non-raw inputs'; None: the positional encoding alone.
+
     ``forward(u [..., 3]) -> (sdf [...], feature [..., feature_dim])``.
     """
 
@@ -86,12 +91,15 @@ class GeometryNetwork(nn.Module):
         feature_dim: int = 256,
         radius: float = 0.5,
         beta: float = 100.0,
+        hash_grid: nn.Module | None = None,
     ):
         super().__init__()
         self.encoding = PositionalEncoding(3, frequencies)
+        self.hash_grid = hash_grid
         self.skip = tuple(int(s) for s in skip)
         self.feature_dim = int(feature_dim)
-        enc = self.encoding.out_dim
+        enc = self.encoding.out_dim + (0 if hash_grid is None else hash_grid.out_dim)
+        zero_extra = frequencies > 0 or hash_grid is not None  # inputs beyond the raw xyz start unused
         for s in self.skip:
             if not 0 < s < depth:
                 raise ValueError(f"skip: expected layer indices in [1, {depth - 1}], got {skip}")
@@ -102,9 +110,9 @@ class GeometryNetwork(nn.Module):
             layer = nn.Linear(d_in, width)
             nn.init.normal_(layer.weight, 0.0, math.sqrt(2.0) / math.sqrt(width))
             nn.init.zeros_(layer.bias)
-            if i == 0 and frequencies > 0:
+            if i == 0 and zero_extra:
                 layer.weight.data[:, 3:] = 0.0  # start from the raw coordinates only
-            if i in self.skip and frequencies > 0:
+            if i in self.skip and zero_extra:
                 layer.weight.data[:, d + 3 :] = 0.0  # the re-injected encoding, except raw xyz
             self.layers.append(layer)
             d = width
@@ -134,8 +142,15 @@ class GeometryNetwork(nn.Module):
             self.output.weight[0] /= a
             self.output.bias[0] = -radius - b / a
 
-    def forward(self, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def encode(self, u: torch.Tensor) -> torch.Tensor:
+        """The network's input: [u, its octaves (, its hash-grid features)]."""
         x0 = self.encoding(u)
+        if self.hash_grid is not None:
+            x0 = torch.cat([x0, self.hash_grid(u)], dim=-1)
+        return x0
+
+    def forward(self, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x0 = self.encode(u)
         x = x0
         for i, layer in enumerate(self.layers):
             if i in self.skip:
@@ -175,7 +190,8 @@ class TemplateResidualGeometry(nn.Module):
     """
 
     def __init__(self, template_vertices: torch.Tensor, faces: torch.Tensor, *, width: int, depth: int,
-                 skip: tuple[int, ...] = (), frequencies: int = 6, feature_dim: int = 256, beta: float = 100.0):
+                 skip: tuple[int, ...] = (), frequencies: int = 6, feature_dim: int = 256, beta: float = 100.0,
+                 hash_grid: nn.Module | None = None):
         super().__init__()
         if template_vertices.ndim != 2 or template_vertices.shape[1] != 3:
             raise ValueError(f"template_vertices: expected shape [V, 3], got {list(template_vertices.shape)}")
@@ -183,7 +199,7 @@ class TemplateResidualGeometry(nn.Module):
         self.register_buffer("template_faces", faces.detach().long().clone())
         mean_radius = float(self.template_vertices.norm(dim=-1).mean())
         self.residual = GeometryNetwork(width=width, depth=depth, skip=skip, frequencies=frequencies,
-                                        feature_dim=feature_dim, radius=mean_radius, beta=beta)
+                                        feature_dim=feature_dim, radius=mean_radius, beta=beta, hash_grid=hash_grid)
         with torch.no_grad():  # r ≡ 0 at the start: f is the template's SDF
             self.residual.output.weight[0].zero_()
             self.residual.output.bias[0].zero_()
@@ -252,16 +268,23 @@ class DeformationNetwork(nn.Module):
 class RenderingNetwork(nn.Module):
     """Colour from (canonical point, deformed normal, condition, geometry feature) -> RGB in (0, 1).
 
+    ``hash_grid``: a :class:`~warpavatar.ops.hash_grid.HashGridEncoding` of u_c added to the
+    input (its own table: colour detail is not where the geometry's is), or None.
+
     ``forward(u_c [..., 3], normal [..., 3], condition [..., C], feature [..., F]) -> [..., 3]``.
     """
 
-    def __init__(self, *, condition_dim: int, feature_dim: int, width: int, depth: int, frequencies: int = 0):
+    def __init__(self, *, condition_dim: int, feature_dim: int, width: int, depth: int, frequencies: int = 0,
+                 hash_grid: nn.Module | None = None):
         super().__init__()
         self.encoding = PositionalEncoding(3, frequencies)
-        self.net = mlp(self.encoding.out_dim + 3 + condition_dim + feature_dim, width, depth, 3, activation=nn.ReLU)
+        self.hash_grid = hash_grid
+        extra = 0 if hash_grid is None else hash_grid.out_dim
+        self.net = mlp(self.encoding.out_dim + extra + 3 + condition_dim + feature_dim, width, depth, 3, activation=nn.ReLU)
 
     def forward(self, u_c, normal, condition, feature):
-        return torch.sigmoid(self.net(torch.cat([self.encoding(u_c), normal, condition, feature], dim=-1)))
+        parts = [self.encoding(u_c)] + ([] if self.hash_grid is None else [self.hash_grid(u_c)])
+        return torch.sigmoid(self.net(torch.cat([*parts, normal, condition, feature], dim=-1)))
 
 
 class HandTextureNetwork(nn.Module):

@@ -34,6 +34,9 @@ def register(subparsers) -> None:
     p.add_argument("--geometry", default=None, choices=["template-residual", "free"],
                    help="the canonical SDF: the head-model template's signed distance plus a learned residual, or a free network "
                    "warm-started on it (preset default: tiny template-residual, full free)")
+    p.add_argument("--encoding", default=None, choices=["frequency", "hashgrid"],
+                   help="how the geometry and colour networks see the canonical point: positional encoding alone, or also a "
+                   "multi-resolution hash grid (Warp kernels; preset default frequency)")
     p.add_argument("--no-contact-gate", action="store_true",
                    help="let every frame deform (default: frames whose hand stays over 2 mm off the head get no contact deformation)")
     p.add_argument("--depth", default="none", choices=["none", "sensor", "estimate"],
@@ -159,6 +162,8 @@ def _cmd_fit(args: argparse.Namespace) -> None:
         overrides.setdefault("avatar_overrides", {})["depth_weight"] = float(args.depth_weight)
     if args.geometry is not None:
         overrides.setdefault("avatar_overrides", {})["geometry_template_residual"] = args.geometry == "template-residual"
+    if args.encoding is not None:
+        overrides.setdefault("avatar_overrides", {}).update(geometry_encoding=args.encoding, render_encoding=args.encoding)
     if args.anchor_weight is not None:
         if args.anchor_weight < 0:
             raise UserError(f"--anchor-weight: expected >= 0, got {args.anchor_weight}")
