@@ -16,6 +16,10 @@ Rows:
   device synchronisation on both sides (so their sum is a little above the plain step). The
   reference column is the same phase of the old step.
 
+* ``fit_step:hashgrid`` and ``fit_step:hashgrid:<phase>``: the same step with hash-grid
+  encodings in the geometry and colour networks (``fit --encoding hashgrid``, 16 levels × 2
+  features, 2^19 rows); the reference is the step (or phase) with the positional encoding alone.
+
 * ``tiny_step:template_residual``: median wall time of a step of the tiny preset (its 256
   rays, the CPU fit's size) with the template-residual geometry (the preset's default); the
   reference is the same step with the free geometry network (``--geometry free``), two trainers
@@ -224,7 +228,27 @@ def _cases(device: str, quick: bool, cuda: bool) -> list[BenchRow]:
     new = _phases(trainer, device)
     for phase in PHASES:
         rows.append(BenchRow(f"fit_step:{phase}", size, rays, max(new[phase], 1e-9), "same phase before", max(old[phase], 1e-9)))
+    rows.extend(_hash_grid_rows(device, rays, resolution, repeats, trainer))
     rows.append(_tiny_geometry_row(device, resolution, repeats))
+    return rows
+
+
+def _hash_grid_rows(device: str, rays: int, resolution: int, repeats: int, frequency) -> list[BenchRow]:
+    """The full preset's step with hash-grid encodings in the geometry and colour networks
+    (``--encoding hashgrid``) against the same step with the positional encoding alone
+    (``frequency``, the trainer of the rows above), timed alternately; then both split in phases."""
+    hashed = _trainer(device, rays, resolution, overrides={"geometry_encoding": "hashgrid", "render_encoding": "hashgrid"})
+    hashed.step()  # warm-up: the hash-grid kernels' module load
+    t_hash, t_freq = [], []
+    for _ in range(repeats):
+        t_hash.append(_timed_step(hashed, device))
+        t_freq.append(_timed_step(frequency, device))
+    size = f"R={rays} S={hashed.avatar.config.march_steps} {resolution}px"
+    rows = [BenchRow("fit_step:hashgrid", size, rays, sorted(t_hash)[len(t_hash) // 2], "positional encoding alone (frequency)",
+                     sorted(t_freq)[len(t_freq) // 2])]
+    new, old = _phases(hashed, device), _phases(frequency, device)
+    for phase in PHASES:
+        rows.append(BenchRow(f"fit_step:hashgrid:{phase}", size, rays, max(new[phase], 1e-9), "same phase, frequency", max(old[phase], 1e-9)))
     return rows
 
 
