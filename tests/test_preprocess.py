@@ -20,6 +20,7 @@ import torch
 from warpavatar.data.detect import FACE_OVAL, MEDIAPIPE_TO_IBUG68, MODEL_FILES, LandmarkDetector, find_model_file
 from warpavatar.data.video import read_frames
 from warpavatar.errors import UserError
+from warpavatar.models.landmark_embedding import MEDIAPIPE_LAYOUT, for_face_landmarks
 
 from cli_helpers import cli_in_process as _cli_in_process
 
@@ -129,7 +130,7 @@ def test_model_files_are_verified_and_a_missing_one_is_named(tmp_path):
     (tmp_path / "hand_landmarker.task").write_bytes(b"not the model")
     with pytest.raises(UserError, match="SHA-256 differs"):
         find_model_file("hand_landmarker.task", tmp_path)
-    assert set(MODEL_FILES) == {"face_landmarker.task", "hand_landmarker.task"}
+    assert set(MODEL_FILES) == {"face_landmarker.task", "hand_landmarker.task", "selfie_segmenter.tflite"}
 
 
 # ---- placement of the models from known parameters ----------------------------------------------
@@ -194,9 +195,12 @@ def test_preprocess_a_photograph(tmp_path):
     assert seq.frame_count == 1 and seq.width == seq.height == 256
     assert seq.meta["intrinsics"].startswith("estimated") and seq.meta["detected"] == {"face_frames": 1, "hand_frames": 0, "frames": 1}
     assert seq.face_masks[0].mean() > 0.2 and not seq.hand_masks[0].any()
-    # the fitted head model projects onto MediaPipe's landmarks within 2 % of the face width
-    # (measured: inner points 1.1 %, all 68 1.45 %; PnP alone left the inner points at 4.2 %)
+    # the fitted head model (its landmarks embedded where MediaPipe puts them, as the sequence
+    # records) projects onto MediaPipe's landmarks within 2 % of the face width (measured with
+    # the model's own embedding: inner points 1.1 %, all 68 1.45 %; PnP alone 4.2 %)
     head, hand = build_models(hand_side_of(seq))
+    assert seq.meta["landmarks"]["face"] == MEDIAPIPE_LAYOUT
+    head = for_face_landmarks(head, seq.meta["landmarks"]["face"])
     with torch.no_grad():
         f, _ = pose_models(head, hand, initial_params(seq), dtype=torch.float64)
     cam = seq.cameras[0]
@@ -267,6 +271,56 @@ def test_head_mask_follows_the_silhouette(synthetic_256):
             iou = (mask & truth).sum() / (mask | truth).sum()
             iou_polygon = (polygon & truth).sum() / (polygon | truth).sum()
             assert iou > 0.8 and iou > iou_polygon + 0.2, (t, iou, iou_polygon)
+
+
+def test_masks_leave_out_what_the_segmenter_calls_background():
+    # a hand of spread fingers on skin-coloured background: GrabCut cannot part them, so the hand
+    # mask stays near the grown hull; a person map that says "background" between the fingers
+    # takes those pixels out (but never the bones themselves); the head mask likewise
+    from warpavatar.data.preprocess import HAND_BONES, NOT_PERSON, _hand_mask, _head_mask
+
+    image = np.full((128, 128, 3), (200, 150, 120), np.uint8)
+    wrist = np.array([64.0, 110.0])
+    points = [wrist]
+    for k, angle in enumerate(np.radians([-60, -30, 0, 30, 60])):  # five straight fingers, fanned
+        d = np.array([np.sin(angle), -np.cos(angle)])
+        base = wrist + 25 * d if k else wrist + 12 * d
+        points += [base + 12 * j * d for j in range(4)]
+    points = np.array(points)
+    person = np.zeros((128, 128), np.float32)
+    for a, b in HAND_BONES:  # the segmenter's person: the fingers, 5 px wide
+        cv2.line(person, tuple(np.round(points[a]).astype(int)), tuple(np.round(points[b]).astype(int)), 1.0, 5)
+    plain, guided = _hand_mask(image, points), _hand_mask(image, points, person)
+    gap = (person < NOT_PERSON) & plain  # hull pixels the segmenter calls background
+    assert gap.sum() > 300, gap.sum()
+    bones = _bones(points, HAND_BONES, 128)
+    assert not (guided & gap & ~bones).any() and (guided & bones).sum() == bones.sum()
+    assert guided.sum() < 0.6 * plain.sum()
+    # the head: pixels outside the inner oval the segmenter calls background leave the mask
+    theta = np.linspace(0, 2 * np.pi, 36, endpoint=False)
+    oval = np.stack([64 + 30 * np.cos(theta), 64 + 40 * np.sin(theta)], 1)
+    face_only = np.zeros((128, 128), np.float32)
+    cv2.ellipse(face_only, (64, 64), (27, 36), 0, 0, 360, 1.0, -1)
+    assert _head_mask(image, oval, face_only).sum() < _head_mask(image, oval).sum()
+    assert not (_head_mask(image, oval, face_only) & (face_only < NOT_PERSON) & ~_inner(oval, 0.85, 128)).any()
+
+
+def _bones(points, bones, size):
+    """The bones drawn as preprocess's certain-hand seeds (1 px wide at this palm size)."""
+    from warpavatar.data.preprocess import _bone_seed_width
+
+    out = np.zeros((size, size), np.uint8)
+    width = _bone_seed_width(points)
+    for a, b in bones:
+        cv2.line(out, tuple(int(x) for x in np.round(points[a])), tuple(int(x) for x in np.round(points[b])), 1, width)
+    return out.astype(bool)
+
+
+def _inner(oval, factor, size):
+    out = np.zeros((size, size), np.uint8)
+    c = oval.mean(0)
+    cv2.fillPoly(out, [np.round(c + factor * (oval - c)).astype(np.int32)], 1)
+    return out.astype(bool)
 
 
 # ---- the head fitted to landmarks ----------------------------------------------------------------

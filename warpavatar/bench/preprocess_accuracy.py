@@ -1,4 +1,4 @@
-"""``python -m warpavatar.bench.preprocess_accuracy [--kinds K ...] [--seeds S ...] [--frames T] [--resolution R] [--framing head|scene] [--out DIR] [--run [--iterations N]]``
+"""``python -m warpavatar.bench.preprocess_accuracy [--kinds K ...] [--seeds S ...] [--frames T] [--resolution R] [--framing head|scene] [--out DIR] [--run [--iterations N]] [--no-segmentation]``
 
 The video front end scored against ground truth: synthetic sequences of each interaction kind are
 rendered, only their RGB frames are written as a folder of PNGs, ``warpavatar preprocess`` runs on
@@ -240,7 +240,7 @@ def format_table(rows: list[dict]) -> str:
 
 
 def run(kinds, seeds, *, frames: int, resolution: int, framing: str, out: pathlib.Path | None, log=print,
-        chain: bool = False, iterations: int | None = None) -> list[dict]:
+        chain: bool = False, iterations: int | None = None, segmentation: bool = True) -> list[dict]:
     """Score each kind × seed (module docstring); with ``chain`` (needs ``out``) also run the
     avatar chain on both inputs (row keys "preprocessed" and "emulated")."""
     import dataclasses
@@ -264,7 +264,7 @@ def run(kinds, seeds, *, frames: int, resolution: int, framing: str, out: pathli
                 for t, img in enumerate(syn.images):
                     write_png(folder / f"{t:05d}.png", img)
                 with contextlib.redirect_stderr(io.StringIO()):
-                    preprocess(folder, folder.with_suffix(".seq"), resolution=resolution, progress=False)
+                    preprocess(folder, folder.with_suffix(".seq"), resolution=resolution, segmentation=segmentation, progress=False)
                 prep = load_sequence(folder.with_suffix(".seq"))
                 row = {"name": f"{kind} s{seed}", "kind": kind, "seed": int(seed), **score(syn, prep),
                        "seconds": round(time.perf_counter() - t0, 1)}
@@ -296,13 +296,15 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=pathlib.Path, default=None, help="folder for report.md, results.json and pictures")
     parser.add_argument("--run", action="store_true", help="also `warpavatar run` each sequence, preprocessed and from its emulated estimates")
     parser.add_argument("--iterations", type=int, default=None, help="--run: fit iterations (tiny preset default 1000)")
+    parser.add_argument("--no-segmentation", action="store_true", help="preprocess without the selfie segmenter (its --no-segmentation)")
     args = parser.parse_args(argv)
     if args.run and args.out is None:
         parser.error("--run needs --out (the runs are written there)")
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
     rows = run(args.kinds, args.seeds, frames=args.frames, resolution=args.resolution, framing=args.framing, out=args.out,
-               log=lambda line: print(line, file=sys.stderr, flush=True), chain=args.run, iterations=args.iterations)
+               log=lambda line: print(line, file=sys.stderr, flush=True), chain=args.run, iterations=args.iterations,
+               segmentation=not args.no_segmentation)
     table = format_table(rows)
     if args.run:
         table += "\n\n`warpavatar run` (tiny preset), eval means [mm]:\n\n" + format_run_table(rows)

@@ -6,8 +6,10 @@ keypoints of the procedural hand posed with known parameters (the same for every
 
 Rows (``items`` = frames, so ``items/s`` is frames per second):
 
-* ``detect:full-frame face`` / ``detect:crop face+hand``: MediaPipe's landmarkers;
-* ``masks:head (GrabCut)``: reference, the face-oval polygon it starts from;
+* ``detect:full-frame face+hand`` / ``detect:hand second look`` (the face's square and the
+  mirrored frame, taken where the frame shows no hand: here every frame) / ``detect:crop face`` /
+  ``detect:selfie segmenter``: MediaPipe's landmarkers and segmenter;
+* ``masks:head (GrabCut)`` (guided by the segmenter): reference, the face-oval polygon it starts from;
 * ``fit:head`` (all frames at once): reference, per-frame PnP, the placement it refines;
 * ``fit:hand`` (keypoint IK, all frames at once): reference, per-frame palm PnP;
 * ``depth:models' estimate``: the occlusion order and the rendered depth;
@@ -45,8 +47,9 @@ def cases(device: str, quick: bool) -> list[BenchRow]:
     from ..data.face_fit import fit_head_to_landmarks
     from ..data.frame_depth import model_depth_estimate, order_hand_in_front
     from ..data.hand_fit import fit_hand_to_keypoints
-    from ..data.preprocess import JAW, PALM, _crop, _crop_boxes, _head_mask, _pnp, _rest_points, _translation_for, preprocess
+    from ..data.preprocess import JAW, PALM, _crop, _crop_boxes, _hand_second_look, _head_mask, _pnp, _rest_points, _translation_for, preprocess
     from ..models.procedural_hand import build_procedural_hand, sample_hand_pose
+    from ..models.landmark_embedding import MEDIAPIPE_LAYOUT, for_face_landmarks
     from ..models.procedural_head import build_procedural_head
 
     if device != "cpu":
@@ -54,16 +57,22 @@ def cases(device: str, quick: bool) -> list[BenchRow]:
     T = 4 if quick else 16
     frames = _frames(T)
     rows = []
-    with LandmarkDetector() as det:
+    with LandmarkDetector(segmenter=True) as det:
         full = [det.detect(f).face for f in frames]
         t = time_call(lambda: [det.detect(f) for f in frames], "cpu", repeats=1, warmup=0)
         rows.append(BenchRow("detect:full-frame face+hand", f"T={T} 512 px", T, t, "-", None))
+        # the photograph has no hand: every frame takes the second look (face square, mirror)
+        t = time_call(lambda: [_hand_second_look(det, f, face) for f, face in zip(frames, full)], "cpu", repeats=1, warmup=0)
+        rows.append(BenchRow("detect:hand second look", f"T={T} 512 px", T, t, "-", None))
         boxes = _crop_boxes(full, frames[0].shape[:2], 1.6, 5)
         cropped = [_crop(f, b, 256) for f, b in zip(frames, boxes)]
         crops = [c[0] for c in cropped]
-        lms = [det.detect(c) for c in crops]
-        t = time_call(lambda: [det.detect(c) for c in crops], "cpu", repeats=1, warmup=0)
-        rows.append(BenchRow("detect:crop face+hand", f"T={T} 256 px", T, t, "-", None))
+        lms = [det.detect(c, hand=False) for c in crops]
+        t = time_call(lambda: [det.detect(c, hand=False) for c in crops], "cpu", repeats=1, warmup=0)
+        rows.append(BenchRow("detect:crop face", f"T={T} 256 px", T, t, "-", None))
+        persons = [det.person(c) for c in crops]
+        t = time_call(lambda: [det.person(c) for c in crops], "cpu", repeats=1, warmup=0)
+        rows.append(BenchRow("detect:selfie segmenter", f"T={T} 256 px", T, t, "-", None))
     ovals = [lm.face[list(FACE_OVAL)] for lm in lms]
 
     def polygons():
@@ -71,10 +80,10 @@ def cases(device: str, quick: bool) -> list[BenchRow]:
             m = np.zeros((256, 256), np.uint8)
             cv2.fillPoly(m, [np.round(oval).astype(np.int32)], 1)
 
-    t = time_call(lambda: [_head_mask(c, o) for c, o in zip(crops, ovals)], "cpu", repeats=1, warmup=0)
+    t = time_call(lambda: [_head_mask(c, o, m) for c, o, m in zip(crops, ovals, persons)], "cpu", repeats=1, warmup=0)
     rows.append(BenchRow("masks:head (GrabCut)", f"T={T} 256 px", T, t, "face-oval polygon (cv2.fillPoly)", time_call(polygons, "cpu")))
 
-    head, hand = build_procedural_head(), build_procedural_hand(side="right")
+    head, hand = for_face_landmarks(build_procedural_head(), MEDIAPIPE_LAYOUT), build_procedural_hand(side="right")
     head_lmk, head_root, hand_kp, hand_root = _rest_points(head, hand)
     # the crops' cameras as preprocess makes them under its 60 deg estimate
     f_full = 512 / (2 * np.tan(np.radians(30)))
@@ -111,7 +120,7 @@ def cases(device: str, quick: bool) -> list[BenchRow]:
     fit = fit_hand_to_keypoints(hand, uv, cams, hrot, htrans)
     face_params = {k: face[k] for k in ("shape", "expression", "pose", "translation")}
     hand_params = {k: fit[k] for k in ("shape", "rotation", "pose", "translation")}
-    face_masks = np.stack([_head_mask(c, o) for c, o in zip(crops, ovals)])
+    face_masks = np.stack([_head_mask(c, o, m) for c, o, m in zip(crops, ovals, persons)])
     hand_masks = np.zeros_like(face_masks)
     ids = list(range(T))
 

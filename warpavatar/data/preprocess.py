@@ -9,17 +9,20 @@ Per frame, in order:
    without a face take the crop interpolated from their neighbours;
 3. in the crop, the face (478 points, mapped to iBUG-68) is detected again at the working
    resolution; the hand (21 OpenPose points) is taken from the full frame, which shows all of it,
-   mapped into the crop (its points may fall outside), and detected in the crop only where the
-   full frame found none;
+   mapped into the crop (its points may fall outside); where the full frame shows none, it is
+   looked for again in a square around the face (``HAND_ROI_SCALE`` × its extent) and then in
+   the mirrored frame;
 4. masks: the face mask is the head's silhouette by GrabCut seeded from the face-oval polygon,
    the hand by GrabCut inside the grown convex hull of its 21 points, seeded from its bones;
-   hand pixels are removed from the face mask;
+   where MediaPipe's selfie segmenter sees no person, both are background; hand pixels are
+   removed from the face mask;
 5. cameras: OpenCV pinhole with ``focal`` [px of the full frame], or ``fov`` [deg, horizontal],
    else an estimate (a horizontal field of view of 60°, a phone camera's typical one), recorded
    in ``meta.intrinsics``; each frame's crop shifts and scales the principal point and focal;
    the world frame is the camera's (R = I, t = 0);
 6. initial estimates: the head model placed by PnP of its iBUG-68 landmarks (without the jaw
-   contour, whose iBUG points follow the silhouette) on the detected ones, then fitted to all
+   contour, whose iBUG points follow the silhouette; the landmarks embedded where MediaPipe puts
+   them, :mod:`warpavatar.models.landmark_embedding`) on the detected ones, then fitted to all
    frames' landmarks at once (:func:`warpavatar.data.face_fit.fit_head_to_landmarks`: shared
    shape, per-frame expression, rotation, jaw and translation, robust to landmarks the hand
    hides, temporally smooth); the hand placed by PnP of its palm keypoints (wrist, the five
@@ -34,7 +37,6 @@ Per frame, in order:
    depth of ``--depth DIR`` (also written as metric ``depth``) or else the fitted models' rendered
    depth, recorded in ``meta.depth``.
 
-Not yet here (issue 22): a segmentation model for the masks.
 """
 
 from __future__ import annotations
@@ -57,6 +59,12 @@ PALM = (0, 1, 5, 9, 13, 17)  # OpenPose wrist, thumb CMC, index / middle / ring 
 # more than this behind the head's root joint (about the head's depth, 0.2 m, less the root's
 # ~0.08 m behind the face) is a false one (measured: the detector finding a "hand" in a cheek)
 HAND_BEHIND_HEAD_M = 0.12
+# a hand touching the face lies within about one face width of it: the square looked in again
+# for a hand the full frame missed spans this many face extents
+HAND_ROI_SCALE = 3.5
+# the selfie segmenter's person probability below which a pixel is background for the masks'
+# GrabCut (its probabilities are near 0 or 1 except along edges)
+NOT_PERSON = 0.1
 
 
 def _smooth(values: np.ndarray, valid: np.ndarray, window: int) -> np.ndarray:
@@ -106,18 +114,45 @@ def _crop(image: np.ndarray, box, resolution: int, *, nearest: bool = False) -> 
     return out, s, u0, v0
 
 
-def _head_mask(image: np.ndarray, oval: np.ndarray) -> np.ndarray:
+def _hand_second_look(detector, image: np.ndarray, face: np.ndarray | None):
+    """The hand of a full frame in which the landmarker found none, or None: looked for again in a
+    square around the face (``HAND_ROI_SCALE`` × the face's extent, where a hand touching the
+    face must be), where it fills more of the palm detector's input, then in the mirrored frame.
+    Returns :class:`~warpavatar.data.detect.Landmarks` in full-frame pixels (hand fields only).
+
+    Measured on synthetic frames of the five kinds (seeds 1-6, 256 px, scene framing; 176 frames
+    with a visible hand): the frame alone finds 158, with the face's square 164, with the mirror
+    as well 165 (docs/experiments/2026-12-22-preprocess-against-ground-truth.md)."""
+    if face is not None:
+        lo, hi = face.min(0), face.max(0)
+        side = HAND_ROI_SCALE * float(max(hi - lo))
+        # at least the palm detector's scale (a small ROI is enlarged), at most what it resolves
+        size = int(np.clip(round(side), 256, 1024))
+        roi, s, u0, v0 = _crop(image, ((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, side), size)
+        found = detector.detect(roi, face=False)
+        if found.hand is not None:
+            found.hand = found.hand / s + np.array([u0, v0])
+            return found
+    found = detector.detect_hand_mirrored(image)
+    return found if found.hand is not None else None
+
+
+def _head_mask(image: np.ndarray, oval: np.ndarray, person: np.ndarray | None = None) -> np.ndarray:
     """The head's silhouette (face, hair, ears, neck: what the avatar's mask loss compares its
     own silhouette with) by GrabCut, seeded from the face-oval polygon: inside 0.85 × the oval
     (about its centroid) certainly head, out to 1.25 × probably head, out to 1.8 × probably
-    background, beyond that background. Measured on synthetic 256 px frames against the true
-    silhouette: IoU 0.91-0.98, where the oval polygon alone scores 0.54-0.61."""
+    background, beyond that background; with ``person`` (the segmenter's probability [H, W]),
+    pixels it gives below ``NOT_PERSON`` are background outside the inner oval. Measured on
+    synthetic 256 px frames against the true silhouette: IoU 0.91-0.98, where the oval polygon
+    alone scores 0.54-0.61."""
     import cv2
 
     centre = oval.mean(axis=0)
     seeds = np.full(image.shape[:2], cv2.GC_BGD, np.uint8)
     for factor, label in ((1.8, cv2.GC_PR_BGD), (1.25, cv2.GC_PR_FGD), (0.85, cv2.GC_FGD)):
         cv2.fillPoly(seeds, [np.round(centre + factor * (oval - centre)).astype(np.int32)], label)
+    if person is not None:
+        seeds[(person < NOT_PERSON) & (seeds != cv2.GC_FGD)] = cv2.GC_BGD
     background, foreground = np.zeros((1, 65)), np.zeros((1, 65))
     try:
         cv2.grabCut(np.ascontiguousarray(image[..., ::-1]), seeds, None, background, foreground, 5, cv2.GC_INIT_WITH_MASK)
@@ -126,28 +161,36 @@ def _head_mask(image: np.ndarray, oval: np.ndarray) -> np.ndarray:
     return (seeds == cv2.GC_FGD) | (seeds == cv2.GC_PR_FGD)
 
 
-def _masks(lm, image: np.ndarray):
+def _masks(lm, image: np.ndarray, person: np.ndarray | None = None):
     """(head mask, hand mask) [H, W] bool of one crop: the head silhouette by :func:`_head_mask`
-    and the hand by :func:`_hand_mask`. The caller removes the hand's pixels from the head's once
-    the hand detection is accepted."""
+    and the hand by :func:`_hand_mask`, both told where the segmenter sees no person (``person``,
+    or None). The caller removes the hand's pixels from the head's once the hand detection is
+    accepted."""
     from .detect import FACE_OVAL
 
     empty = np.zeros(image.shape[:2], bool)
-    face = empty if lm.face is None else _head_mask(image, lm.face[list(FACE_OVAL)])
-    return face, empty.copy() if lm.hand is None else _hand_mask(image, lm.hand)
+    face = empty if lm.face is None else _head_mask(image, lm.face[list(FACE_OVAL)], person)
+    return face, empty.copy() if lm.hand is None else _hand_mask(image, lm.hand, person)
 
 
 # OpenPose-21 bones: each finger from the wrist, base to tip
 HAND_BONES = tuple((0 if k % 4 == 0 else k, k + 1) for k in range(20))
 
 
-def _hand_mask(image: np.ndarray, points: np.ndarray) -> np.ndarray:
+def _bone_seed_width(points: np.ndarray) -> int:
+    """Line width [px] of the bones drawn as certain hand: a twentieth of the palm's width."""
+    return max(1, int(round(0.05 * float(np.linalg.norm(points[5] - points[17])))))
+
+
+def _hand_mask(image: np.ndarray, points: np.ndarray, person: np.ndarray | None = None) -> np.ndarray:
     """The hand's pixels by GrabCut inside the keypoints' convex hull grown by a fifth of the
     palm's width (outside it: background): the bones drawn thin are certainly hand, drawn at a
     quarter of the palm's width (with the palm polygon) probably hand, the rest of the hull
     probably background. The hull alone (what this replaced) takes the background between spread
     fingers for hand; where the colour model cannot separate the hand from skin behind it the
-    answer stays within the grown hull. ``points`` [21, 2] crop pixels (may lie outside)."""
+    answer stays within the grown hull; with ``person``, pixels the segmenter gives below
+    ``NOT_PERSON`` are background except on the thin bones. ``points`` [21, 2] crop pixels (may
+    lie outside)."""
     import cv2
 
     H, W = image.shape[:2]
@@ -159,10 +202,12 @@ def _hand_mask(image: np.ndarray, points: np.ndarray) -> np.ndarray:
     seeds = np.where(hull > 0, cv2.GC_PR_BGD, cv2.GC_BGD).astype(np.uint8)
     pts = np.round(points).astype(np.int32)
     cv2.fillPoly(seeds, [pts[[0, 1, 5, 9, 13, 17]]], cv2.GC_PR_FGD)
-    for width, label in ((max(2, int(round(0.25 * palm))), cv2.GC_PR_FGD), (max(1, int(round(0.05 * palm))), cv2.GC_FGD)):
+    for width, label in ((max(2, int(round(0.25 * palm))), cv2.GC_PR_FGD), (_bone_seed_width(points), cv2.GC_FGD)):
         for a, b in HAND_BONES:
             cv2.line(seeds, tuple(int(x) for x in pts[a]), tuple(int(x) for x in pts[b]), int(label), width)
     seeds[hull == 0] = cv2.GC_BGD
+    if person is not None:
+        seeds[(person < NOT_PERSON) & (seeds != cv2.GC_FGD)] = cv2.GC_BGD
     if (seeds == cv2.GC_BGD).any() and ((seeds == cv2.GC_FGD) | (seeds == cv2.GC_PR_FGD)).any():
         background, foreground = np.zeros((1, 65)), np.zeros((1, 65))
         try:
@@ -221,16 +266,18 @@ def _fill_nearest(values: list, default: np.ndarray) -> np.ndarray:
 
 def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: int | None = None, stride: int = 1,
                max_frames: int | None = None, focal: float | None = None, fov: float | None = None, models_dir=None,
-               crop_scale: float = 1.6, smooth_window: int = 5, depth_dir=None, overwrite: bool = False,
-               progress: bool = True) -> pathlib.Path:
+               crop_scale: float = 1.6, smooth_window: int = 5, depth_dir=None, segmentation: bool = True,
+               overwrite: bool = False, progress: bool = True) -> pathlib.Path:
     """Turn ``input_path`` (video file or image folder) into the sequence folder ``out``.
 
     ``resolution``: side of the square frames [px]; ``focal`` [px] / ``fov`` [deg]: the camera's
     horizontal focal length or field of view, when known; ``crop_scale``: the crop's side over the
-    face landmarks' extent; ``depth_dir``: sensor depth maps (:func:`~warpavatar.data.frame_depth.sensor_depth_files`).
+    face landmarks' extent; ``depth_dir``: sensor depth maps (:func:`~warpavatar.data.frame_depth.sensor_depth_files`);
+    ``segmentation``: guide the masks by MediaPipe's selfie segmenter.
     Returns ``out``."""
     from ..camera import PinholeCamera
     from ..models.procedural_hand import build_procedural_hand
+    from ..models.landmark_embedding import MEDIAPIPE_LAYOUT, for_face_landmarks
     from ..models.procedural_head import build_procedural_head
     from ..progress import ProgressBar
     from .detect import LandmarkDetector
@@ -268,11 +315,16 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
         read_depth_png(sensor[0], (W, H))
 
     bar = ProgressBar(2 * T, label="preprocess", enabled=progress)
-    with LandmarkDetector(models_dir=models_dir) as detector:
+    with LandmarkDetector(models_dir=models_dir, segmenter=segmentation) as detector:
         full = []  # the full frames' detections: the face for the crop, the hand for itself
         for t, img in enumerate(frames.images):
-            full.append(detector.detect(img))
-            bar.update(t + 1, text="finding the face")
+            lm = detector.detect(img)
+            if lm.hand is None:
+                again = _hand_second_look(detector, img, lm.face)
+                if again is not None:
+                    lm.hand, lm.hand_world, lm.handedness = again.hand, again.hand_world, again.handedness
+            full.append(lm)
+            bar.update(t + 1, text="finding the face and the hand")
         full_faces = [lm.face for lm in full]
         if all(f is None for f in full_faces):
             raise UserError(f"{input_path}: no face found in any of the {T} frames")
@@ -282,13 +334,14 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
         found = {"face": 0, "hand": 0}
         for t, img in enumerate(frames.images):
             crop, s, u0, v0 = _crop(img, boxes[t], resolution)
-            # the full frame shows the whole hand; the head's crop often cuts it to the fingers on
-            # the face (measured on synthetic pokes: found in the frame, missed in the crop)
-            lm = detector.detect(crop, hand=full[t].hand is None)
+            # the hand comes from the full frame, which shows all of it; the head's crop often cuts
+            # it to the fingers on the face (measured on synthetic pokes: found in the frame,
+            # missed in the crop)
+            lm = detector.detect(crop, hand=False)
             if full[t].hand is not None:
                 lm.hand = (full[t].hand - np.array([u0, v0])) * s
                 lm.hand_world, lm.handedness = full[t].hand_world, full[t].handedness
-            fm, hm = _masks(lm, crop)
+            fm, hm = _masks(lm, crop, detector.person(crop) if segmentation else None)
             images.append(crop)
             face_masks.append(fm)
             hand_masks.append(hm)
@@ -306,7 +359,9 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
     bar.close()
 
     side = max(("right", "left"), key=lambda x: sides.count(x)) if any(sides) else "right"
-    head, hand = build_procedural_head(), build_procedural_hand(side=side)
+    # the head's landmarks where MediaPipe puts them (warpavatar.models.landmark_embedding), not
+    # where the iBUG definition does: the per-feature offsets between the two turn into head pitch
+    head, hand = for_face_landmarks(build_procedural_head(), MEDIAPIPE_LAYOUT), build_procedural_hand(side=side)
     head_lmk, head_root, hand_kp, hand_root = _rest_points(head, hand)
     inner = np.arange(68) >= JAW.stop
     face_poses, hand_poses = [], []
@@ -364,7 +419,7 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
         "name": pathlib.Path(str(input_path)).stem, "source": "warpavatar.preprocess", "input": str(input_path),
         "input_frames": frames.indices, "input_size": [W, H], "fps": frames.fps, "intrinsics": intrinsics,
         "focal_full_frame_px": f_full, "crop_boxes": boxes.round(3).tolist(), "hand_side": side,
-        "landmarks": {"face": "ibug68 (MediaPipe face landmarker, mapped)", "hand": "openpose21 (MediaPipe hand landmarker)"},
+        "landmarks": {"face": MEDIAPIPE_LAYOUT, "hand": "openpose21 (MediaPipe hand landmarker)"},
         "detected": {"face_frames": found["face"], "hand_frames": found["hand"], "frames": T},
         "estimated": {"face_frames": sum(p is not None for p in face_poses), "hand_frames": sum(p is not None for p in hand_poses)},
         "hand_rejected_frames": rejected,
@@ -373,6 +428,7 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
         "hand_fit_residual_px": [None if not np.isfinite(r) else round(float(r), 3) for r in hand_residual],
         "hand_moved_in_front_m": [round(float(x), 5) for x in hand_shift],
         "depth": depth_source,
+        "segmentation": "MediaPipe selfie segmenter + GrabCut" if segmentation else "GrabCut from the landmarks (--no-segmentation)",
         "models": detector.model_files,
     }
     seq = Sequence(images=np.stack(images), face_masks=masks_face, hand_masks=masks_hand, cameras=cameras,

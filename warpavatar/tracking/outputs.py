@@ -132,11 +132,17 @@ def render_overlays(result, sequence, *, alpha: float = 0.55, device="cpu") -> l
 
 
 def _models(sequence, device):
+    """The procedural head and hand for tracking ``sequence``: the head's landmarks embedded as the
+    sequence's detector places them (``meta.landmarks.face``; the model's own iBUG-68 otherwise)."""
+    from ..models.landmark_embedding import for_face_landmarks
     from ..models.procedural_hand import build_procedural_hand
     from ..models.procedural_head import build_procedural_head
     from .tracker import hand_side_of
 
-    return build_procedural_head().to(device), build_procedural_hand(side=hand_side_of(sequence)).to(device)
+    layouts = sequence.meta.get("landmarks")
+    layout = layouts.get("face") if isinstance(layouts, dict) else None
+    head = for_face_landmarks(build_procedural_head(), layout)
+    return head.to(device), build_procedural_hand(side=hand_side_of(sequence)).to(device)
 
 
 def track_sequence_to_folder(sequence, out, *, config=None, device="cpu", source=None, video: bool = True, progress: bool = True) -> dict:
@@ -154,7 +160,9 @@ def track_sequence_to_folder(sequence, out, *, config=None, device="cpu", source
     files = ["tracked_params.json", "loss_curve.png"]
     metrics = None
     if sequence.ground_truth is not None:
-        metrics = evaluate_tracking(result, sequence, head, hand)
+        # the ground truth's 2-D landmarks are the model's own iBUG-68 (the default head), whatever
+        # embedding the tracker fitted the detections with
+        metrics = evaluate_tracking(result, sequence, None, hand)
         write_json(out / "metrics.json", metrics)
         files.append("metrics.json")
     write_tracked_params(out / "tracked_params.json", result, sequence, source=None if source is None else str(source), metrics=metrics)
