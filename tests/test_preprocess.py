@@ -133,6 +133,23 @@ def test_model_files_are_verified_and_a_missing_one_is_named(tmp_path):
     assert set(MODEL_FILES) == {"face_landmarker.task", "hand_landmarker.task", "selfie_segmenter.tflite"}
 
 
+def test_native_chatter_is_filtered_even_with_stderr_redirected(capfd):
+    # MediaPipe's native code writes its INFO lines to descriptor 2, past sys.stderr: with
+    # sys.stderr redirected (as the accuracy bench does) they must still be captured and dropped,
+    # while a kept line reaches the redirected stream
+    import contextlib
+    import io
+    import os
+
+    from warpavatar.interop import native_stderr_filtered
+
+    buf = io.StringIO()
+    with contextlib.redirect_stderr(buf), native_stderr_filtered(lambda line: line.startswith("INFO")):
+        os.write(2, b"INFO: [environment.cc:36] Creating LiteRT environment\nE0000 kept\n")
+    assert "INFO" not in capfd.readouterr().err
+    assert buf.getvalue() == "E0000 kept\n"
+
+
 # ---- placement of the models from known parameters ----------------------------------------------
 def test_pnp_placement_recovers_known_head_and_hand_poses():
     from warpavatar.data.preprocess import JAW, PALM, _pnp, _rest_points, _translation_for

@@ -42,7 +42,13 @@ def native_stderr_filtered(drop):
 
     try:
         fd = sys.stderr.fileno()
-    except (AttributeError, OSError, ValueError):  # no real stderr (captured, embedded): leave it alone
+    except (AttributeError, OSError, ValueError):
+        # sys.stderr is not a file (redirect_stderr, a test's capture): native code still writes
+        # to descriptor 2, so that is the one to capture; the kept lines go to sys.stderr
+        fd = 2
+    try:
+        os.fstat(fd)
+    except OSError:  # no descriptor 2 at all (embedded): nothing to capture
         yield
         return
     sys.stderr.flush()
