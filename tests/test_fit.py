@@ -955,3 +955,25 @@ def test_depth_maps_of_the_fit_estimate_calibrated_and_sensor_placing_head_and_h
     bare = dataclasses.replace(seq, depth=None)
     with pytest.raises(UserError, match="no depth/ maps"):
         frame_data_from_params(bare, params, head, hand, depth="sensor")
+
+
+def test_time_to_quality_reads_the_first_time_every_target_is_met():
+    # the time-to-quality bench's bookkeeping (warpavatar.bench.time_to_quality): the first point
+    # at which both CDs reach the reference's final values, and the table's ratio of those times
+    from warpavatar.bench.time_to_quality import format_table, psnr, time_to
+
+    def point(t, cd, contact):
+        return {"train_s": t, "steps": 10 * t, "chamfer_mm": cd, "contact_chamfer_mm": contact, "aligned_chamfer_mm": cd,
+                "aligned_contact_chamfer_mm": contact, "psnr_db": 20.0}
+
+    ref = {"variant": "full", "minutes": 4, "steps_per_s": 10.0,
+           "curve": [point(60, 3.0, 2.0), point(120, 2.0, 1.5), point(240, 1.5, 1.0)]}
+    new = {"variant": "full-hashgrid", "minutes": 1, "steps_per_s": 8.0,
+           "curve": [point(20, 1.4, 1.2), point(40, 1.5, 0.9), point(60, 1.2, 0.8)]}
+    assert time_to(ref["curve"], {"chamfer_mm": 1.5, "contact_chamfer_mm": 1.0}) == 240
+    assert time_to(new["curve"], {"chamfer_mm": 1.5, "contact_chamfer_mm": 1.0}) == 40  # 20 s: contact not yet
+    assert time_to(new["curve"], {"chamfer_mm": 1.0}) is None
+    assert time_to([{"train_s": 5, "chamfer_mm": None}], {"chamfer_mm": 9.0}) is None
+    table = format_table([ref, new])
+    assert "| full | 4 | 10.00 | 1.50 | 1.00 |" in table and "| 40 s | 6.00× |" in table
+    assert psnr(np.zeros((2, 2, 3)), np.full((2, 2, 3), 0.1)) == pytest.approx(20.0)

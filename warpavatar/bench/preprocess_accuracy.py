@@ -40,7 +40,9 @@ import time
 
 import numpy as np
 
-KINDS = ("index_cheek", "palm_cheek", "chin_rest", "jaw_slide", "two_finger_press")
+from ..data.synth import SEQUENCE_TYPES
+
+KINDS = tuple(SEQUENCE_TYPES)
 VISIBLE_KEYPOINTS = 11  # a hand is "visible" in a frame with at least this many of its 21 keypoints in view
 
 

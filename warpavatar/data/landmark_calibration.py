@@ -25,9 +25,11 @@ import time
 
 import numpy as np
 
+from .synth import SEQUENCE_TYPES
+
 __all__ = ["surface_hits", "embedding_from_hits", "calibrate", "main"]
 
-KINDS = ("index_cheek", "palm_cheek", "chin_rest", "jaw_slide", "two_finger_press")
+KINDS = tuple(SEQUENCE_TYPES)
 MIN_HITS = 5  # a landmark seen unoccluded in fewer frames keeps the model's own embedding
 
 

@@ -1,0 +1,229 @@
+"""``python -m warpavatar.bench.time_to_quality [--variants V ...] [--minutes M] [--reference-factor K] [--evals N] [--kind K] [--frames T] [--resolution R] [--seed S] [--device cpu|cuda] [--export-resolution N] [--out DIR]``
+
+Time to quality of avatar fits: each variant trains on the same synthetic sequence (ground-truth
+parameters and sensor depth: the geometry's upper bound, as issue 24 asks) for a wall-clock
+budget, and is scored at ``--evals`` evenly spaced moments of its training time (the clock stops
+while it is scored): face CD, contact-region CD (raw and after rigid alignment, `eval`'s
+figures) and the PSNR of the validation frame. The first variant is the reference and trains
+``--reference-factor`` times as long; the table gives, per variant, its steps per second, its
+figures at the end, and its *time to quality*: the training time at which its face CD and
+contact CD first reached the reference's final values (– if never), and the ratio of the
+reference's time to it.
+
+Variants: ``full`` (the full preset), ``full-hashgrid`` (the full preset with hash-grid
+encodings, ``fit --encoding hashgrid``), ``tiny``, ``tiny-hashgrid``. With ``--out``: report.md,
+results.json and curves.png (face CD against training time); each variant's run folders stay
+under ``DIR/runs``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import pathlib
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+VARIANTS = {
+    "full": ("full", {}),
+    "full-hashgrid": ("full", {"geometry_encoding": "hashgrid", "render_encoding": "hashgrid"}),
+    "tiny": ("tiny", {}),
+    "tiny-hashgrid": ("tiny", {"geometry_encoding": "hashgrid", "render_encoding": "hashgrid"}),
+}
+KEYS = (("chamfer_mm", "face CD"), ("contact_chamfer_mm", "contact CD"), ("aligned_chamfer_mm", "aligned CD"),
+        ("aligned_contact_chamfer_mm", "aligned contact CD"))
+
+
+def psnr(a: np.ndarray, b: np.ndarray) -> float:
+    """Peak signal-to-noise ratio [dB] of two images in [0, 1]."""
+    mse = float(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2))
+    return float("inf") if mse == 0 else 10.0 * math.log10(1.0 / mse)
+
+
+def _score(trainer, run: pathlib.Path, seq, sequence_path, *, device: str, export_resolution: int) -> dict:
+    """Export and evaluate the trainer's current state, and the validation frame's PSNR."""
+    import contextlib
+    import io
+
+    from ..avatar.evaluate import evaluate_run
+    from ..avatar.export import export_run
+    from ..avatar.render import render_frame
+
+    trainer.save_final()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        export_run(run, resolution=export_resolution, device=device, video=False, progress=False, force=True)
+        metrics = evaluate_run(run, seq, device=device, simulate=False, sequence_path=sequence_path, force=True)
+    i = trainer.validation_frame
+    was = trainer.avatar.training
+    trainer.avatar.eval()
+    try:
+        rgb = render_frame(trainer.avatar, trainer.data, i, device=device)["rgb"]
+    finally:
+        trainer.avatar.train(was)
+    out = {k: metrics["mean"].get(k) for k, _ in KEYS}
+    out["psnr_db"] = psnr(rgb, trainer.data.images[i].numpy())
+    return out
+
+
+def run_variant(name: str, seq, sequence_path, out: pathlib.Path, *, minutes: float, evals: int, device: str,
+                export_resolution: int, log=print) -> dict:
+    """Train variant ``name`` for ``minutes`` of training time, scored ``evals`` times."""
+    from ..avatar.fit_config import FitConfig
+    from ..avatar.frames import build_models, frame_data_from_params, resolve_params
+    from ..avatar.trainer import Trainer
+    from ..tracking.tracker import hand_side_of
+
+    preset, avatar_overrides = VARIANTS[name]
+    config = FitConfig.preset_named(preset, device=device, depth="sensor", iterations=10**7, checkpoint_every=0, image_every=0,
+                                    progress=False, params_source="ground_truth")
+    config = dataclasses.replace(config, avatar_overrides={**config.avatar_overrides, **avatar_overrides})
+    if device == "cpu" and preset == "full":
+        config = dataclasses.replace(config, cpu_threads=None)
+    head, hand = build_models(hand_side_of(seq))
+    data = frame_data_from_params(seq, resolve_params(seq, "ground_truth"), head, hand, depth=config.depth)
+    run = out / name
+    trainer = Trainer(data, config, run, sequence_path=pathlib.Path(sequence_path).resolve(), head=head)
+    trainer.write_setup()
+    budget = 60.0 * minutes
+    marks = [budget * (k + 1) / evals for k in range(evals)]
+    trained, curve = 0.0, []
+    from ..interop import cpu_threads
+    from .common import synchronize
+
+    with cpu_threads(config.cpu_threads, device):
+        for mark in marks:
+            synchronize(device)
+            t0 = time.perf_counter()
+            while trained + (time.perf_counter() - t0) < mark:
+                logs = trainer.step()
+                if not math.isfinite(logs["total"]):
+                    raise RuntimeError(f"{name}: the loss became {logs['total']} at step {trainer.iteration}")
+            synchronize(device)
+            trained += time.perf_counter() - t0
+            point = {"train_s": round(trained, 2), "steps": trainer.iteration,
+                     **_score(trainer, run, seq, sequence_path, device=device, export_resolution=export_resolution)}
+            curve.append(point)
+            log(f"[time_to_quality] {name}: {trained:.0f} s, {trainer.iteration} steps, face CD {point['chamfer_mm']:.2f} mm, "
+                f"contact CD {_fmt(point['contact_chamfer_mm'])} mm, PSNR {point['psnr_db']:.2f} dB")
+    return {"variant": name, "preset": preset, "avatar_overrides": avatar_overrides, "minutes": minutes, "curve": curve,
+            "steps_per_s": curve[-1]["steps"] / max(curve[-1]["train_s"], 1e-9)}
+
+
+def _fmt(x, fmt=".2f"):
+    return "–" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, fmt)
+
+
+def time_to(curve: list[dict], targets: dict) -> float | None:
+    """The first training time [s] of ``curve`` at which every metric of ``targets`` is at or
+    below its target value (metrics a point lacks count as not reached); None if never."""
+    for p in curve:
+        if all(p.get(k) is not None and p[k] <= v for k, v in targets.items()):
+            return p["train_s"]
+    return None
+
+
+def format_table(results: list[dict]) -> str:
+    ref = results[0]
+    final = ref["curve"][-1]
+    targets = {k: final[k] for k in ("chamfer_mm", "contact_chamfer_mm") if final.get(k) is not None}
+    ref_time = time_to(ref["curve"], targets)
+    lines = ["| variant | minutes | steps/s | face CD | contact CD | aligned CD | aligned contact CD | PSNR dB | time to the reference's final CDs | ratio |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        last = r["curve"][-1]
+        t = time_to(r["curve"], targets)
+        ratio = "–" if t is None or ref_time is None else f"{ref_time / t:.2f}×"
+        lines.append(f"| {r['variant']} | {r['minutes']:g} | {r['steps_per_s']:.2f} | {_fmt(last['chamfer_mm'])} | "
+                     f"{_fmt(last['contact_chamfer_mm'])} | {_fmt(last['aligned_chamfer_mm'])} | {_fmt(last['aligned_contact_chamfer_mm'])} | "
+                     f"{_fmt(last['psnr_db'])} | {_fmt(t, '.0f')} s | {ratio} |")
+    return "\n".join(lines)
+
+
+def _plot(results: list[dict], path: pathlib.Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for r in results:
+        t = [p["train_s"] / 60 for p in r["curve"]]
+        for ax, key in zip(axes, ("chamfer_mm", "contact_chamfer_mm", "psnr_db")):
+            ax.plot(t, [np.nan if p[key] is None else p[key] for p in r["curve"]], marker="o", label=r["variant"])
+    for ax, title in zip(axes, ("face CD [mm]", "contact CD [mm]", "validation PSNR [dB]")):
+        ax.set_xlabel("training time [min]")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    from ..data.sequence import save_sequence
+    from ..data.subject import make_subject
+    from ..data.synth import SEQUENCE_TYPES, generate_sequence
+    from ..errors import UserError
+
+    parser = argparse.ArgumentParser(prog="python -m warpavatar.bench.time_to_quality", description=__doc__.split("\n\n")[1])
+    parser.add_argument("--variants", nargs="+", default=["full", "full-hashgrid"], choices=list(VARIANTS),
+                        help="the first is the reference (default: full full-hashgrid)")
+    parser.add_argument("--minutes", type=float, default=10.0, help="training time of each variant but the first (default 10)")
+    parser.add_argument("--reference-factor", type=float, default=4.0, help="the reference trains this many times as long (default 4)")
+    parser.add_argument("--evals", type=int, default=5, help="scorings per variant, evenly spaced in its training time (default 5)")
+    parser.add_argument("--kind", default="index_cheek", help="interaction kind of the synthetic sequence (default index_cheek)")
+    parser.add_argument("--frames", type=int, default=100, help="frames (default 100)")
+    parser.add_argument("--resolution", type=int, default=256, help="image side [px] (default 256)")
+    parser.add_argument("--seed", type=int, default=1, help="subject and motion seed (default 1)")
+    parser.add_argument("--device", default="cuda", choices=["cpu", "cuda"])
+    parser.add_argument("--export-resolution", type=int, default=128, help="marching-cubes cells for the scorings (default 128)")
+    parser.add_argument("--out", type=pathlib.Path, default=None, help="folder for report.md, results.json, curves.png and the runs")
+    args = parser.parse_args(argv)
+    try:
+        if args.kind not in SEQUENCE_TYPES:
+            raise UserError(f"--kind: expected one of {', '.join(SEQUENCE_TYPES)}, got {args.kind!r}")
+        if not (args.minutes > 0 and args.reference_factor > 0 and args.evals >= 1):
+            raise UserError("--minutes, --reference-factor: expected > 0; --evals: expected >= 1")
+        if args.device == "cuda":
+            import torch
+
+            if not torch.cuda.is_available():
+                raise UserError("--device: cuda requested but no CUDA device is available")
+        with tempfile.TemporaryDirectory(prefix="warpavatar-ttq-") as tmp:
+            out = args.out if args.out is not None else pathlib.Path(tmp)
+            out.mkdir(parents=True, exist_ok=True)
+            t0 = time.perf_counter()
+            seq = generate_sequence(make_subject(args.seed), args.kind, frames=args.frames, resolution=args.resolution,
+                                    seed=args.seed, device=args.device)
+            seq_path = save_sequence(seq, out / "sequence", overwrite=True)
+            print(f"[time_to_quality] sequence {args.kind} s{args.seed}, {args.frames} frames at {args.resolution} px "
+                  f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+            results = []
+            for k, name in enumerate(args.variants):
+                minutes = args.minutes * (args.reference_factor if k == 0 else 1.0)
+                results.append(run_variant(name, seq, seq_path, out / "runs", minutes=minutes, evals=args.evals, device=args.device,
+                                           export_resolution=args.export_resolution,
+                                           log=lambda s: print(s, file=sys.stderr, flush=True)))
+            table = format_table(results)
+            print(table)
+            if args.out is not None:
+                (out / "results.json").write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "results": results},
+                                                             indent=2))
+                command = "python -m warpavatar.bench.time_to_quality " + " ".join(sys.argv[1:] if argv is None else argv)
+                (out / "report.md").write_text(f"# Time to quality\n\n`{command.strip()}`\n\nReference: {args.variants[0]} "
+                                               f"({args.minutes * args.reference_factor:g} min).\n\n{table}\n\n![curves](curves.png)\n")
+                _plot(results, out / "curves.png")
+    except UserError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
