@@ -140,7 +140,7 @@ def format_table(results: list[dict]) -> str:
         ratio = "–" if t is None or ref_time is None else f"{ref_time / t:.2f}×"
         lines.append(f"| {r['variant']} | {r['minutes']:g} | {r['steps_per_s']:.2f} | {_fmt(last['chamfer_mm'])} | "
                      f"{_fmt(last['contact_chamfer_mm'])} | {_fmt(last['aligned_chamfer_mm'])} | {_fmt(last['aligned_contact_chamfer_mm'])} | "
-                     f"{_fmt(last['psnr_db'])} | {_fmt(t, '.0f')} s | {ratio} |")
+                     f"{_fmt(last['psnr_db'])} | {'–' if t is None else f'{t:.0f} s'} | {ratio} |")
     return "\n".join(lines)
 
 
