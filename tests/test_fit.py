@@ -960,7 +960,9 @@ def test_depth_maps_of_the_fit_estimate_calibrated_and_sensor_placing_head_and_h
 def test_time_to_quality_reads_the_first_time_every_target_is_met():
     # the time-to-quality bench's bookkeeping (warpavatar.bench.time_to_quality): the first point
     # at which both CDs reach the reference's final values, and the table's ratio of those times
-    from warpavatar.bench.time_to_quality import format_table, psnr, time_to
+    from warpavatar.bench.time_to_quality import format_table, psnr, score_frames, time_to
+
+    assert score_frames(24, 7, 4) == [0, 7, 15, 23] and score_frames(3, 2, 4) == [0, 1, 2] and score_frames(24, 5, 1) == [5]
 
     def point(t, cd, contact):
         return {"train_s": t, "steps": 10 * t, "chamfer_mm": cd, "contact_chamfer_mm": contact, "aligned_chamfer_mm": cd,
@@ -977,3 +979,7 @@ def test_time_to_quality_reads_the_first_time_every_target_is_met():
     table = format_table([ref, new])
     assert "| full | 4 | 10.00 | 1.50 | 1.00 |" in table and "| 40 s | 6.00× |" in table
     assert psnr(np.zeros((2, 2, 3)), np.full((2, 2, 3), 0.1)) == pytest.approx(20.0)
+    wrong_corner = np.zeros((2, 2, 3))
+    wrong_corner[0, 0] = 1.0
+    mask = np.array([[False, True], [True, True]])
+    assert psnr(wrong_corner, np.zeros((2, 2, 3)), mask) == float("inf") and psnr(wrong_corner, np.zeros((2, 2, 3))) < 10

@@ -1,10 +1,11 @@
-"""``python -m warpavatar.bench.time_to_quality [--variants V ...] [--minutes M] [--reference-factor K] [--evals N] [--kind K] [--frames T] [--resolution R] [--seed S] [--device cpu|cuda] [--export-resolution N] [--out DIR]``
+"""``python -m warpavatar.bench.time_to_quality [--variants V ...] [--minutes M] [--reference-factor K] [--evals N] [--kind K] [--frames T] [--resolution R] [--seed S] [--device cpu|cuda] [--export-resolution N] [--score-frames N] [--out DIR]``
 
 Time to quality of avatar fits: each variant trains on the same synthetic sequence (ground-truth
 parameters and sensor depth: the geometry's upper bound, as issue 24 asks) for a wall-clock
 budget, and is scored at ``--evals`` evenly spaced moments of its training time (the clock stops
-while it is scored): face CD, contact-region CD (raw and after rigid alignment, `eval`'s
-figures) and the PSNR of the validation frame. The first variant is the reference and trains
+while it is scored) on ``--score-frames`` frames spread over the sequence: face CD,
+contact-region CD (raw and after rigid alignment, `eval`'s figures) and the PSNR of the
+validation frame over its face pixels. The first variant is the reference and trains
 ``--reference-factor`` times as long; the table gives, per variant, its steps per second, its
 figures at the end, and its *time to quality*: the training time at which its face CD and
 contact CD first reached the reference's final values (– if never), and the ratio of the
@@ -39,14 +40,23 @@ KEYS = (("chamfer_mm", "face CD"), ("contact_chamfer_mm", "contact CD"), ("align
         ("aligned_contact_chamfer_mm", "aligned contact CD"))
 
 
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    """Peak signal-to-noise ratio [dB] of two images in [0, 1]."""
-    mse = float(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2))
+def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Peak signal-to-noise ratio [dB] of two images in [0, 1], over the pixels of ``mask`` [H, W]
+    (None: all)."""
+    err = (np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2
+    mse = float(err[np.asarray(mask, bool)].mean() if mask is not None else err.mean())
     return float("inf") if mse == 0 else 10.0 * math.log10(1.0 / mse)
 
 
-def _score(trainer, run: pathlib.Path, seq, sequence_path, *, device: str, export_resolution: int) -> dict:
-    """Export and evaluate the trainer's current state, and the validation frame's PSNR."""
+def score_frames(frame_count: int, validation: int, count: int) -> list[int]:
+    """``count`` frame indices spread evenly over the sequence, the validation frame among them."""
+    picked = {int(round(x)) for x in np.linspace(0, frame_count - 1, max(1, count))}
+    picked = sorted(picked - {min(picked, key=lambda i: abs(i - validation))} | {validation}) if count > 1 else [validation]
+    return picked
+
+
+def _score(trainer, run: pathlib.Path, seq, sequence_path, *, device: str, export_resolution: int, frames: list[int]) -> dict:
+    """Export and evaluate the trainer's current state on ``frames``, and the validation frame's PSNR."""
     import contextlib
     import io
 
@@ -56,7 +66,7 @@ def _score(trainer, run: pathlib.Path, seq, sequence_path, *, device: str, expor
 
     trainer.save_final()
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        export_run(run, resolution=export_resolution, device=device, video=False, progress=False, force=True)
+        export_run(run, resolution=export_resolution, frames=frames, device=device, video=False, progress=False, force=True)
         metrics = evaluate_run(run, seq, device=device, simulate=False, sequence_path=sequence_path, force=True)
     i = trainer.validation_frame
     was = trainer.avatar.training
@@ -66,12 +76,14 @@ def _score(trainer, run: pathlib.Path, seq, sequence_path, *, device: str, expor
     finally:
         trainer.avatar.train(was)
     out = {k: metrics["mean"].get(k) for k, _ in KEYS}
-    out["psnr_db"] = psnr(rgb, trainer.data.images[i].numpy())
+    # over the true face pixels: the avatar renders no background, so a whole-image PSNR would
+    # measure the backdrop (measured: 6.6 dB at every scoring of a first GPU run)
+    out["psnr_db"] = psnr(rgb, trainer.data.images[i].numpy(), trainer.data.face_masks[i].numpy())
     return out
 
 
 def run_variant(name: str, seq, sequence_path, out: pathlib.Path, *, minutes: float, evals: int, device: str,
-                export_resolution: int, log=print) -> dict:
+                export_resolution: int, score_count: int = 4, log=print) -> dict:
     """Train variant ``name`` for ``minutes`` of training time, scored ``evals`` times."""
     from ..avatar.fit_config import FitConfig
     from ..avatar.frames import build_models, frame_data_from_params, resolve_params
@@ -92,6 +104,7 @@ def run_variant(name: str, seq, sequence_path, out: pathlib.Path, *, minutes: fl
     budget = 60.0 * minutes
     marks = [budget * (k + 1) / evals for k in range(evals)]
     trained, curve = 0.0, []
+    frames = score_frames(data.frame_count, trainer.validation_frame, score_count)
     from ..interop import cpu_threads
     from .common import synchronize
 
@@ -105,12 +118,14 @@ def run_variant(name: str, seq, sequence_path, out: pathlib.Path, *, minutes: fl
                     raise RuntimeError(f"{name}: the loss became {logs['total']} at step {trainer.iteration}")
             synchronize(device)
             trained += time.perf_counter() - t0
+            t1 = time.perf_counter()
             point = {"train_s": round(trained, 2), "steps": trainer.iteration,
-                     **_score(trainer, run, seq, sequence_path, device=device, export_resolution=export_resolution)}
+                     **_score(trainer, run, seq, sequence_path, device=device, export_resolution=export_resolution, frames=frames)}
+            point["score_s"] = round(time.perf_counter() - t1, 1)
             curve.append(point)
             log(f"[time_to_quality] {name}: {trained:.0f} s, {trainer.iteration} steps, face CD {point['chamfer_mm']:.2f} mm, "
-                f"contact CD {_fmt(point['contact_chamfer_mm'])} mm, PSNR {point['psnr_db']:.2f} dB")
-    return {"variant": name, "preset": preset, "avatar_overrides": avatar_overrides, "minutes": minutes, "curve": curve,
+                f"contact CD {_fmt(point['contact_chamfer_mm'])} mm, PSNR {point['psnr_db']:.2f} dB (scored in {point['score_s']:.0f} s)")
+    return {"variant": name, "preset": preset, "avatar_overrides": avatar_overrides, "minutes": minutes, "score_frames": frames, "curve": curve,
             "steps_per_s": curve[-1]["steps"] / max(curve[-1]["train_s"], 1e-9)}
 
 
@@ -183,6 +198,8 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=1, help="subject and motion seed (default 1)")
     parser.add_argument("--device", default="cuda", choices=["cpu", "cuda"])
     parser.add_argument("--export-resolution", type=int, default=128, help="marching-cubes cells for the scorings (default 128)")
+    parser.add_argument("--score-frames", type=int, default=4, help="frames scored, spread over the sequence, the validation frame "
+                        "among them (default 4)")
     parser.add_argument("--out", type=pathlib.Path, default=None, help="folder for report.md, results.json, curves.png and the runs")
     args = parser.parse_args(argv)
     try:
@@ -208,7 +225,7 @@ def main(argv=None) -> int:
             for k, name in enumerate(args.variants):
                 minutes = args.minutes * (args.reference_factor if k == 0 else 1.0)
                 results.append(run_variant(name, seq, seq_path, out / "runs", minutes=minutes, evals=args.evals, device=args.device,
-                                           export_resolution=args.export_resolution,
+                                           export_resolution=args.export_resolution, score_count=args.score_frames,
                                            log=lambda s: print(s, file=sys.stderr, flush=True)))
             table = format_table(results)
             print(table)
