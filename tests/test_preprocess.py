@@ -391,6 +391,39 @@ def test_head_fit_recovers_known_landmarks_from_the_pnp_start():
     assert np.all(fit["residual_px"] < 1.5)
 
 
+def test_head_fit_across_the_axis_angle_seam_of_a_head_facing_the_camera():
+    # five frames of a head facing the camera (about pi about x, the seam of axis-angle), its PnP
+    # starts written once as cv2 gives them and once with the middle frames on the other side of
+    # the seam (the same rotations): both fits land on the landmarks and the true rotations, and
+    # the returned rotations are continuous (before R_ref, the second differences between the
+    # two representations dragged the middle frames off by tens of degrees)
+    import cv2
+
+    from warpavatar.data.face_fit import fit_head_to_landmarks
+    from warpavatar.data.keypoint_fit import continuous_axis_angle
+
+    head, uv, cams, truth, start = _known_head_landmarks(seed=4, frames=5)
+    flipped = start.copy()
+    for t in (1, 2, 3):
+        r = flipped[t, :3]
+        flipped[t, :3] = r - 2 * np.pi * r / np.linalg.norm(r)
+    def angle(a, b):
+        R = cv2.Rodrigues(a)[0].T @ cv2.Rodrigues(b)[0]
+        return np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+
+    fits = []
+    for begin in (start, flipped):
+        fit = fit_head_to_landmarks(head, uv, cams, begin[:, :3], begin[:, 3:])
+        assert np.all(fit["residual_px"] < 1.5), fit["residual_px"]
+        # within 5 deg of the truth (shape and 50 expression coefficients are fitted too: measured 1-3.4 deg)
+        assert all(angle(fit["pose"][t, :3], truth["pose"][t, :3]) < 5.0 for t in range(5))
+        assert np.abs(np.diff(fit["pose"][:, :3], axis=0)).max() < 0.8  # no 2 pi jumps between frames
+        fits.append(fit)
+    assert all(angle(fits[0]["pose"][t, :3], fits[1]["pose"][t, :3]) < 0.5 for t in range(5))  # the seam changes nothing
+    r = np.array([[np.pi - 0.05, 0, 0], [-(np.pi - 0.03), 0, 0]])  # 0.08 rad apart, written 6.2 apart
+    assert np.allclose(continuous_axis_angle(r)[1], [np.pi + 0.03, 0, 0])
+
+
 def test_head_fit_is_not_pulled_by_landmarks_the_hand_displaces():
     from warpavatar.data.face_fit import fit_head_to_landmarks
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .keypoint_fit import CameraBatch, cosine_schedule, median_residual_px, robust_keypoint_loss, second_difference
+from .keypoint_fit import CameraBatch, RotationsAboutMean, cosine_schedule, median_residual_px, robust_keypoint_loss, second_difference
 
 __all__ = ["HeadFitConfig", "fit_head_to_landmarks"]
 
@@ -62,7 +62,11 @@ def fit_head_to_landmarks(head, landmarks: np.ndarray, cameras: list, rotation: 
 
     shape = torch.zeros(head.shape_count, dtype=dt, requires_grad=True)
     expression = torch.zeros(T, head.expression_count, dtype=dt, requires_grad=True)
-    rot = torch.as_tensor(np.asarray(rotation, dtype=np.float64), dtype=dt).clone().requires_grad_(True)
+    # the rotations are optimised about the video's mean rotation (keypoint_fit.RotationsAboutMean):
+    # a head facing the camera sits at the seam of axis-angle, |θ| = π (measured before: 25 px
+    # residuals and 50-74° errors on a synthetic poke whose PnP starts were within 6°)
+    about_mean = RotationsAboutMean(np.asarray(rotation, dtype=np.float64))
+    rot = torch.as_tensor(about_mean.omega, dtype=dt).clone().requires_grad_(True)
     jaw = torch.zeros(T, 3, dtype=dt, requires_grad=True)
     trans = torch.as_tensor(np.asarray(translation, dtype=np.float64), dtype=dt).clone().requires_grad_(True)
     optimiser = torch.optim.Adam([shape, expression, rot, jaw, trans], lr=cfg.learning_rate)
@@ -77,9 +81,10 @@ def fit_head_to_landmarks(head, landmarks: np.ndarray, cameras: list, rotation: 
         return torch.cat([rot_, zeros, jaw_, zeros, zeros], dim=1)
 
     def landmarks_of(shape_, expression_, rot_, jaw_, trans_):
-        # the sequence format's convention: LBS (the global rotation about the root joint), then + t
+        # the sequence format's convention: LBS (the global rotation about the root joint), then + t;
+        # R_ref is applied about the root after the model's own global rotation exp(ω)
         out = head64(shape=shape_[None].expand(T, -1), expression=expression_, pose=pose_of(rot_, jaw_), skinning="torch")
-        return out.landmarks + trans_[:, None]
+        return about_mean.rotate(out.landmarks, out.joints[:, :1]) + trans_[:, None]
 
     for _ in range(int(cfg.iterations)):
         optimiser.zero_grad(set_to_none=True)
@@ -93,5 +98,8 @@ def fit_head_to_landmarks(head, landmarks: np.ndarray, cameras: list, rotation: 
         schedule.step()
     with torch.no_grad():
         residual = median_residual_px(cams.project(landmarks_of(shape, expression, rot, jaw, trans)), target, visible)
-        return {"shape": shape.numpy().copy(), "expression": expression.numpy().copy(),
-                "pose": pose_of(rot, jaw).numpy().copy(), "translation": trans.numpy().copy(), "residual_px": residual}
+        pose = pose_of(rot, jaw).numpy().copy()
+    pose[:, :3] = about_mean.axis_angle(rot.detach().numpy())
+    return {"shape": shape.detach().numpy().copy(), "expression": expression.detach().numpy().copy(), "pose": pose,
+            "translation": trans.detach().numpy().copy(), "residual_px": residual}
+

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .keypoint_fit import CameraBatch, cosine_schedule, median_residual_px, robust_keypoint_loss, second_difference
+from .keypoint_fit import CameraBatch, RotationsAboutMean, cosine_schedule, median_residual_px, robust_keypoint_loss, second_difference
 
 __all__ = ["HandFitConfig", "fit_hand_to_keypoints", "fill_missing_frames", "bone_angle_cosines", "MIN_KEYPOINTS"]
 
@@ -97,7 +97,9 @@ def fit_hand_to_keypoints(hand, keypoints: np.ndarray, cameras: list, rotation: 
     hand64 = hand.to(dt)
     lo, hi = hand64.pose_lower[3:], hand64.pose_upper[3:]
     shape = torch.zeros(hand.shape_count, dtype=dt, requires_grad=True)
-    rot = torch.as_tensor(np.asarray(rotation, dtype=np.float64), dtype=dt).clone().requires_grad_(True)
+    # rotations about the detected frames' mean rotation, as the head's (keypoint_fit.RotationsAboutMean)
+    about_mean = RotationsAboutMean(np.asarray(rotation, dtype=np.float64), use=detected.numpy())
+    rot = torch.as_tensor(about_mean.omega, dtype=dt).clone().requires_grad_(True)
     art = torch.zeros(T, 45, dtype=dt).clamp(lo, hi).requires_grad_(True)
     trans = torch.as_tensor(np.asarray(translation, dtype=np.float64), dtype=dt).clone().requires_grad_(True)
     optimiser = torch.optim.Adam([shape, rot, art, trans], lr=cfg.learning_rate)
@@ -108,7 +110,7 @@ def fit_hand_to_keypoints(hand, keypoints: np.ndarray, cameras: list, rotation: 
 
     def keypoints_of(shape_, rot_, art_, trans_):
         out = hand64(shape=shape_[None].expand(T, -1), pose=torch.cat([rot_, art_], dim=1), skinning="torch")
-        return out.landmarks + trans_[:, None]
+        return about_mean.rotate(out.landmarks, out.joints[:, :1]) + trans_[:, None]
 
     for _ in range(int(cfg.iterations)):
         optimiser.zero_grad(set_to_none=True)
@@ -126,7 +128,7 @@ def fit_hand_to_keypoints(hand, keypoints: np.ndarray, cameras: list, rotation: 
             art.copy_(torch.maximum(torch.minimum(art, hi), lo))
     with torch.no_grad():
         residual = median_residual_px(cams.project(keypoints_of(shape, rot, art, trans)), target, visible)
-    return {"shape": shape.detach().numpy().copy(), "rotation": rot.detach().numpy().copy(), "pose": art.detach().numpy().copy(),
+    return {"shape": shape.detach().numpy().copy(), "rotation": about_mean.axis_angle(rot.detach().numpy()), "pose": art.detach().numpy().copy(),
             "translation": trans.detach().numpy().copy(), "residual_px": residual, "detected": detected.numpy().copy()}
 
 

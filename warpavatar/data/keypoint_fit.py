@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["CameraBatch", "robust_keypoint_loss", "second_difference", "cosine_schedule", "median_residual_px"]
+__all__ = ["CameraBatch", "RotationsAboutMean", "continuous_axis_angle", "robust_keypoint_loss", "second_difference", "cosine_schedule",
+           "median_residual_px"]
 
 
 class CameraBatch:
@@ -66,3 +67,59 @@ def median_residual_px(uv: torch.Tensor, target: torch.Tensor, visible: torch.Te
     """[T] median pixel distance of the visible points to the model's (NaN in frames with none)."""
     dist = (uv - target).norm(dim=-1)
     return np.array([float(dist[t, visible[t]].median()) if visible[t].any() else float("nan") for t in range(uv.shape[0])])
+
+
+def _exp_rotation(r: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return cv2.Rodrigues(np.asarray(r, dtype=np.float64).reshape(3, 1))[0]
+
+
+def _log_rotation(R: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return cv2.Rodrigues(np.asarray(R, dtype=np.float64))[0].ravel()
+
+
+class RotationsAboutMean:
+    """Per-frame rotations written as R_t = R_ref exp(ω_t) about their chordal mean R_ref.
+
+    Why: a fit with second differences over axis-angle rotations breaks at the seam |θ| = π, where
+    two representations of nearly the same rotation lie 2π apart and the smoothness term pulls the
+    frames between them through the identity; a head facing the camera sits right there. Relative
+    to the mean, ω stays far from π for any motion of less than a half turn about it.
+
+    ``rotations`` [T, 3] axis-angle (the starts); ``use`` [T] bool: the frames that set the mean
+    (default all). ``omega`` [T, 3]: the starts about the mean. :meth:`rotate` applies R_ref
+    about a root to points posed with exp(ω); :meth:`axis_angle` gives R_t back as axis-angle,
+    continuous over the frames (:func:`continuous_axis_angle`).
+    """
+
+    def __init__(self, rotations: np.ndarray, use: np.ndarray | None = None):
+        rotations = np.asarray(rotations, dtype=np.float64)
+        chosen = rotations if use is None or not np.any(use) else rotations[np.asarray(use, bool)]
+        U, _, Vt = np.linalg.svd(sum(_exp_rotation(r) for r in chosen))
+        self.R_ref = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+        self.omega = np.stack([_log_rotation(self.R_ref.T @ _exp_rotation(r)) for r in rotations])
+
+    def rotate(self, points: torch.Tensor, root: torch.Tensor) -> torch.Tensor:
+        """R_ref (points − root) + root, for points [T, N, 3] and roots [T, 1, 3]."""
+        R = torch.as_tensor(self.R_ref, dtype=points.dtype, device=points.device)
+        return (points - root) @ R.T + root
+
+    def axis_angle(self, omega: np.ndarray) -> np.ndarray:
+        return continuous_axis_angle(np.stack([_log_rotation(self.R_ref @ _exp_rotation(w)) for w in np.asarray(omega)]))
+
+
+def continuous_axis_angle(rotations: np.ndarray) -> np.ndarray:
+    """Axis-angle rotations [T, 3] with each frame's representation chosen nearest the previous
+    frame's: r and r − 2π r/|r| are the same rotation, and near |θ| = π the log map jumps between
+    them; a sequence that smooths or interpolates its rotations needs the continuous one."""
+    out = np.array(rotations, dtype=np.float64, copy=True)
+    for t in range(1, len(out)):
+        theta = np.linalg.norm(out[t])
+        if theta > 1e-9:
+            other = out[t] - 2.0 * np.pi * out[t] / theta
+            if np.linalg.norm(other - out[t - 1]) < np.linalg.norm(out[t] - out[t - 1]):
+                out[t] = other
+    return out
