@@ -20,6 +20,7 @@ SMALL_ARGS = {
     "example_avatar.py": ["--iterations", "10", "--track-iterations", "6", "--export-resolution", "24", "--resolution", "40"],
     "example_preprocess.py": ["--resolution", "128"],
     "example_rig.py": ["--iterations", "10", "--resolution", "32", "--export-resolution", "32"],
+    "example_hash_grid.py": ["--steps", "20"],
 }
 
 

@@ -461,7 +461,7 @@ def test_preprocess_finds_the_hand_of_a_filmed_press_and_scores_it(tmp_path):
 
     rows = run(["two_finger_press"], [1], frames=3, resolution=256, framing="scene", out=tmp_path, log=lambda line: None)
     (row,) = rows
-    assert row["face_found"] == 3 and row["hand_visible"] == 3 and row["hand_found_visible"] >= 2, row
+    assert row["face_found"] == 3 and row["face_found_visible"] == row["face_visible"] == 3 and row["hand_visible"] == 3 and row["hand_found_visible"] >= 2, row
     assert row["face_px"] < 4.0 and row["hand_px"] < 10.0 and row["face_iou"] > 0.85, row
     assert (tmp_path / "two_finger_press_s1.png").is_file()
     assert "two_finger_press s1" in format_table(rows)

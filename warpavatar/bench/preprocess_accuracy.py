@@ -5,7 +5,8 @@ rendered, only their RGB frames are written as a folder of PNGs, ``warpavatar pr
 that folder with its defaults (intrinsics estimated, nothing else given), and its output is
 compared with the synthetic ground truth:
 
-* face found: frames with a face detection, of all frames;
+* face found: frames with a face detection, of the frames where the face is visible (at least
+  34 of its 68 landmarks not hidden: a palm over the face hides it) and of all frames;
 * hand found: frames whose hand came from a detection (``meta.hand_frames``), of the frames where
   the hand is visible (at least 11 of its 21 keypoints inside the picture and not hidden);
 * face / hand 2-D: median pixel error of the iBUG-68 / OpenPose-21 points in the input frame's
@@ -44,6 +45,7 @@ from ..data.synth import SEQUENCE_TYPES
 
 KINDS = tuple(SEQUENCE_TYPES)
 VISIBLE_KEYPOINTS = 11  # a hand is "visible" in a frame with at least this many of its 21 keypoints in view
+VISIBLE_FACE_LANDMARKS = 34  # a face is "visible" with at least half of its 68 landmarks unhidden (a palm over it: not)
 
 
 def _to_full(points: np.ndarray, box, resolution: int) -> np.ndarray:
@@ -78,6 +80,7 @@ def score(synthetic, prep) -> dict:
     face_found = np.isfinite(prep.landmarks_face).all(-1).any(-1)
     hand_found = np.array([s == "detected" for s in prep.meta["hand_frames"]])
     visible = gt.visibility_hand.sum(-1) >= VISIBLE_KEYPOINTS
+    face_visible = gt.visibility_face.sum(-1) >= VISIBLE_FACE_LANDMARKS
 
     face_px = [np.nanmedian(np.linalg.norm(_to_full(prep.landmarks_face[t], boxes[t], R) - gt.landmarks_face_2d[t], axis=-1))
                for t in range(T) if face_found[t]]
@@ -118,6 +121,8 @@ def score(synthetic, prep) -> dict:
     return {
         "frames": T,
         "face_found": int(face_found.sum()),
+        "face_visible": int(face_visible.sum()),
+        "face_found_visible": int((face_found & face_visible).sum()),
         "hand_visible": int(visible.sum()),
         "hand_found_visible": int(det.sum()),
         "hand_found_not_visible": int((hand_found & ~visible).sum()),
@@ -211,7 +216,7 @@ def _picture(synthetic, prep, path: pathlib.Path) -> None:
     cv2.imwrite(str(path), img)
 
 
-COLUMNS = [("face_found", "face found", "{}"), ("hand_found_visible", "hand found (of visible)", "{}"),
+COLUMNS = [("face_found", "face found (of visible; of all)", "{}"), ("hand_found_visible", "hand found (of visible)", "{}"),
            ("face_px", "face 2-D px", "{:.2f}"), ("hand_px", "hand 2-D px", "{:.2f}"), ("head_rotation_deg", "head rot deg", "{:.2f}"),
            ("hand_rel_head_mm", "hand rel. head mm", "{:.1f}"), ("scale", "scale", "{:.3f}"), ("face_iou", "face IoU", "{:.3f}"),
            ("hand_iou", "hand IoU", "{:.3f}")]
@@ -223,7 +228,7 @@ def format_table(rows: list[dict]) -> str:
 
     def cell(row, key, fmt):
         if key == "face_found":
-            return f"{row['face_found']}/{row['frames']}"
+            return f"{row['face_found_visible']}/{row['face_visible']}; {row['face_found']}/{row['frames']}"
         if key == "hand_found_visible":
             return f"{row['hand_found_visible']}/{row['hand_visible']}"
         v = row[key]
@@ -232,7 +237,8 @@ def format_table(rows: list[dict]) -> str:
     for row in rows:
         lines.append(f"| {row['name']} | " + " | ".join(cell(row, k, f) for k, _, f in COLUMNS) + " |")
     if len(rows) > 1:
-        total = {k: sum(r[k] for r in rows) for k in ("face_found", "frames", "hand_found_visible", "hand_visible")}
+        total = {k: sum(r[k] for r in rows) for k in ("face_found", "face_found_visible", "face_visible", "frames", "hand_found_visible",
+                                                       "hand_visible")}
         for k, _, _ in COLUMNS[2:]:
             vals = [r[k] for r in rows if np.isfinite(r[k])]
             total[k] = float(np.mean(vals)) if vals else float("nan")
@@ -283,7 +289,7 @@ def run(kinds, seeds, *, frames: int, resolution: int, framing: str, out: pathli
                             info = run_chain(base / seq_dir, base / f"run_{source}", iterations=iterations)
                         row[source] = _run_means(info)
                         log(f"{row['name']}: run on the {source} sequence: {row[source]}")
-                log(f"{row['name']}: face {row['face_found']}/{row['frames']}, hand {row['hand_found_visible']}/{row['hand_visible']} "
+                log(f"{row['name']}: face {row['face_found_visible']}/{row['face_visible']} visible ({row['face_found']}/{row['frames']}), hand {row['hand_found_visible']}/{row['hand_visible']} "
                     f"({row['seconds']} s)")
     return rows
 
