@@ -57,8 +57,15 @@ def ray_sphere_interval(origins: torch.Tensor, directions: torch.Tensor, center:
 # found stop taking samples at the next block boundary, so a hit ray costs about its crossing
 # index (rounded up to a block) instead of all ``steps`` samples; rays that never cross are
 # sampled in full, as their min-SDF sample is needed. Each block costs one host sync (the
-# count of rays still marching); 16 keeps those few while saving ~1/3 of the samples.
+# count of rays still marching); 16 keeps those few while saving ~1/3 of the samples on the
+# CPU. On a GPU the passes' launches and syncs cost more than the samples they skip (one H100,
+# full preset: the march took 84 ms in blocks of 16, 62 ms in one pass), so there the march
+# takes all samples in one pass.
 _MARCH_BLOCK = 16
+
+
+def _march_block(device: torch.device, steps: int) -> int:
+    return steps if device.type == "cuda" else _MARCH_BLOCK
 
 
 class _RaySubset:
@@ -124,8 +131,8 @@ def march_rays(
         :class:`MarchResult`. A ray counts as a hit when some sample pair goes from f > 0 to
         f <= 0; a ray starting inside (f(near) <= 0) is a miss (the camera is never inside).
 
-    The samples are taken in blocks of ``_MARCH_BLOCK`` per ray and a ray stops once its first
-    crossing is bracketed (samples beyond it cannot change the result); a ray with an empty
+    The samples are taken in blocks of ``_MARCH_BLOCK`` per ray (on CUDA: all in one block) and
+    a ray stops once its first crossing is bracketed (samples beyond it cannot change the result); a ray with an empty
     range (near = far: all its samples are one point) is evaluated once. ``sdf_min`` of a hit
     ray is therefore the smallest SDF of the samples up to its first crossing.
     """
@@ -140,8 +147,9 @@ def march_rays(
     f0 = _RaySubset(~ranged).sdf(sdf_fn, origins, directions, t[..., :1], float("inf"))
     f = f0.expand(B, R, steps).clone()
     marching = ranged.clone()
-    for s0 in range(0, steps, _MARCH_BLOCK):
-        s1 = min(steps, s0 + _MARCH_BLOCK)
+    block_size = _march_block(origins.device, steps)
+    for s0 in range(0, steps, block_size):
+        s1 = min(steps, s0 + block_size)
         block = _RaySubset(marching).sdf(sdf_fn, origins, directions, t[..., s0:s1], float("inf"))
         f[..., s0:s1] = torch.where(marching[..., None], block, f[..., s0:s1])
         if s1 < steps:
