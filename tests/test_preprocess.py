@@ -213,8 +213,8 @@ def test_preprocess_a_photograph(tmp_path):
     assert seq.meta["intrinsics"].startswith("estimated") and seq.meta["detected"] == {"face_frames": 1, "hand_frames": 0, "frames": 1}
     assert seq.face_masks[0].mean() > 0.2 and not seq.hand_masks[0].any()
     # the fitted head model (its landmarks embedded where MediaPipe puts them, as the sequence
-    # records) projects onto MediaPipe's landmarks within 2 % of the face width (measured with
-    # the model's own embedding: inner points 1.1 %, all 68 1.45 %; PnP alone 4.2 %)
+    # records) projects onto MediaPipe's landmarks within 2 % of the face width (measured: inner
+    # points 0.86 %, all 68 1.16 %; with the model's own embedding 1.1 % and 1.45 %; PnP alone 4.2 %)
     head, hand = build_models(hand_side_of(seq))
     assert seq.meta["landmarks"]["face"] == MEDIAPIPE_LAYOUT
     head = for_face_landmarks(head, seq.meta["landmarks"]["face"])
