@@ -255,6 +255,34 @@ def test_preprocess_a_photograph(tmp_path):
     assert not (tmp_path / "s3").exists()
 
 
+def test_the_frames_face_stands_in_where_the_crop_loses_it(tmp_path, monkeypatch):
+    # the face landmarker found in the full frame but not in the head's crop (measured on
+    # synthetic palm presses): the full frame's points, mapped into the crop, are the frame's
+    # landmarks. Here the crop's detection is made to fail (the call without the hand landmarker)
+    import skimage.data
+
+    from warpavatar.data.detect import Landmarks
+    from warpavatar.data.preprocess import preprocess
+    from warpavatar.data.sequence import load_sequence
+
+    original = LandmarkDetector.detect
+
+    def crop_finds_no_face(self, image, *, face=True, hand=True):
+        if face and not hand:  # preprocess's call on the crop
+            return Landmarks()
+        return original(self, image, face=face, hand=hand)
+
+    monkeypatch.setattr(LandmarkDetector, "detect", crop_finds_no_face)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "00000.png"), cv2.cvtColor(skimage.data.astronaut(), cv2.COLOR_RGB2BGR))
+    seq = load_sequence(preprocess(folder, tmp_path / "seq", resolution=128, progress=False))
+    lm = seq.landmarks_face[0]
+    assert seq.meta["detected"]["face_frames"] == 1 and np.isfinite(lm).all()
+    assert lm.min() > 0 and lm.max() < 128 and np.ptp(lm[:, 0]) > 40  # the face inside the crop, at the crop's scale
+    assert seq.meta["face_fit_residual_px"][0] < 0.02 * np.ptp(lm[:, 0])
+
+
 def test_preprocess_refuses_a_video_without_a_face_and_missing_models(tmp_path):
     rng = np.random.default_rng(0)
     video = _write_video(tmp_path / "noise.mp4", [rng.integers(0, 255, (64, 64, 3), dtype=np.uint8) for _ in range(3)])

@@ -8,7 +8,7 @@ Per frame, in order:
    mean so that the crop follows the head without jitter, is resized to ``resolution``; frames
    without a face take the crop interpolated from their neighbours;
 3. in the crop, the face (478 points, mapped to iBUG-68) is detected again at the working
-   resolution; the hand (21 OpenPose points) is taken from the full frame, which shows all of it,
+   resolution (the full frame's detection, mapped into the crop, where this one fails); the hand (21 OpenPose points) is taken from the full frame, which shows all of it,
    mapped into the crop (its points may fall outside); where the full frame shows none, it is
    looked for again in a square around the face (``HAND_ROI_SCALE`` × its extent) and then in
    the mirrored frame;
@@ -338,6 +338,11 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
             # it to the fingers on the face (measured on synthetic pokes: found in the frame,
             # missed in the crop)
             lm = detector.detect(crop, hand=False)
+            if lm.face is None and full[t].face is not None:
+                # the full frame's face where the crop's detection failed (measured on synthetic
+                # palm presses: found in the frame, missed in the crop in 3 of 12 frames)
+                lm.face = (full[t].face - np.array([u0, v0])) * s
+                lm.face_z = None if full[t].face_z is None else full[t].face_z * s
             if full[t].hand is not None:
                 lm.hand = (full[t].hand - np.array([u0, v0])) * s
                 lm.hand_world, lm.handedness = full[t].hand_world, full[t].handedness
