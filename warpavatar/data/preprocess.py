@@ -8,8 +8,9 @@ Per frame, in order:
    mean so that the crop follows the head without jitter, is resized to ``resolution``; frames
    without a face take the crop interpolated from their neighbours;
 3. in the crop, the face (478 points, mapped to iBUG-68) is detected again at the working
-   resolution (the full frame's detection, mapped into the crop, where this one fails); the hand (21 OpenPose points) is taken from the full frame, which shows all of it,
-   mapped into the crop (its points may fall outside); where the full frame shows none, it is
+   resolution (the full frame's detection, mapped into the crop, where this one fails); the
+   hand (21 OpenPose points) is taken from the full frame, which shows all of it, mapped into
+   the crop (its points may fall outside); where the full frame shows none, it is
    looked for again in a square around the face (``HAND_ROI_SCALE`` × its extent) and then in
    the mirrored frame;
 4. masks: the face mask is the head's silhouette by GrabCut seeded from the face-oval polygon,
@@ -122,7 +123,7 @@ def _hand_second_look(detector, image: np.ndarray, face: np.ndarray | None):
 
     Measured on synthetic frames of the five kinds (seeds 1-6, 256 px, scene framing; 176 frames
     with a visible hand): the frame alone finds 158, with the face's square 164, with the mirror
-    as well 165 (docs/experiments/2026-12-22-preprocess-against-ground-truth.md)."""
+    as well 165 (docs/experiments/2026-12-22-preprocess-landmark-embedding-hand-second-look.md)."""
     if face is not None:
         lo, hi = face.min(0), face.max(0)
         side = HAND_ROI_SCALE * float(max(hi - lo))

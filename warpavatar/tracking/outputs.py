@@ -160,9 +160,9 @@ def track_sequence_to_folder(sequence, out, *, config=None, device="cpu", source
     files = ["tracked_params.json", "loss_curve.png"]
     metrics = None
     if sequence.ground_truth is not None:
-        # the ground truth's 2-D landmarks are the model's own iBUG-68 (the default head), whatever
-        # embedding the tracker fitted the detections with
-        metrics = evaluate_tracking(result, sequence, None, hand)
+        # the ground truth's 2-D landmarks are the model's own iBUG-68 (the default models, built
+        # on the CPU by evaluate_tracking), whatever embedding the tracker fitted the detections with
+        metrics = evaluate_tracking(result, sequence)
         write_json(out / "metrics.json", metrics)
         files.append("metrics.json")
     write_tracked_params(out / "tracked_params.json", result, sequence, source=None if source is None else str(source), metrics=metrics)
