@@ -93,6 +93,20 @@ def _corner_scalar(mode: int, dx: Any, dy: Any, dz: Any, bx: int, by: int, bz: i
     return scale * (vx * sx * wy * wz + vy * wx * sy * wz + vz * wx * wy * sz)
 
 
+@wp.func
+def _cell_state(points: wp.array2d(dtype=Any), direction: wp.array2d(dtype=Any), n: int, res: int, mode: int):
+    """Point n's cell (i), its position in the cell (d) and, in mode 1, the direction v masked by
+    the inside flags (zero in mode 0), at resolution R."""
+    px, py, pz = points[n, 0], points[n, 1], points[n, 2]
+    ix, iy, iz = _cell(px, res), _cell(py, res), _cell(pz, res)
+    dx, dy, dz = _frac(px, res, ix), _frac(py, res, iy), _frac(pz, res, iz)
+    zero = type(px)(0.0)
+    vx, vy, vz = zero, zero, zero
+    if mode == 1:
+        vx, vy, vz = direction[n, 0] * _inside(px), direction[n, 1] * _inside(py), direction[n, 2] * _inside(pz)
+    return ix, iy, iz, dx, dy, dz, vx, vy, vz
+
+
 @wp.kernel
 def hash_grid_gather_kernel(
     points: wp.array2d(dtype=Any),
@@ -108,14 +122,8 @@ def hash_grid_gather_kernel(
     n, lvl = wp.tid()
     res = resolutions[lvl]
     F = table.shape[1]
-    px, py, pz = points[n, 0], points[n, 1], points[n, 2]
-    ix, iy, iz = _cell(px, res), _cell(py, res), _cell(pz, res)
-    dx, dy, dz = _frac(px, res, ix), _frac(py, res, iy), _frac(pz, res, iz)
-    zero = type(px)(0.0)
-    vx, vy, vz = zero, zero, zero
-    if mode == 1:
-        vx, vy, vz = direction[n, 0] * _inside(px), direction[n, 1] * _inside(py), direction[n, 2] * _inside(pz)
-    scale = type(px)(res)
+    ix, iy, iz, dx, dy, dz, vx, vy, vz = _cell_state(points, direction, n, res, mode)
+    scale = type(dx)(res)
     base = lvl * table_size
     for c in range(8):
         bx, by, bz = c & 1, (c >> 1) & 1, (c >> 2) & 1
@@ -140,14 +148,8 @@ def hash_grid_scatter_kernel(
     n, lvl = wp.tid()
     res = resolutions[lvl]
     F = grad_table.shape[1]
-    px, py, pz = points[n, 0], points[n, 1], points[n, 2]
-    ix, iy, iz = _cell(px, res), _cell(py, res), _cell(pz, res)
-    dx, dy, dz = _frac(px, res, ix), _frac(py, res, iy), _frac(pz, res, iz)
-    zero = type(px)(0.0)
-    vx, vy, vz = zero, zero, zero
-    if mode == 1:
-        vx, vy, vz = direction[n, 0] * _inside(px), direction[n, 1] * _inside(py), direction[n, 2] * _inside(pz)
-    scale = type(px)(res)
+    ix, iy, iz, dx, dy, dz, vx, vy, vz = _cell_state(points, direction, n, res, mode)
+    scale = type(dx)(res)
     base = lvl * table_size
     for c in range(8):
         bx, by, bz = c & 1, (c >> 1) & 1, (c >> 2) & 1
@@ -172,8 +174,7 @@ def hash_grid_grad_points_kernel(
     res = resolutions[lvl]
     F = table.shape[1]
     px, py, pz = points[n, 0], points[n, 1], points[n, 2]
-    ix, iy, iz = _cell(px, res), _cell(py, res), _cell(pz, res)
-    dx, dy, dz = _frac(px, res, ix), _frac(py, res, iy), _frac(pz, res, iz)
+    ix, iy, iz, dx, dy, dz, _vx, _vy, _vz = _cell_state(points, points, n, res, 0)
     zero = type(px)(0.0)
     gx, gy, gz = zero, zero, zero
     base = lvl * table_size

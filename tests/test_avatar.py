@@ -345,11 +345,10 @@ def test_coefficient_prior_is_the_standardised_coefficients_and_trains_only_the_
     assert 0.0 < float(floored.prior_sigma[-1]) <= 1e-6 * float(floored.prior_sigma.max()) * 1.0001
 
 
-def test_training_steps_lower_the_loss(head):
-    torch.manual_seed(0)
-    av = HeadAvatar(head, AvatarConfig.tiny())
-    frame = _frame(head, _camera())
-    rays = sample_rays(frame)  # every pixel: a fixed evaluation batch
+def _total_loss_before_and_after(av, frame, steps=30):
+    """The total loss on every pixel of ``frame`` (a fixed evaluation batch) before and after
+    ``steps`` training steps, each step's loss checked finite."""
+    rays = sample_rays(frame)
 
     def total():
         return float(av.losses(frame, rays, generator=torch.Generator().manual_seed(0))["total"].detach())
@@ -357,10 +356,15 @@ def test_training_steps_lower_the_loss(head):
     start = total()
     opts = av.make_optimizers()
     gen = torch.Generator().manual_seed(0)
-    for _ in range(30):
-        step = av.training_step(frame, opts, generator=gen)
-        assert math.isfinite(step["total"])
-    end = total()
+    for _ in range(steps):
+        assert math.isfinite(av.training_step(frame, opts, generator=gen)["total"])
+    return start, total()
+
+
+def test_training_steps_lower_the_loss(head):
+    torch.manual_seed(0)
+    av = HeadAvatar(head, AvatarConfig.tiny())
+    start, end = _total_loss_before_and_after(av, _frame(head, _camera()))
     assert end < 0.8 * start, (start, end)
     print(f"total loss {start:.4f} -> {end:.4f} after 30 steps")
 
@@ -396,18 +400,8 @@ def test_hash_grid_encoding_starts_on_the_same_field_and_trains_its_tables(head)
     av = HeadAvatar(head, AvatarConfig.tiny(**cfg))
     tables = [av.geometry.residual.hash_grid.table, av.rendering.hash_grid.table]
     start_tables = [t.detach().clone() for t in tables]
-    frame = _frame(head, _camera())
-    rays = sample_rays(frame)
-
-    def total():
-        return float(av.losses(frame, rays, generator=torch.Generator().manual_seed(0))["total"].detach())
-
-    start = total()
-    opts = av.make_optimizers()
-    gen = torch.Generator().manual_seed(0)
-    for _ in range(30):
-        assert math.isfinite(av.training_step(frame, opts, generator=gen)["total"])
-    assert total() < 0.8 * start
+    start, end = _total_loss_before_and_after(av, _frame(head, _camera()))
+    assert end < 0.8 * start, (start, end)
     assert all(not torch.equal(t.detach(), s) for t, s in zip(tables, start_tables))
     with pytest.raises(UserError, match="geometry_encoding: expected one of frequency, hashgrid"):
         AvatarConfig.tiny(geometry_encoding="hash")

@@ -17,6 +17,7 @@ it in full: the tests compare the two, forward, first and second order.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -57,7 +58,7 @@ def _check(points: torch.Tensor, table: torch.Tensor, resolutions, table_size: i
 
 
 class _Grid:
-    """The level constants as Warp arrays on one device (built once per call; tiny)."""
+    """The level constants as Warp arrays on one device (tiny; kept by :func:`_grid`)."""
 
     def __init__(self, resolutions, table_size: int, device):
         wp = init_warp()
@@ -67,6 +68,17 @@ class _Grid:
         self.res = wp.array(list(resolutions), dtype=int, device=dev)
         self.dense = wp.array(_dense_flags(resolutions, table_size), dtype=int, device=dev)
         self.device = dev
+
+
+@functools.lru_cache(maxsize=32)
+def _grid_on(resolutions: tuple, table_size: int, device: str) -> _Grid:
+    return _Grid(resolutions, table_size, device)
+
+
+def _grid(resolutions: tuple, table_size: int, device: torch.device) -> _Grid:
+    """The level constants of one encoding on ``device``, built once: every forward and backward
+    of a training step asks for them again."""
+    return _grid_on(tuple(resolutions), int(table_size), str(device))
 
 
 def _gather(grid: _Grid, points, table, direction, mode: int) -> torch.Tensor:
@@ -119,7 +131,7 @@ class _Encode(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, points, table, resolutions: tuple, table_size: int):
-        grid = _Grid(resolutions, table_size, points.device)
+        grid = _grid(resolutions, table_size, points.device)
         ctx.save_for_backward(points, table)
         ctx.meta = (resolutions, table_size)
         return _gather(grid, points, table, None, 0)
@@ -137,7 +149,7 @@ class _EncodeBackward(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, points, table, grad_out, resolutions: tuple, table_size: int):
-        grid = _Grid(resolutions, table_size, points.device)
+        grid = _grid(resolutions, table_size, points.device)
         ctx.save_for_backward(points, table, grad_out)
         ctx.meta = (resolutions, table_size)
         grad_points = _grad_points(grid, points, table, grad_out)
@@ -149,7 +161,7 @@ class _EncodeBackward(torch.autograd.Function):
     def backward(ctx, gg_points, gg_table):
         points, table, grad_out = ctx.saved_tensors
         resolutions, table_size = ctx.meta
-        grid = _Grid(resolutions, table_size, points.device)
+        grid = _grid(resolutions, table_size, points.device)
         need_p, need_t, need_g = ctx.needs_input_grad[:3]
         d_points = d_table = d_grad = None
         if gg_points is not None:
