@@ -1,10 +1,12 @@
 """Preprocess a real photograph into a sequence and draw what was found.
 
     python examples/example_preprocess.py --device cpu --out runs/examples/preprocess
+    python examples/example_preprocess.py --flame generic_model.pkl --flame-landmarks landmark_embedding.npy \
+        --flame-masks FLAME_masks.pkl      # your own FLAME head instead of the procedural one
 
 Writes skimage's astronaut photograph as a one-frame video, runs the video front end on it
 (MediaPipe face and hand landmarks, square crop, masks, cameras, the head model placed by PnP)
-and draws the detected iBUG-68 landmarks (green) beside the placed head model's (red).
+and draws the detected iBUG-68 landmarks (green) beside the fitted head model's (red).
 ``--device`` is accepted for symmetry with the other examples: the front end runs on the CPU.
 """
 
@@ -15,17 +17,18 @@ import cv2
 import numpy as np
 import torch
 
-from warpavatar.avatar.frames import build_models
 from warpavatar.data.preprocess import preprocess
 from warpavatar.data.sequence import load_sequence
 from warpavatar.fileio import write_png
-from warpavatar.tracking.tracker import hand_side_of, initial_params, pose_models
+from warpavatar.tracking.outputs import models_for_sequence
+from warpavatar.tracking.tracker import initial_params, pose_models
 
 
 class Example:
-    def __init__(self, *, device: str, resolution: int = 256):
+    def __init__(self, *, device: str, resolution: int = 256, models: dict | None = None):
         self.device = device
         self.resolution = resolution
+        self.models = models or {}  # preprocess's flame / flame_landmarks / flame_masks / mano files
         self.sequence = None
 
     def step(self, out: pathlib.Path):
@@ -37,11 +40,12 @@ class Example:
         writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 1, (image.shape[1], image.shape[0]))
         writer.write(cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
         writer.release()
-        self.sequence = load_sequence(preprocess(video, out / "sequence", resolution=self.resolution, overwrite=True, progress=False))
+        self.sequence = load_sequence(preprocess(video, out / "sequence", resolution=self.resolution, overwrite=True, progress=False,
+                                                 **self.models))
 
     def render(self, out: pathlib.Path):
         seq = self.sequence
-        head, hand = build_models(hand_side_of(seq))
+        head, hand = models_for_sequence(seq)  # the models the sequence records, its landmarks as the detector's
         with torch.no_grad():
             face, _ = pose_models(head, hand, initial_params(seq), dtype=torch.float64)
         cam = seq.cameras[0]
@@ -64,7 +68,10 @@ if __name__ == "__main__":
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     parser.add_argument("--out", default="runs/examples/preprocess")
     parser.add_argument("--resolution", type=int, default=256)
+    for option in ("--flame", "--flame-landmarks", "--flame-masks", "--mano"):
+        parser.add_argument(option, default=None, metavar="FILE", help=f"preprocess {option}")
     args = parser.parse_args()
-    example = Example(device=args.device, resolution=args.resolution)
+    models = {k: getattr(args, k) for k in ("flame", "flame_landmarks", "flame_masks", "mano") if getattr(args, k) is not None}
+    example = Example(device=args.device, resolution=args.resolution, models=models)
     example.step(pathlib.Path(args.out))
     example.render(pathlib.Path(args.out))

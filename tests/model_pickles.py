@@ -313,3 +313,43 @@ def write_fake_flame_masks(path, vertices: np.ndarray) -> dict:
     masks = fake_flame_masks(vertices)
     write_py2_pickle(path, masks)
     return masks
+
+
+def write_procedural_head_as_flame(folder) -> dict:
+    """The procedural head written as the three FLAME files a user hands in: ``generic_model.pkl``
+    (its blend shapes padded to FLAME's 300 identity components, then its 50 expression ones;
+    float32 to keep the file small), DECA's ``landmark_embedding.npy`` (its landmarks where
+    MediaPipe puts them, as the front end's default embeds them) and ``FLAME_masks.pkl`` (its
+    regions under their own names). A FLAME model loaded from them poses exactly as the
+    procedural head: the reference for the FLAME path through the chain. Returns the paths and
+    the procedural head (MediaPipe embedding)."""
+    from warpavatar.models.landmark_embedding import MEDIAPIPE_LAYOUT, for_face_landmarks
+    from warpavatar.models.procedural_head import build_procedural_head
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    head = for_face_landmarks(build_procedural_head(), MEDIAPIPE_LAYOUT)
+    V, S, E = head.vertex_count, head.shape_count, head.expression_count
+    assert E == 50, "the FLAME path keeps 50 expression components"
+    shapedirs = np.zeros((V, 3, 300 + E), np.float32)
+    shapedirs[:, :, :S] = head.shapedirs.numpy()
+    shapedirs[:, :, 300:] = head.exprdirs.numpy()
+    parents = head.parents.numpy().tolist()
+    arrays = {
+        "v_template": head.v_template.numpy().astype(np.float64),
+        "f": head.faces.numpy().astype(np.uint32),
+        "shapedirs": shapedirs,
+        "posedirs": head.posedirs.numpy().T.reshape(V, 3, -1).astype(np.float32),
+        "J_regressor": head.j_regressor.numpy().astype(np.float64),
+        "kintree_table": _kintree(parents),
+        "weights": head.lbs_weights.numpy().astype(np.float64),
+        "bs_style": "lbs",
+        "bs_type": "lrotmin",
+    }
+    paths = {"flame": folder / "generic_model.pkl", "flame_landmarks": folder / "landmark_embedding.npy",
+             "flame_masks": folder / "FLAME_masks.pkl"}
+    write_model_pickle(paths["flame"], arrays)
+    np.save(paths["flame_landmarks"], {"full_lmk_faces_idx": head.landmark_faces.numpy()[None].astype(np.int64),
+                                       "full_lmk_bary_coords": head.landmark_bary.numpy()[None].astype(np.float64)}, allow_pickle=True)
+    write_py2_pickle(paths["flame_masks"], {k: v.numpy().astype(np.int64) for k, v in head.regions.items()})
+    return {**paths, "head": head}

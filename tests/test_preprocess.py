@@ -20,7 +20,7 @@ import torch
 from warpavatar.data.detect import FACE_OVAL, MEDIAPIPE_TO_IBUG68, MODEL_FILES, LandmarkDetector, find_model_file
 from warpavatar.data.video import read_frames
 from warpavatar.errors import UserError
-from warpavatar.models.landmark_embedding import MEDIAPIPE_LAYOUT, for_face_landmarks
+from warpavatar.models.landmark_embedding import MEDIAPIPE_LAYOUT
 
 from cli_helpers import cli_in_process as _cli_in_process
 
@@ -199,9 +199,9 @@ def test_preprocess_a_photograph(tmp_path):
     # skimage's astronaut as a one-frame video: a real face, no hand
     import skimage.data
 
-    from warpavatar.avatar.frames import build_models
     from warpavatar.data.sequence import load_sequence
-    from warpavatar.tracking.tracker import hand_side_of, initial_params, pose_models
+    from warpavatar.tracking.outputs import models_for_sequence
+    from warpavatar.tracking.tracker import initial_params, pose_models
 
     video = _write_video(tmp_path / "astronaut.mp4", [skimage.data.astronaut()], fps=1)
     cwd = tmp_path / "cwd"
@@ -215,9 +215,8 @@ def test_preprocess_a_photograph(tmp_path):
     # the fitted head model (its landmarks embedded where MediaPipe puts them, as the sequence
     # records) projects onto MediaPipe's landmarks within 2 % of the face width (measured: inner
     # points 0.86 %, all 68 1.16 %; with the model's own embedding 1.1 % and 1.45 %; PnP alone 4.2 %)
-    head, hand = build_models(hand_side_of(seq))
     assert seq.meta["landmarks"]["face"] == MEDIAPIPE_LAYOUT
-    head = for_face_landmarks(head, seq.meta["landmarks"]["face"])
+    head, hand = models_for_sequence(seq)
     with torch.no_grad():
         f, _ = pose_models(head, hand, initial_params(seq), dtype=torch.float64)
     cam = seq.cameras[0]

@@ -8,6 +8,7 @@ half-written file that a later step, or a resume, would mistake for a finished o
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import pathlib
@@ -16,7 +17,22 @@ import tempfile
 
 import numpy as np
 
-__all__ = ["atomic_path", "read_json", "remove_stale_temporaries", "write_json", "write_png", "write_mesh_ply", "write_video"]
+__all__ = ["atomic_path", "file_sha256", "update_digest", "read_json", "remove_stale_temporaries", "write_json", "write_png", "write_mesh_ply", "write_video"]
+
+
+def update_digest(digest, path) -> None:
+    """Feed the bytes of the file ``path`` to ``digest`` (a hashlib object), a megabyte at a time."""
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+
+
+def file_sha256(path) -> str:
+    """SHA-256 (hex) of the file ``path``: what runs, sequences and model records use to tell
+    whether they are handed the file they were made from."""
+    digest = hashlib.sha256()
+    update_digest(digest, path)
+    return digest.hexdigest()
 
 
 @contextlib.contextmanager

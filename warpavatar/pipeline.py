@@ -73,9 +73,10 @@ def fit_sequence(sequence_path, out, config, *, tracked=None, gt_params: bool = 
 
         tracked_file = pathlib.Path(tracked) / "tracked_params.json" if pathlib.Path(tracked).is_dir() else pathlib.Path(tracked)
         check_tracked_sequence(tracked_file, params, sequence_path, force=force)
+    from .models.loading import MODELS_META_KEY
     from .tracking.tracker import hand_side_of
 
-    head, hand = build_models(hand_side_of(seq))
+    head, hand = build_models(hand_side_of(seq), seq.meta.get(MODELS_META_KEY))
     data = frame_data_from_params(seq, params, head, hand, depth=config.depth)
     trainer = Trainer(data, config, out, sequence_path=None if sequence_path is None else pathlib.Path(sequence_path).resolve(), head=head,
                       resume=resume, tracked_path=tracked_file, force=force)

@@ -32,7 +32,9 @@ class FrameData:
     [T, H, W] bool (or None when loaded from a run without images); names: T frame stems;
     depth [T, H, W] float32 (0: unknown) the map L_depth compares with, or None (taken from the
     sequence for each fit, not kept in frames.npz); depth_shift [T] m: how far sensor depth moved
-    each frame's head and hand along the rays (:func:`placed_by_sensor_depth`), or None.
+    each frame's head and hand along the rays (:func:`placed_by_sensor_depth`), or None;
+    models: the sequence's ``meta["parametric_models"]`` record (None: the procedural models),
+    which :func:`build_models` turns back into the head and hand.
     """
 
     pose: torch.Tensor
@@ -51,6 +53,7 @@ class FrameData:
     hand_masks: torch.Tensor | None = None
     depth: torch.Tensor | None = None
     depth_shift: torch.Tensor | None = None
+    models: dict | None = None
 
     @property
     def frame_count(self) -> int:
@@ -84,7 +87,7 @@ class FrameData:
             arrays.update(hand_vertices=self.hand_vertices.numpy(), hand_faces=self.hand_faces.numpy(),
                           hand_canonical=self.hand_canonical.numpy())
         arrays["meta_json"] = np.array(json.dumps({"cameras": [c.to_dict() for c in self.cameras], "names": list(self.names),
-                                                   "hand_side": self.hand_side}))
+                                                   "hand_side": self.hand_side, "models": self.models}))
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
                 np.savez(fh, **arrays)
@@ -103,7 +106,7 @@ class FrameData:
             pose=t["pose"], expression=t["expression"], shape=t["shape"], translation=t["translation"], scale=t["scale"],
             hand_vertices=t.get("hand_vertices"), hand_faces=t.get("hand_faces"), hand_canonical=t.get("hand_canonical"),
             cameras=[PinholeCamera.from_dict(c) for c in meta["cameras"]], names=list(meta["names"]),
-            hand_side=meta.get("hand_side", "right"),
+            hand_side=meta.get("hand_side", "right"), models=meta.get("models"),
         )  # fmt: skip
 
 
@@ -140,12 +143,12 @@ def resolve_params(sequence, source: str, tracked=None) -> dict:
     raise UserError(f"parameter source: expected one of {', '.join(PARAM_SOURCES)}, got {source!r}")
 
 
-def build_models(hand_side: str = "right"):
-    """The procedural head and hand (the models the tracker's parameters belong to)."""
-    from ..models.procedural_hand import build_procedural_hand
-    from ..models.procedural_head import build_procedural_head
+def build_models(hand_side: str = "right", models: dict | None = None):
+    """The head and hand the parameters belong to: those of a sequence's ``meta["parametric_models"]``
+    record (:func:`~warpavatar.models.loading.load_models`), the procedural ones without it."""
+    from ..models.loading import load_models
 
-    return build_procedural_head(), build_procedural_hand(side=hand_side)
+    return load_models(models, hand_side=hand_side)
 
 
 def select_frames(frames, names: list, *, option: str = "--frames") -> list[int]:
@@ -269,6 +272,7 @@ def frame_data_from_params(sequence, params: dict, head, hand, *, depth: str = "
         hshape = torch.as_tensor(np.asarray(params["hand"]["shape"]), dtype=torch.float32)[: hand.shape_count]
         hand_rest = hand(shape=hshape[None], skinning="torch").vertices[0].float()
     imgs = torch.from_numpy(np.ascontiguousarray(sequence.images)).float() / 255.0
+    from ..models.loading import MODELS_META_KEY
     from ..tracking.tracker import hand_side_of
 
     return FrameData(
@@ -277,7 +281,7 @@ def frame_data_from_params(sequence, params: dict, head, hand, *, depth: str = "
         shape=shape_t, translation=translation.contiguous(), scale=torch.full((T,), s, dtype=torch.float32),
         hand_vertices=hand_v, hand_faces=hand.faces.long().clone(), hand_canonical=hand_rest,
         cameras=list(sequence.cameras), names=list(sequence.frame_names), hand_side=hand_side_of(sequence),
-        images=imgs, face_masks=torch.from_numpy(np.asarray(sequence.face_masks, dtype=bool)),
+        models=sequence.meta.get(MODELS_META_KEY), images=imgs, face_masks=torch.from_numpy(np.asarray(sequence.face_masks, dtype=bool)),
         hand_masks=None if sequence.hand_masks is None else torch.from_numpy(np.asarray(sequence.hand_masks, dtype=bool)),
         depth=maps, depth_shift=None if depth_shift is None else torch.as_tensor(depth_shift, dtype=torch.float32),
     )  # fmt: skip

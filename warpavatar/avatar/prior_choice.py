@@ -52,7 +52,7 @@ def _chart_prior_of_kind(path: pathlib.Path, choice: str, head, data: "FrameData
         return path, info
     kind = choice
     if choice == "auto":
-        found = classify_contact(head, build_models(data.hand_side)[1], hand_in_head_frame(head, data), max_gap=CONTACT_GAP)
+        found = classify_contact(head, build_models(data.hand_side, data.models)[1], hand_in_head_frame(head, data), max_gap=CONTACT_GAP)
         if found is None:
             return path, info
         kind = found["kind"]

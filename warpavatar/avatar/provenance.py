@@ -12,25 +12,16 @@ carry none, and are not checked.
 
 from __future__ import annotations
 
-import hashlib
 import pathlib
 
 from ..errors import UserError
 
-__all__ = ["file_sha256", "check_sequence", "check_tracked_sequence", "check_resume", "check_model_belongs", "RESUME_FREE_FIELDS"]
+__all__ = ["check_sequence", "check_tracked_sequence", "check_resume", "check_model_belongs", "RESUME_FREE_FIELDS"]
 
 # FitConfig fields a resumed fit may change: how long and where it runs and what it writes on
 # the way, not what it computes
 RESUME_FREE_FIELDS = frozenset({"iterations", "checkpoint_every", "image_every", "keep_checkpoints", "progress", "device",
                                 "cpu_threads", "validation_size"})
-
-
-def file_sha256(path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _refuse(message: str, force: bool) -> None:

@@ -4,7 +4,7 @@ checkpoints, validation renders) and reading a finished run back (:func:`load_ru
 A run folder (``RUN``) holds everything later steps need, so export and evaluation read the
 run alone (plus the ground-truth sequence for evaluation)::
 
-    RUN/fit_config.json        FitConfig, the AvatarConfig used, sequence path, parameter source
+    RUN/fit_config.json        FitConfig, the AvatarConfig used, sequence path, parameter source, head / hand models
     RUN/frames.npz             per-frame inputs the avatar was trained with (pose, expression,
                                shape, translation, scale, hand vertices / faces) and cameras
     RUN/checkpoints/ckpt_NNNNNN.pt   model + optimiser states + RNG states + iteration + history
@@ -40,7 +40,8 @@ from ..viz import plot_loss_curve
 from .fit_config import FitConfig
 from .frames import FrameData, build_models, canonical_template, contact_gate
 from .prior_choice import fit_prior
-from .provenance import check_model_belongs, check_resume, file_sha256
+from ..fileio import file_sha256
+from .provenance import check_model_belongs, check_resume
 from .render import normal_image, render_frame
 from .warm_start import warm_start_blendshapes, warm_start_geometry
 
@@ -176,7 +177,7 @@ class Trainer:
                                                           "sha256": file_sha256(tracked_path)}
         saved_setup = self._saved_setup() if resume else None
         self.run_id = (saved_setup or {}).get("run_id") or uuid.uuid4().hex
-        self.head = head if head is not None else build_models(data.hand_side)[0]
+        self.head = head if head is not None else build_models(data.hand_side, data.models)[0]
         self.avatar = build_avatar(config, data.frame_count, self.head, data.hand_faces, data.hand_canonical, data=data)
         self.geometry_warmup_info = None
         saved = _saved_warmups(self.out) if resume and latest_checkpoint(self.out) is not None else None
@@ -296,6 +297,8 @@ class Trainer:
             "sequence_fingerprint": self.sequence_fingerprint, "tracked": self.tracked,
             "fit": self.config.to_dict(), "avatar": dataclasses.asdict(self.avatar.config),
             "frame_count": self.data.frame_count, "frame_names": list(self.data.names),
+            # the head and hand the parameters belong to (None: the procedural ones; models.loading)
+            "parametric_models": self.data.models,
             "validation_frame": self.validation_frame, "prior": self.avatar.prior_info, "geometry_warmup": self.geometry_warmup_info,
             "contact_gate": [int(g) for g in self.avatar.contact.frame_gate.tolist()],
             # how far sensor depth moved each frame's head and hand along the rays before the fit (None: not moved)
@@ -483,7 +486,7 @@ def load_run(run, *, device: str = "cpu", checkpoint=None, force: bool = False):
         fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in saved.items() if k in known}
         fields.setdefault("geometry_template_residual", False)  # a run from before the template residual
         config = dataclasses.replace(config, avatar_overrides=fields)
-    head = build_models(data.hand_side)[0]
+    head = build_models(data.hand_side, data.models)[0]
     avatar = build_avatar(config, data.frame_count, head, data.hand_faces, data.hand_canonical, data=data)
     state = read_checkpoint(ckpt, device=device)
     check_model_belongs(state, info, ckpt, run, force=force)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from . import finite_float
+from .preprocess import add_model_options, model_options
 
 
 def register(subparsers) -> None:
@@ -86,6 +87,7 @@ def register(subparsers) -> None:
     p.add_argument("--depth-dir", default=None, metavar="DIR",
                    help="a video or image-folder input only: sensor depth maps for its preprocess step (preprocess --depth DIR); "
                         "use with --depth sensor")
+    add_model_options(p)
     p.add_argument("--frames", type=int, default=None, help="--synthetic-demo: frames (default 4)")
     p.add_argument("--resolution", type=int, default=None, help="--synthetic-demo: image side [px] (default 64)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch/Warp device")
@@ -236,8 +238,8 @@ def _cmd_run(args: argparse.Namespace) -> None:
     if args.synthetic_demo:
         if args.sequence is not None:
             raise UserError("SEQ: give either SEQ or --synthetic-demo, not both")
-        if args.depth_dir is not None:
-            raise UserError("--depth-dir: only for a video or image-folder input, not with --synthetic-demo")
+        if args.depth_dir is not None or any(v is not None for v in model_options(args).values()):
+            raise UserError("--depth-dir, --flame, --mano: only for a video or image-folder input, not with --synthetic-demo")
         info = synthetic_demo(args.out, preset=args.preset, iterations=args.iterations, device=args.device, frames=args.frames,
                               resolution=args.resolution, track_iterations=args.track_iterations, export_resolution=args.export_resolution,
                               depth=args.depth)
@@ -255,10 +257,12 @@ def _cmd_run(args: argparse.Namespace) -> None:
 
             seq_dir = pathlib.Path(args.out) / "sequence"
             if not (seq_dir / "sequence.json").exists():
-                preprocess(given, seq_dir, depth_dir=args.depth_dir)
+                preprocess(given, seq_dir, depth_dir=args.depth_dir, **model_options(args))
             args.sequence = str(seq_dir)
         elif args.depth_dir is not None:
             raise UserError(f"--depth-dir: only for a video or image-folder input; {given} is a sequence (its depth/ is read as is)")
+        elif any(v is not None for v in model_options(args).values()):
+            raise UserError(f"--flame, --mano: only for a video or image-folder input; {given} is a sequence (it records its models)")
         info = run_chain(args.sequence, args.out, preset=args.preset, iterations=args.iterations, device=args.device,
                          track_iterations=args.track_iterations, export_resolution=args.export_resolution, skip_track=args.no_track,
                          force=args.force, depth=args.depth)

@@ -268,18 +268,21 @@ def _fill_nearest(values: list, default: np.ndarray) -> np.ndarray:
 def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: int | None = None, stride: int = 1,
                max_frames: int | None = None, focal: float | None = None, fov: float | None = None, models_dir=None,
                crop_scale: float = 1.6, smooth_window: int = 5, depth_dir=None, segmentation: bool = True,
+               flame=None, flame_landmarks=None, flame_masks=None, mano=None,
                overwrite: bool = False, progress: bool = True) -> pathlib.Path:
     """Turn ``input_path`` (video file or image folder) into the sequence folder ``out``.
 
     ``resolution``: side of the square frames [px]; ``focal`` [px] / ``fov`` [deg]: the camera's
     horizontal focal length or field of view, when known; ``crop_scale``: the crop's side over the
     face landmarks' extent; ``depth_dir``: sensor depth maps (:func:`~warpavatar.data.frame_depth.sensor_depth_files`);
-    ``segmentation``: guide the masks by MediaPipe's selfie segmenter.
+    ``segmentation``: guide the masks by MediaPipe's selfie segmenter; ``flame`` (with
+    ``flame_landmarks`` and ``flame_masks``) / ``mano``: the user's FLAME / MANO files to fit
+    instead of the procedural models, recorded in ``meta["parametric_models"]``
+    (:func:`~warpavatar.models.loading.model_record`).
     Returns ``out``."""
     from ..camera import PinholeCamera
-    from ..models.procedural_hand import build_procedural_hand
-    from ..models.landmark_embedding import MEDIAPIPE_LAYOUT, for_face_landmarks
-    from ..models.procedural_head import build_procedural_head
+    from ..models.landmark_embedding import MEDIAPIPE_LAYOUT
+    from ..models.loading import MODELS_META_KEY, load_models, model_record
     from ..progress import ProgressBar
     from .detect import LandmarkDetector
     from .face_fit import fit_head_to_landmarks
@@ -299,6 +302,8 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
     out = pathlib.Path(out)
     if out.exists() and not overwrite:
         raise UserError(f"--out: {out} already exists (pass --overwrite to replace it)")
+    # the model files are read (and a bad one refused) before the minutes of detection
+    models = model_record(flame=flame, flame_landmarks=flame_landmarks, flame_masks=flame_masks, mano=mano)
     t0 = time.perf_counter()
     frames = read_frames(input_path, start=start, stop=stop, stride=stride, max_frames=max_frames)
     T = len(frames.images)
@@ -365,9 +370,10 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
     bar.close()
 
     side = max(("right", "left"), key=lambda x: sides.count(x)) if any(sides) else "right"
-    # the head's landmarks where MediaPipe puts them (warpavatar.models.landmark_embedding), not
-    # where the iBUG definition does: the per-feature offsets between the two turn into head pitch
-    head, hand = for_face_landmarks(build_procedural_head(), MEDIAPIPE_LAYOUT), build_procedural_hand(side=side)
+    # the procedural head's landmarks where MediaPipe puts them (warpavatar.models.landmark_embedding),
+    # not where the iBUG definition does: the per-feature offsets between the two turn into head
+    # pitch; a FLAME head keeps the user's (iBUG) embedding, docs/preprocess.md says what that costs
+    head, hand = load_models(models, hand_side=side, face_layout=MEDIAPIPE_LAYOUT)
     head_lmk, head_root, hand_kp, hand_root = _rest_points(head, hand)
     inner = np.arange(68) >= JAW.stop
     face_poses, hand_poses = [], []
@@ -436,6 +442,7 @@ def preprocess(input_path, out, *, resolution: int = 256, start: int = 0, stop: 
         "depth": depth_source,
         "segmentation": "MediaPipe selfie segmenter + GrabCut" if segmentation else "GrabCut from the landmarks (--no-segmentation)",
         "models": detector.model_files,
+        MODELS_META_KEY: models,
     }
     seq = Sequence(images=np.stack(images), face_masks=masks_face, hand_masks=masks_hand, cameras=cameras,
                    frame_names=list(frames.names), landmarks_face=np.stack(lm_face), landmarks_hand=np.stack(lm_hand),

@@ -36,7 +36,7 @@ import numpy as np
 
 from ..camera import PinholeCamera
 from ..errors import UserError
-from ..fileio import read_json
+from ..fileio import read_json, update_digest
 
 __all__ = ["Sequence", "GroundTruth", "load_sequence", "save_sequence", "sequence_fingerprint", "is_sequence_folder", "write_contact_sheet", "FORMAT", "VERSION"]
 
@@ -328,9 +328,7 @@ def sequence_fingerprint(path) -> str:
         if rel == "contact_sheet.png" or any(part.startswith(".") for part in f.relative_to(root).parts):
             continue
         digest.update(rel.encode() + b"\0")
-        with open(f, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                digest.update(block)
+        update_digest(digest, f)
         digest.update(b"\0")
     return digest.hexdigest()
 

@@ -406,7 +406,6 @@ def _unit(v):
 
 def _shape_fields(p, normals):
     x, y, z = p.T
-    ax = np.abs(x)
     sx = np.sign(x)
     zero = np.zeros_like(x)
     front = _smoothstep((z - 0.0) / 0.05)

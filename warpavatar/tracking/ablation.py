@@ -9,7 +9,7 @@ import time
 import numpy as np
 
 from ..errors import UserError
-from .outputs import _models
+from .outputs import models_for_sequence
 
 __all__ = ["format_table", "run_ablation"]
 
@@ -89,7 +89,7 @@ def run_ablation(*, out, sequences=None, frames=6, resolution=96, subjects=(1, 2
     per_seq = {}
     overrides = dict(config_overrides or {})
     for name, seq in seqs:
-        head, hand = _models(seq, device)
+        head, hand = models_for_sequence(seq, device)
         m = evaluate_params(initial_params(seq), seq, head, hand)
         per_method["initial estimate"][0].append(m["summary"])
         per_method["initial estimate"][1].append(m)

@@ -14,7 +14,7 @@ from ..data.sequence import sequence_fingerprint
 from ..fileio import read_json, write_video
 from ..viz import plot_loss_curve
 
-__all__ = ["TRACKED_FORMAT", "write_tracked_params", "load_tracked_params", "render_overlays", "track_sequence_to_folder"]
+__all__ = ["TRACKED_FORMAT", "write_tracked_params", "load_tracked_params", "render_overlays", "track_sequence_to_folder", "models_for_sequence"]
 
 
 TRACKED_FORMAT = "warpavatar.tracked_params"
@@ -131,18 +131,17 @@ def render_overlays(result, sequence, *, alpha: float = 0.55, device="cpu") -> l
     return [(o * 255 + 0.5).clamp(0, 255).to(torch.uint8).cpu().numpy() for o in out]
 
 
-def _models(sequence, device):
-    """The procedural head and hand for tracking ``sequence``: the head's landmarks embedded as the
-    sequence's detector places them (``meta.landmarks.face``; the model's own iBUG-68 otherwise)."""
-    from ..models.landmark_embedding import for_face_landmarks
-    from ..models.procedural_hand import build_procedural_hand
-    from ..models.procedural_head import build_procedural_head
+def models_for_sequence(sequence, device="cpu"):
+    """The head and hand for tracking ``sequence``: its ``meta["parametric_models"]`` (the
+    procedural ones without it), the procedural head's landmarks embedded as the sequence's
+    detector places them (``meta.landmarks.face``; the model's own iBUG-68 otherwise)."""
+    from ..models.loading import MODELS_META_KEY, load_models
     from .tracker import hand_side_of
 
     layouts = sequence.meta.get("landmarks")
     layout = layouts.get("face") if isinstance(layouts, dict) else None
-    head = for_face_landmarks(build_procedural_head(), layout)
-    return head.to(device), build_procedural_hand(side=hand_side_of(sequence)).to(device)
+    head, hand = load_models(sequence.meta.get(MODELS_META_KEY), hand_side=hand_side_of(sequence), face_layout=layout)
+    return head.to(device), hand.to(device)
 
 
 def track_sequence_to_folder(sequence, out, *, config=None, device="cpu", source=None, video: bool = True, progress: bool = True) -> dict:
@@ -155,7 +154,7 @@ def track_sequence_to_folder(sequence, out, *, config=None, device="cpu", source
         raise UserError("device: cuda requested but no CUDA device is available")
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    head, hand = _models(sequence, device)
+    head, hand = models_for_sequence(sequence, device)
     result = HandFaceTracker(head, hand, config, device=device, progress=progress).track(sequence)
     files = ["tracked_params.json", "loss_curve.png"]
     metrics = None
