@@ -98,15 +98,17 @@ def build_slab(
     density: float = 1000.0,
     copies: int = 1,
     device="cpu",
+    copy_offsets=None,
 ) -> TissueModel:
     """A square slab of tissue (top at z = 0, base at z = −thickness bonded to the kinematic
     layer), ``spacing`` apart laterally within ±fine_half_width (default: everywhere) and graded
-    outward from there; ``layers``: a count of equal layers or :func:`graded_layers`."""
+    outward from there; ``layers``: a count of equal layers or :func:`graded_layers`;
+    ``copy_offsets`` [copies, 3] m: where each copy sits (:func:`~warpavatar.sims.tissue.build_tissue_model`)."""
     xs = graded_coordinates(half_width, spacing, half_width if fine_half_width is None else fine_half_width, growth)
     v, f = slab_skin(xs, xs)
     normals = np.tile([0.0, 0.0, 1.0], (len(v), 1))
     return build_tissue_model(v, f, thickness=thickness, layers=layers, youngs_modulus=youngs_modulus, poisson_ratio=poisson_ratio,
-                              density=density, normals=normals, copies=copies, device=device)
+                              density=density, normals=normals, copies=copies, device=device, copy_offsets=copy_offsets)
 
 
 def sphere_mesh(radius: float, subdivisions: int = 5) -> tuple[np.ndarray, np.ndarray]:

@@ -45,7 +45,8 @@ class SkinSurface:
         dev = model.device
         C, V, P0 = model.copies, model.skin_vertex_count, model.particles_per_copy
         self.model = model
-        rest = model.particle_q_np[:V].astype(np.float64)
+        # every copy's skin at rest (copies may sit apart: build_tissue_model's copy_offsets)
+        rest = model.particle_q_np.reshape(C, P0, 3)[:, :V].reshape(-1, 3).astype(np.float64)
         grow = query_distance + 0.02  # the query reach plus room for the skin to move
         lo, hi = rest.min(0) - grow, rest.max(0) + grow
         self.spacing = float((hi - lo).max() + 2.0 * query_distance + 0.01)

@@ -234,6 +234,7 @@ def simulate_press(
     solver: str = "xpbd",
     force_tolerance: float = 1.0e-5,
     reports: list | None = None,
+    newton_iterations: int = 60,
 ) -> np.ndarray:
     """Quasi-static skin response to a kinematic hand, frame by frame.
 
@@ -260,7 +261,8 @@ def simulate_press(
             frame's move is solved to equilibrium by :class:`~warpavatar.sims.static.SolverStatic`
             until every free particle's net force is below ``force_tolerance`` [N] (no settle
             steps; ``iterations``, ``dt``, ``settle_*`` unused), with the same hand samples;
-            friction acts through the hand samples only (none without them).
+            friction acts through the hand samples only (none without them); each solve stops
+            after at most ``newton_iterations`` Newton iterations.
         reports: when a list, the static solver's :class:`~warpavatar.sims.static.EquilibriumReport`
             of each frame's last pose is appended to it.
 
@@ -276,7 +278,7 @@ def simulate_press(
     if solver == "static":
         return _press_static(model, frames, hand_faces, substeps=substeps, contact_margin=contact_margin, winding_number=winding_number,
                              hand_sample_spacing=hand_sample_spacing, friction=friction, force_tolerance=force_tolerance, state=state,
-                             reports=reports)
+                             reports=reports, newton_iterations=newton_iterations)
     if solver != "xpbd":
         raise ValueError(f"solver: expected 'xpbd' or 'static', got {solver!r}")
     solver = SolverXPBD(
@@ -337,14 +339,14 @@ def _press_setup(model, frames, hand_faces, winding_number, state):
 
 
 def _press_static(model, frames, hand_faces, *, substeps, contact_margin, winding_number, hand_sample_spacing, friction, force_tolerance, state,
-                  reports):
+                  reports, newton_iterations=60):
     """:func:`simulate_press` with ``solver="static"``: equilibrium at every substep pose."""
     from .static import SolverStatic
 
     C = model.copies
     samples = None if hand_sample_spacing is None else hand_surface_samples(frames[0, 0], hand_faces, spacing=hand_sample_spacing)
     solver = SolverStatic(model, force_tolerance=force_tolerance, contact_margin=contact_margin, winding_number=winding_number,
-                          hand_samples=samples, friction=friction if samples is not None else 0.0)
+                          hand_samples=samples, friction=friction if samples is not None else 0.0, max_iterations=newton_iterations)
     control, hands, state, skin, rest, out = _press_setup(model, frames, hand_faces, winding_number, state)
     prev = frames[0]
     for f in range(len(frames)):

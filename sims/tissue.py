@@ -370,10 +370,14 @@ class TissueBuilder:
             if self.normals.shape != (V, 3):
                 raise ValueError(f"normals: expected shape [{V}, 3], got {list(self.normals.shape)}")
 
-    def finalize(self, *, copies: int = 1, device="cpu") -> TissueModel:
-        """Build the model with ``copies`` independent replicas on ``device``."""
+    def finalize(self, *, copies: int = 1, device="cpu", copy_offsets=None) -> TissueModel:
+        """Build the model with ``copies`` independent replicas on ``device``; ``copy_offsets``
+        [copies, 3] m (default zero) translates each replica (:func:`build_tissue_model`)."""
         if copies < 1:
             raise ValueError(f"copies: expected >= 1, got {copies}")
+        offsets = np.zeros((copies, 3)) if copy_offsets is None else np.asarray(copy_offsets, dtype=np.float64)
+        if offsets.shape != (copies, 3) or not np.isfinite(offsets).all():
+            raise ValueError(f"copy_offsets: expected finite [{copies}, 3], got {list(offsets.shape)}")
         device = wp.get_device(device)
         v, f, L = self.skin_vertices, self.skin_faces, self.layers
         V = len(v)
@@ -458,7 +462,8 @@ class TissueBuilder:
         m.thickness = self.thickness
         m.density = self.density
 
-        m.particle_q_np = np.tile(q0, (copies, 1)).astype(np.float32)
+        m.copy_offsets = offsets
+        m.particle_q_np = (np.tile(q0, (copies, 1)) + np.repeat(offsets, P0, axis=0)).astype(np.float32)
         m.particle_mass_np = np.tile(mass, copies).astype(np.float32)
         m.particle_inv_mass_np = np.tile(inv_mass, copies).astype(np.float32)
         m.particle_copy_np = np.repeat(np.arange(copies, dtype=np.int32), P0)
@@ -499,6 +504,7 @@ def build_tissue_model(
     normals=None,
     copies: int = 1,
     device="cpu",
+    copy_offsets=None,
 ) -> TissueModel:
     """Tissue layer under a skin mesh.
 
@@ -516,6 +522,12 @@ def build_tissue_model(
         normals: optional unit vertex normals [V, 3] to offset along (default: area-weighted).
         copies: independent replicas (batched contact events in one launch).
         device: Warp device.
+        copy_offsets: [copies, 3] m added to each replica's positions (default zero). Contact is
+            computed from float32 world positions, resolved to about 1e-7 of their magnitude: a
+            head-sized scene (0.1 m) puts 1e-8 m of noise into every penalty gap, ~1e-4 N at the
+            contact stiffness, above the static solver's default tolerance. Moving each replica
+            (and its colliders, by the same offset) so that its contact sits at the origin
+            removes that floor (the prior's event simulation in :mod:`warpavatar.prior.dataset` does).
     """
     builder = TissueBuilder(
         skin_vertices,
@@ -527,4 +539,4 @@ def build_tissue_model(
         density=density,
         normals=normals,
     )
-    return builder.finalize(copies=copies, device=device)
+    return builder.finalize(copies=copies, device=device, copy_offsets=copy_offsets)

@@ -97,6 +97,16 @@ def test_scenario_depth_and_approach(kind, sphere, hand):
     assert np.all(pose >= hand.pose_lower.numpy() - 1e-6) and np.all(pose <= hand.pose_upper.numpy() + 1e-6)
 
 
+def test_depth_bound_caps_the_depth_and_keeps_the_rest_of_the_draw(sphere, hand):
+    # generate_prior_dataset bounds each event's depth by a fraction of the tissue at its target;
+    # the bound changes the depth only, so the other parameters of a seed's stream stay the same
+    free = sample_scenario("index_poke", sphere, hand, np.random.default_rng(3))
+    bound = np.full(len(sphere.vertices), 0.003)
+    capped = sample_scenario("index_poke", sphere, hand, np.random.default_rng(3), max_depth=bound)
+    assert 0.0015 <= capped.depth <= 0.003
+    assert capped.target_vertex == free.target_vertex and capped.pose == free.pose and capped.tilt == free.tilt
+
+
 # -- PCA ------------------------------------------------------------------------------------------
 
 
@@ -234,6 +244,27 @@ def test_resume_and_heldout(tmp_path, coarse_sphere, hand):
     rows = reconstruction_curve(full.displacements[:6], full.displacements[6:], components=(1, 5))
     assert rows[-1]["relative"] < 1.0
     assert rows[-1]["relative"] <= rows[0]["relative"] + 1e-9
+
+
+def test_a_static_prior_event_reaches_equilibrium_and_records_it(hand):
+    # an index poke on the procedural head, simulated as sim-prior does with the static solver:
+    # each copy sits at the origin (sims.tissue.build_tissue_model's copy_offsets), so the float32
+    # contact resolves the gap finely enough for the 1e-5 N tolerance (measured before: the same
+    # event stopped at 2.3e-4 N after 200 Newton iterations); XPBD events record no residual
+    from warpavatar.models.procedural_head import build_procedural_head
+    from warpavatar.prior.dataset import PRESS_DEPTH_FRACTION, _head_fields
+
+    head = build_procedural_head()
+    kw = dict(events=1, seed=11, kinds=["index_poke"], batch=1)
+    static = generate_prior_dataset(head, hand, settings=SimSettings(solver="static"), **kw)
+    assert static.meta["residual"][0] <= SimSettings().force_tolerance, static.meta["residual"]
+    assert static.config["max_depth_fraction"] == PRESS_DEPTH_FRACTION
+    thickness = _head_fields(head.v_template.numpy(), head.faces.numpy(), {k: v.numpy() for k, v in head.regions.items()})["thickness"]
+    assert static.meta["depth"][0] <= PRESS_DEPTH_FRACTION * thickness[static.meta["target_vertex"][0]] + 1e-9
+    dent = np.linalg.norm(static.displacements[0], axis=1).max()
+    assert 0.8 * static.meta["depth"][0] < dent < 1.5 * static.meta["depth"][0]  # pressed to about its depth
+    xpbd = generate_prior_dataset(head, hand, settings=_FAST, **kw)
+    assert np.isnan(xpbd.meta["residual"][0]) and xpbd.meta["depth"][0] == static.meta["depth"][0]
 
 
 # -- CLI --------------------------------------------------------------------------------------------

@@ -332,6 +332,30 @@ def test_batched_copies_match_single_runs_with_hand_samples():
         assert np.array_equal(run(1, [d])[0], batched[c])
 
 
+def test_a_copy_moved_with_its_hand_presses_the_same_dent():
+    """``copy_offsets`` moves a replica, rest and skull alike (the prior's events each sit at the
+    origin that way); pressed by the same hand moved the same, with hand samples (their skin BVH
+    spans every copy's box), it ends at the same displacement, in equilibrium."""
+    radius, depth = 6e-4, 5e-4
+    offsets = np.array([[0.0, 0.0, 0.0], [0.021, -0.013, 0.008]])
+    sv, sf = sphere_mesh(radius, 3)
+    samples = hand_surface_samples(sv, sf, spacing=2e-4)
+    model = build_slab(half_width=0.008, thickness=0.004, layers=2, spacing=0.002, copies=2, copy_offsets=offsets)
+    P0 = model.particles_per_copy
+    assert np.allclose(model.particle_q_np[P0:] - model.particle_q_np[:P0], offsets[1], atol=1e-8)
+    state, control = model.state(), model.control()
+    for c in range(2):
+        control.set_colliders(c, sphere_collider(radius, np.array([0.001, 0.001, radius - depth]) + offsets[c], subdivisions=3))
+    report = SolverStatic(model, contact_margin=0.0, hand_samples=samples).solve(state, control)
+    assert report.converged.all(), report.residual_max
+    rest = model.particle_q_np.reshape(2, P0, 3)[:, : model.skin_vertex_count]
+    moved = model.skin_positions(state) - rest
+    assert moved[0].min() < -0.8 * depth  # the dent is there
+    assert np.abs(moved[1] - moved[0]).max() < 2e-8  # float32 rounding of the moved rest positions
+    with pytest.raises(ValueError, match="copy_offsets"):
+        build_slab(half_width=0.004, thickness=0.002, layers=1, spacing=0.002, copies=2, copy_offsets=np.zeros((3, 3)))
+
+
 def test_hand_sample_friction_drags_the_skin_and_its_gradient_is_exact():
     """A finger pressed, then moved sideways by 0.3 mm: with friction the skin under it follows
     (sticking, up to the slip the tissue's shear lets through), without friction far less; the

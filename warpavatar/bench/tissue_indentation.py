@@ -1,4 +1,4 @@
-"""``python -m warpavatar.bench.tissue_indentation [--device cpu|cuda] [--quick] [--reference [rest|static]] [--no-xpbd] [--out DIR]``
+"""``python -m warpavatar.bench.tissue_indentation [--device cpu|cuda] [--quick] [--reference [rest|static]] [--no-xpbd] [--depths MM ...] [--slab-only] [--out DIR]``
 
 Accuracy and time of the tissue solvers on a bonded slab pressed by a rigid sphere, against the
 thin-layer law (Dimitriadis et al. 2002), an independent numpy/scipy FEM of the same mesh
@@ -100,6 +100,9 @@ def main(argv=None) -> int:
                              "static solver's answer at each depth ('static': says how far that answer is from the reference's "
                              "equilibrium; as slow); minutes with --quick, about an hour at full size")
     parser.add_argument("--no-xpbd", action="store_true", help="skip the XPBD rows")
+    parser.add_argument("--depths", type=float, nargs="+", default=None, metavar="MM",
+                        help="the slab's press depths [mm], ascending (default 1 2 3 4 5; --quick 1 3)")
+    parser.add_argument("--slab-only", action="store_true", help="the slab rows only (no block, material scan or sag)")
     parser.add_argument("--out", type=pathlib.Path, default=None, help="write indentation.png and report.md here")
     args = parser.parse_args(argv)
     import warp as wp
@@ -115,6 +118,12 @@ def main(argv=None) -> int:
     device = "cuda:0" if args.device == "cuda" else "cpu"
     E, nu = 2.0e4, 0.45
     depths = np.array([0.001, 0.003]) if args.quick else np.array([0.001, 0.002, 0.003, 0.004, 0.005])
+    if args.depths is not None:
+        depths = np.asarray(args.depths, dtype=np.float64) * 1e-3
+        if not (np.all(depths > 0) and np.all(np.diff(depths) > 0) and depths[-1] < THICKNESS):
+            print(f"python -m warpavatar.bench.tissue_indentation: error: --depths: expected ascending depths in (0, {THICKNESS * 1e3:g}) mm, "
+                  f"got {args.depths}", file=sys.stderr)
+            return 2
     lines = []
 
     def say(text=""):
@@ -184,6 +193,10 @@ def main(argv=None) -> int:
         results["xpbd"] = dents
     say()
     say(f"laws at these depths: thin layer {np.round(law, 4).tolist()} N, Hertz (half space) {np.round(hertz_force(depths, R_SPHERE, E, nu), 4).tolist()} N")
+    if args.slab_only:
+        if args.out is not None:
+            _write_outputs(args.out, depths, law, results, None, lines)
+        return 0
 
     # a thick block: the half-space limit (Hertz), beside the layer law at the block's depth
     block = _block(args.quick, device)
@@ -229,8 +242,8 @@ def main(argv=None) -> int:
 
 
 def _write_outputs(out: pathlib.Path, depths, law, results, block, lines) -> None:
-    """indentation.png (slab: profile at the deepest press, force-depth; block: force against
-    the skin's axial displacement beside Hertz) and report.md."""
+    """indentation.png (slab: profile at the deepest press, force-depth; block, unless None:
+    force against the skin's axial displacement beside Hertz) and report.md."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -239,7 +252,7 @@ def _write_outputs(out: pathlib.Path, depths, law, results, block, lines) -> Non
     from ..fileio import atomic_path
 
     out.mkdir(parents=True, exist_ok=True)
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
+    fig, ax = plt.subplots(1, 3 if block is not None else 2, figsize=(15 if block is not None else 10, 4))
     styles = {"static": "-", "reference": ":", "xpbd": "--"}
     for name, res in results.items():
         dents = res.dents if hasattr(res, "dents") else res
@@ -249,13 +262,14 @@ def _write_outputs(out: pathlib.Path, depths, law, results, block, lines) -> Non
     ax[1].plot(depths * 1e3, law, "k-", lw=0.8, label="thin-layer law")
     ax[0].set_xlabel("r [mm]"); ax[0].set_ylabel("dent [mm]"); ax[0].legend(); ax[0].set_title("dent profile")
     ax[1].set_xlabel("depth [mm]"); ax[1].set_ylabel("force [N]"); ax[1].legend(); ax[1].set_title("force-depth")
-    press, hertz = block
-    axial = np.array([d.profile[0] for d in press.dents])
-    fine = np.linspace(0.0, axial.max() * 1.05, 50)
-    ax[2].plot(axial * 1e3, [d.force for d in press.dents], "-o", label="static")
-    ax[2].plot(fine * 1e3, hertz(fine), "k-", lw=0.8, label="Hertz")
-    ax[2].set_xlabel("skin displacement on the axis [mm]"); ax[2].set_ylabel("force [N]"); ax[2].legend()
-    ax[2].set_title("thick block vs Hertz")
+    if block is not None:  # None: --slab-only
+        press, hertz = block
+        axial = np.array([d.profile[0] for d in press.dents])
+        fine = np.linspace(0.0, axial.max() * 1.05, 50)
+        ax[2].plot(axial * 1e3, [d.force for d in press.dents], "-o", label="static")
+        ax[2].plot(fine * 1e3, hertz(fine), "k-", lw=0.8, label="Hertz")
+        ax[2].set_xlabel("skin displacement on the axis [mm]"); ax[2].set_ylabel("force [N]"); ax[2].legend()
+        ax[2].set_title("thick block vs Hertz")
     fig.tight_layout()
     with atomic_path(out / "indentation.png") as tmp:
         fig.savefig(tmp, format="png", dpi=110)

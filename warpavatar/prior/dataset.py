@@ -29,8 +29,8 @@ class SimSettings:
     dt [s]: step length. friction: finger-on-skin Coulomb coefficient. layers: tet layers.
     active_radius [m]: skin farther than this from every hand vertex (over the frames) is not
     simulated (None: the whole head). solver: "xpbd" or "static" (equilibrium at every substep
-    pose to ``force_tolerance`` [N], frictionless; :func:`~warpavatar.sims.solver.simulate_press`).
-    The shipped priors were built with "xpbd"."""
+    pose to ``force_tolerance`` [N], with at most ``newton_iterations`` per pose;
+    :func:`~warpavatar.sims.solver.simulate_press`). The shipped priors were built with "xpbd"."""
 
     substeps: int = 6
     iterations: int = 6
@@ -42,6 +42,12 @@ class SimSettings:
     active_radius: float | None = 0.02
     solver: str = "xpbd"
     force_tolerance: float = 1.0e-5
+    newton_iterations: int = 200
+
+
+# the deepest a prior event presses, as a fraction of the tissue over the skull at its target:
+# deeper, the kinematic hand would have to pass the bone (generate_prior_dataset)
+PRESS_DEPTH_FRACTION = 0.6
 
 
 def _head_fields(vertices, faces, regions):
@@ -69,10 +75,23 @@ def _near_hand(vertices, hand_frames, radius) -> np.ndarray:
     return near.numpy()
 
 
+def _contact_origins(skin_vertices, hand_per_copy) -> np.ndarray:
+    """[C, 3]: for each copy's hand [C, Vh, 3], the skin vertex closest to it (brute force)."""
+    import torch
+
+    skin = torch.as_tensor(np.asarray(skin_vertices), dtype=torch.float64)
+    out = np.zeros((len(hand_per_copy), 3))
+    for c, hand in enumerate(hand_per_copy):
+        d = torch.cdist(skin, torch.as_tensor(np.asarray(hand), dtype=torch.float64))
+        out[c] = skin[int(d.min(1).values.argmin())].numpy()
+    return out
+
+
 def _simulate_copies(vertices, faces, fields, frames_per_copy, hand_faces, settings: SimSettings, *, device="cpu"):
     """Simulate C hand trajectories (each [T, Vh, 3], one T) on copies of one tissue patch.
 
-    Returns the skin displacement [T, C, V, 3] float32 over the full head (0 outside the patch)."""
+    Returns (the skin displacement [T, C, V, 3] float32 over the full head, 0 outside the patch;
+    the static solver's residual [C] N at the last frame's equilibrium, NaN for XPBD)."""
     import warp as wp
 
     from ..interop import init_warp
@@ -85,28 +104,37 @@ def _simulate_copies(vertices, faces, fields, frames_per_copy, hand_faces, setti
     T, C = frames.shape[:2]
     V = len(vertices)
     out = np.zeros((T, C, V, 3), dtype=np.float32)
+    residual = np.full(C, np.nan, dtype=np.float32)
     if settings.active_radius is None:
         active = np.ones(V, dtype=bool)
     else:
         active = _near_hand(vertices, frames, settings.active_radius)
     ids, pfaces, boundary = mesh_patch(faces, np.nonzero(active)[0], V)
     if len(pfaces) == 0:
-        return out  # no skin near any hand: nothing moves
+        return out, np.zeros(C, dtype=np.float32)  # no skin near any hand: nothing moves, in equilibrium
+    # each copy moved so that its contact sits at the origin, hand and tissue alike: the contact's
+    # float32 world positions then resolve the gap to ~1e-10 m instead of ~1e-8 m at head scale,
+    # which was the static solver's residual floor (~1e-4 N; sims.tissue.build_tissue_model)
+    offsets = -_contact_origins(vertices[ids], frames[-1])
     model = build_tissue_model(
         vertices[ids], pfaces, thickness=fields["thickness"][ids], layers=settings.layers,
         youngs_modulus=fields["youngs"][ids], poisson_ratio=fields["poisson"][ids],
-        normals=fields["normals"][ids], copies=C, device=wp.get_device(device),
+        normals=fields["normals"][ids], copies=C, device=wp.get_device(device), copy_offsets=offsets,
     )
     if boundary.any():
         pin_skin_vertices(model, boundary)
+    reports = []
     disp = simulate_press(
-        model, frames, hand_faces, substeps=settings.substeps, iterations=settings.iterations,
+        model, (frames + offsets[None, :, None, :]).astype(np.float32), hand_faces, substeps=settings.substeps, iterations=settings.iterations,
         dt=settings.dt, settle_steps=settings.settle_steps, settle_tolerance=settings.settle_tolerance,
-        friction=settings.friction, solver=settings.solver, force_tolerance=settings.force_tolerance,
+        friction=settings.friction, solver=settings.solver, force_tolerance=settings.force_tolerance, reports=reports,
+        newton_iterations=settings.newton_iterations,
     )
+    if reports:
+        residual[:] = reports[-1].residual_max
     disp = disp.reshape(T, C, len(ids), 3)
     out[:, :, ids] = disp
-    return out
+    return out, residual
 
 
 def simulate_deformation(
@@ -146,7 +174,7 @@ def simulate_deformation(
     regions = {k: np.asarray(x) for k, x in regions.items()}
     settings = SimSettings(substeps=substeps, iterations=iterations, settle_steps=settle_steps, friction=friction,
                            layers=layers, active_radius=active_radius, solver=solver)
-    out = _simulate_copies(v, f, _head_fields(v, f, regions), [frames], np.asarray(hand_faces), settings, device=device)
+    out, _ = _simulate_copies(v, f, _head_fields(v, f, regions), [frames], np.asarray(hand_faces), settings, device=device)
     return out[:, 0]
 
 
@@ -161,7 +189,9 @@ class PriorDataset:
     ``meta``: per-event arrays [N]: kind (str), region (str), target_vertex (int),
     contact_vertex (int: the head vertex under the hand's deepest vertex in the last frame, see
     :func:`warpavatar.prior.chart.contact_points`; −1 in files of older versions), depth [m],
-    gap [m], slide_length [m], seed (the event's draw seed); and hand_pose [N, 48].
+    gap [m], slide_length [m], seed (the event's draw seed), residual [N] (the static solver's
+    largest unbalanced force at the last frame; NaN for XPBD and in files of older versions); and
+    hand_pose [N, 48].
     ``config``: the generation settings (dict; resuming requires the same)."""
 
     displacements: np.ndarray
@@ -222,6 +252,7 @@ def generate_prior_dataset(
     checkpoint=None,
     max_batches: int | None = None,
     progress=None,
+    max_depth_fraction: float | None = PRESS_DEPTH_FRACTION,
 ) -> PriorDataset:
     """Simulate ``events`` random contact events and return their final skin displacements.
 
@@ -239,6 +270,11 @@ def generate_prior_dataset(
         max_batches: stop after simulating this many NEW batches (the result then holds only the
             completed events; ``config["complete"]`` is False).
         progress: callback(done_events, total_events, seconds) after each batch.
+        max_depth_fraction: each event's depth at most this fraction of the tissue over the skull
+            at its target vertex (None: the scenario library's depths alone, as the shipped
+            priors were drawn). A kinematic hand pressed past the tissue has no elastic
+            equilibrium: it would pass the bone (measured: index pokes 8.5-11 mm into 9-10 mm of
+            tissue ended with 500-2000 N unbalanced, docs/tissue.md).
     """
     from .chart import contact_points
     from .scenarios import SCENARIO_KINDS, HeadSurface, scenario_hand_frames_many
@@ -254,15 +290,21 @@ def generate_prior_dataset(
     settings = settings or SimSettings()
     surf = head if isinstance(head, HeadSurface) else HeadSurface.from_model(head)
     V = len(surf.vertices)
-    sample_kwargs = dict(approach_frames=int(frames_per_event))
-    config = dict(events=int(events), seed=int(seed), kinds=kinds, batch=int(batch), frames_per_event=int(frames_per_event),
-                  vertex_count=V, settings=settings.__dict__, hand=getattr(hand, "name", "hand"))
-    params, batches = _plan(surf, hand, events, seed, kinds, batch, sample_kwargs)
+    if max_depth_fraction is not None and not 0.0 < max_depth_fraction <= 1.0:
+        raise UserError(f"max_depth_fraction: expected None or in (0, 1], got {max_depth_fraction}")
     fields = _head_fields(surf.vertices, surf.faces, surf.regions)
+    sample_kwargs = dict(approach_frames=int(frames_per_event))
+    if max_depth_fraction is not None:
+        sample_kwargs["max_depth"] = float(max_depth_fraction) * fields["thickness"]
+    config = dict(events=int(events), seed=int(seed), kinds=kinds, batch=int(batch), frames_per_event=int(frames_per_event),
+                  vertex_count=V, settings=settings.__dict__, hand=getattr(hand, "name", "hand"),
+                  max_depth_fraction=None if max_depth_fraction is None else float(max_depth_fraction))
+    params, batches = _plan(surf, hand, events, seed, kinds, batch, sample_kwargs)
     hand_faces = hand.faces.cpu().numpy()
 
     disp = np.zeros((events, V, 3), dtype=np.float32)
     contact = np.full(events, -1, dtype=np.int32)
+    residual = np.full(events, np.nan, dtype=np.float32)
     done = np.zeros(len(batches), dtype=bool)
     ckpt = pathlib.Path(checkpoint) if checkpoint is not None else None
     if ckpt is not None and ckpt.exists():
@@ -275,6 +317,8 @@ def generate_prior_dataset(
             done[:] = z["done"]
             disp[:] = z["displacements"]
             contact[:] = z["contact_vertex"]
+            if "residual" in z.files:
+                residual[:] = z["residual"]
     t0 = time.perf_counter()
     new = 0
     for b, members in enumerate(batches):
@@ -290,7 +334,7 @@ def generate_prior_dataset(
             trajectories.append(frames[[0] + list(range(p.press_frame, p.press_frame + p.slide_frames + 1))])
         T = max(len(t) for t in trajectories)
         trajectories = [np.concatenate([t, np.repeat(t[-1:], T - len(t), 0)]) for t in trajectories]  # pad: hold
-        out = _simulate_copies(surf.vertices, surf.faces, fields, trajectories, hand_faces, settings, device=device)
+        out, residual[members] = _simulate_copies(surf.vertices, surf.faces, fields, trajectories, hand_faces, settings, device=device)
         disp[members] = out[-1]
         contact[members] = contact_points(surf.vertices, surf.faces, np.stack([t[-1] for t in trajectories]))[0]
         done[b] = True
@@ -298,7 +342,7 @@ def generate_prior_dataset(
         if ckpt is not None:
             with atomic_path(ckpt) as tmp:
                 with open(tmp, "wb") as fh:
-                    np.savez(fh, config_json=json.dumps(config), done=done, displacements=disp, contact_vertex=contact)
+                    np.savez(fh, config_json=json.dumps(config), done=done, displacements=disp, contact_vertex=contact, residual=residual)
         if progress is not None:
             progress(int(sum(len(batches[k]) for k in np.nonzero(done)[0])), events, time.perf_counter() - t0)
     complete = bool(done.all())
@@ -315,6 +359,7 @@ def generate_prior_dataset(
         "slide_length": np.array([p.slide_length for p in params], dtype=np.float32),
         "seed": np.array([p.seed for p in params], dtype=np.int64),
         "hand_pose": np.array([p.pose for p in params], dtype=np.float32),
+        "residual": residual,
     }
     meta = {k: v[keep] for k, v in meta.items()}
     return PriorDataset(disp[keep], meta, dict(config, complete=complete))

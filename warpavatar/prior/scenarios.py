@@ -231,6 +231,7 @@ def sample_scenario(
     hold_frames: int = 1,
     slide_frames: int = 3,
     camera_position=None,
+    max_depth=None,
 ) -> ScenarioParams:
     """Draw a random event of ``kind`` on ``head`` (a head ParametricModel or :class:`HeadSurface`).
 
@@ -239,7 +240,10 @@ def sample_scenario(
 
     ``rng``: a ``numpy.random.Generator`` or an int seed. ``pose_jitter``: uniform noise on the
     finger pose, as a fraction of each joint's range (clamped to the limits). Depth is uniform in
-    ``depth_range`` [m], the tilt of the approach uniform in [0, ``max_tilt``] rad.
+    ``depth_range`` [m], the tilt of the approach uniform in [0, ``max_tilt``] rad. ``max_depth``
+    [V] m (optional): a bound per head vertex, e.g. a fraction of the tissue over the skull; the
+    depth is then uniform in [min(lo, b/2), min(hi, b)] with b the target vertex's bound (one draw
+    either way, so the other parameters of the stream do not change).
 
     ``palm_cheek`` draws again (up to :data:`PALM_ATTEMPTS` times, from the same generator) until
     the placed palm's deepest point at the press frame lies on the target cheek: a flat palm set
@@ -266,7 +270,8 @@ def sample_scenario(
     # shipped priors were built)
     checked = kind == "palm_cheek" or (kind == "chin_rest" and camera_position is not None)
     for _ in range(PALM_ATTEMPTS if checked else 1):
-        params = _draw_event(kind, surf, hand, g, options, region is not None, seed, depth_range=depth_range, max_tilt=max_tilt,
+        params = _draw_event(kind, surf, hand, g, options, region is not None, seed, depth_range=depth_range, max_depth=max_depth,
+                             max_tilt=max_tilt,
                              pose_jitter=pose_jitter, slide_range=slide_range, approach_frames=approach_frames,
                              hold_frames=hold_frames, slide_frames=slide_frames)
         if camera_position is not None:
@@ -284,7 +289,7 @@ PALM_ATTEMPTS = 32  # draws of a checked event (palm_cheek, filmed chin_rest) be
 
 
 def _draw_event(kind, surf, hand, g, options, named, seed, *, depth_range, max_tilt, pose_jitter, slide_range, approach_frames,
-                hold_frames, slide_frames) -> ScenarioParams:
+                hold_frames, slide_frames, max_depth=None) -> ScenarioParams:
     """One draw of an event's parameters from ``g`` (the region among ``options``, or the named one)."""
     # a named region is not drawn (and draws nothing from g): the streams of earlier versions hold
     region = options[0] if named else options[int(g.integers(len(options)))]
@@ -298,11 +303,15 @@ def _draw_event(kind, surf, hand, g, options, named, seed, *, depth_range, max_t
     pose[:3] = 0.0
     roll_range = {"index_poke": 0.6, "two_finger_press": 0.4}.get(kind, 0.25)
     slide = kind == "jaw_slide"
+    lo_depth, hi_depth = depth_range
+    if max_depth is not None:
+        bound = float(np.asarray(max_depth)[target])
+        lo_depth, hi_depth = min(lo_depth, 0.5 * bound), min(hi_depth, bound)
     return ScenarioParams(
         kind=kind,
         region=region,
         target_vertex=target,
-        depth=float(g.uniform(*depth_range)),
+        depth=float(g.uniform(lo_depth, hi_depth)),
         gap=float(g.uniform(0.003, 0.006)),
         tilt=float(g.uniform(0.0, max_tilt)),
         tilt_azimuth=float(g.uniform(-np.pi, np.pi)),
