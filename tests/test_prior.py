@@ -107,6 +107,24 @@ def test_depth_bound_caps_the_depth_and_keeps_the_rest_of_the_draw(sphere, hand)
     assert capped.target_vertex == free.target_vertex and capped.pose == free.pose and capped.tilt == free.tilt
 
 
+def test_tissue_depth_ratio_is_the_deepest_press_over_the_tissue_under_it(sphere):
+    # points inside the sphere head at known depths over a tissue field that differs by side:
+    # the ratio is the largest depth / local thickness, not the deepest point's depth / its own
+    from warpavatar.prior.scenarios import tissue_depth_ratio
+
+    v = np.asarray(sphere.vertices)
+    thickness = np.where(v[:, 0] > 0, 0.010, 0.004)  # thick on +x, thin on -x
+    z_dir = np.array([0.0, 0.0, 1.0])
+    left, right = np.array([-0.3, 0.0, 0.954]), np.array([0.3, 0.0, 0.954])
+    left, right = left / np.linalg.norm(left), right / np.linalg.norm(right)
+    frame = np.stack([right * (R - 0.005), left * (R - 0.003), z_dir * (R + 0.01)])  # 5 mm into 10, 3 mm into 4, one outside
+    clear = frame + np.array([0.0, 0.0, 0.05])  # all outside
+    got = tissue_depth_ratio(np.stack([frame, clear]), v, sphere.faces, thickness)
+    assert got[1] == 0.0
+    # the thin side's 3 mm over 4 (0.75, less the facets' sag of up to ~0.15 mm), not the thick side's 5 over 10 (0.5)
+    assert 0.71 < got[0] <= 0.75 + 1e-3
+
+
 # -- PCA ------------------------------------------------------------------------------------------
 
 

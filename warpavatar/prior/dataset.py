@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import pathlib
 import time
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -238,6 +239,31 @@ def _plan(head_surf, hand, events, seed, kinds, batch, sample_kwargs):
     return params, [order[s : s + batch] for s in range(0, events, batch)]
 
 
+def _bounded_by_tissue(members, params, placed, surf, hand, thickness, fraction, device, rounds: int = 3):
+    """``placed`` (each event's hand frames) with every event pressing at most ``fraction`` of the
+    tissue under any part of the hand (:func:`~warpavatar.prior.scenarios.tissue_depth_ratio`
+    over the frames from the press on), not only at its target: an event beyond that has its
+    depth scaled by fraction / ratio and is placed again (``params`` updated in place; a few
+    rounds, since the ratio is not exactly linear in the depth)."""
+    from .scenarios import scenario_hand_frames_many, tissue_depth_ratio
+
+    placed = list(placed)
+    for _ in range(rounds):
+        over = []
+        for k, i in enumerate(members):
+            p = params[i]
+            ratio = float(tissue_depth_ratio(placed[k][p.press_frame :], surf.vertices, surf.faces, thickness).max())
+            if ratio > fraction * (1.0 + 1e-3):
+                over.append((k, i, ratio))
+        if not over:
+            break
+        for k, i, ratio in over:
+            params[i] = dataclasses.replace(params[i], depth=params[i].depth * fraction / ratio)
+        for (k, i, _), frames in zip(over, scenario_hand_frames_many([params[i] for _, i, _ in over], surf, hand, device=device)):
+            placed[k] = frames
+    return placed
+
+
 def generate_prior_dataset(
     head,
     hand,
@@ -270,11 +296,12 @@ def generate_prior_dataset(
         max_batches: stop after simulating this many NEW batches (the result then holds only the
             completed events; ``config["complete"]`` is False).
         progress: callback(done_events, total_events, seconds) after each batch.
-        max_depth_fraction: each event's depth at most this fraction of the tissue over the skull
-            at its target vertex (None: the scenario library's depths alone, as the shipped
-            priors were drawn). A kinematic hand pressed past the tissue has no elastic
-            equilibrium: it would pass the bone (measured: index pokes 8.5-11 mm into 9-10 mm of
-            tissue ended with 500-2000 N unbalanced, docs/tissue.md).
+        max_depth_fraction: each event presses at most this fraction of the tissue over the skull:
+            its depth drawn within that fraction of the tissue at its target vertex, then scaled
+            down where any part of the placed hand presses deeper against the tissue under it
+            (a palm on the cheek also reaches the nose). None: the scenario library's depths
+            alone, as the shipped priors were drawn. A kinematic hand pressed past the tissue
+            has no elastic equilibrium: it would pass the bone (docs/tissue.md).
     """
     from .chart import contact_points
     from .scenarios import SCENARIO_KINDS, HeadSurface, scenario_hand_frames_many
@@ -319,6 +346,9 @@ def generate_prior_dataset(
             contact[:] = z["contact_vertex"]
             if "residual" in z.files:
                 residual[:] = z["residual"]
+            if "depth" in z.files:  # the depths the bound by the tissue left (see _bounded_by_tissue)
+                for i, d in enumerate(z["depth"]):
+                    params[i] = dataclasses.replace(params[i], depth=float(d))
     t0 = time.perf_counter()
     new = 0
     for b, members in enumerate(batches):
@@ -328,8 +358,11 @@ def generate_prior_dataset(
             break
         # the approach frames are collinear and the hold frames repeat the last one: simulating
         # hover → press (→ slide frames) follows the same path with far fewer settle phases
+        placed = scenario_hand_frames_many([params[i] for i in members], surf, hand, device=device)
+        if max_depth_fraction is not None:
+            placed = _bounded_by_tissue(members, params, placed, surf, hand, fields["thickness"], max_depth_fraction, device)
         trajectories = []
-        for i, frames in zip(members, scenario_hand_frames_many([params[i] for i in members], surf, hand, device=device)):
+        for i, frames in zip(members, placed):
             p = params[i]
             trajectories.append(frames[[0] + list(range(p.press_frame, p.press_frame + p.slide_frames + 1))])
         T = max(len(t) for t in trajectories)
@@ -342,7 +375,8 @@ def generate_prior_dataset(
         if ckpt is not None:
             with atomic_path(ckpt) as tmp:
                 with open(tmp, "wb") as fh:
-                    np.savez(fh, config_json=json.dumps(config), done=done, displacements=disp, contact_vertex=contact, residual=residual)
+                    np.savez(fh, config_json=json.dumps(config), done=done, displacements=disp, contact_vertex=contact, residual=residual,
+                             depth=np.array([p.depth for p in params], dtype=np.float64))
         if progress is not None:
             progress(int(sum(len(batches[k]) for k in np.nonzero(done)[0])), events, time.perf_counter() - t0)
     complete = bool(done.all())

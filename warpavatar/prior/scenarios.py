@@ -27,7 +27,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
-__all__ = ["SCENARIO_KINDS", "ScenarioParams", "HeadSurface", "sample_scenario", "pressed_vertex", "presses_target", "scenario_hand_frames", "scenario_hand_frames_many", "offset_for_depth", "offsets_for_depth", "hand_penetration_depth", "classify_contact"]
+__all__ = ["SCENARIO_KINDS", "ScenarioParams", "HeadSurface", "sample_scenario", "pressed_vertex", "presses_target", "scenario_hand_frames", "scenario_hand_frames_many", "offset_for_depth", "offsets_for_depth", "hand_penetration_depth", "tissue_depth_ratio", "classify_contact"]
 
 SCENARIO_KINDS = ("index_poke", "two_finger_press", "palm_cheek", "chin_rest", "jaw_slide")
 
@@ -395,6 +395,31 @@ def hand_penetration_depth(hand_points, head_vertices, head_faces, *, meshes=Non
     if meshes is None:
         meshes = MeshSequence(verts, faces)
     return _penetration(pts.to(meshes.device), verts, faces, meshes, _FULL_RADIUS).cpu().numpy()
+
+
+def tissue_depth_ratio(hand_points, head_vertices, head_faces, thickness) -> np.ndarray:
+    """How deep the hand presses relative to the tissue under it, per frame: the max over hand
+    points inside the rest head of (penetration / tissue thickness at the nearest head vertex).
+    ``hand_points`` [K, N, 3], ``thickness`` [V] m. A palm set on the cheek also reaches the
+    nose, a second finger other skin than the first: the target's tissue alone does not say
+    whether a press is possible."""
+    from ..ops.mesh_sdf import MeshSequence
+
+    pts = torch.as_tensor(np.asarray(hand_points), dtype=torch.float32)
+    if pts.ndim == 2:
+        pts = pts[None]
+    verts = torch.as_tensor(np.asarray(head_vertices), dtype=torch.float32)
+    faces = torch.as_tensor(np.asarray(head_faces), dtype=torch.int64)
+    meshes = MeshSequence(verts, faces)
+    depth = -_signed_distance(pts.to(meshes.device), verts, faces, meshes, _FULL_RADIUS).cpu()  # [K, N], > 0 inside
+    t = torch.as_tensor(np.asarray(thickness), dtype=torch.float64)
+    out = np.zeros(len(pts))
+    for k in range(len(pts)):
+        inside = depth[k] > 0
+        if inside.any():
+            nearest = torch.cdist(pts[k][inside].double(), verts.double()).argmin(1)
+            out[k] = float((depth[k][inside] / t[nearest]).max())
+    return out
 
 
 def _depth_search(points, directions, job_set, job_depth, V_t, faces, meshes, *, lo, hi, job_names=None, closed=None) -> np.ndarray:
