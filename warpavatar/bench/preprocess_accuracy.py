@@ -295,7 +295,7 @@ def run(kinds, seeds, *, frames: int, resolution: int, framing: str, out: pathli
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m warpavatar.bench.preprocess_accuracy", description=__doc__.splitlines()[2])
+    parser = argparse.ArgumentParser(prog="python -m warpavatar.bench.preprocess_accuracy", description="The video front end scored against ground truth: the RGB frames of synthetic sequences go through warpavatar preprocess and its output is compared with the truth (the module docstring lists every figure).")
     parser.add_argument("--kinds", nargs="+", default=list(KINDS), choices=list(KINDS), help="interaction kinds (default: all five)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[1, 2], help="subject and motion seeds (default 1 2)")
     parser.add_argument("--frames", type=int, default=6, help="frames per sequence (default 6)")
