@@ -317,8 +317,10 @@ def test_cli_sim_prior_end_to_end(tmp_path):
     for suffix in (".npz", "_pca.npz", "_chart.npz", "_variance.png", "_components.png", "_report.md"):
         assert (tmp_path / f"p{suffix}").stat().st_size > 0
     assert not (tmp_path / "p.partial.npz").exists()
-    ds = np.load(out)
-    assert np.all(ds["contact_vertex"] >= 0) and np.abs(ds["displacements"]).max() > 1e-3
+    from warpavatar.prior.dataset import load_dataset
+
+    ds = load_dataset(out)
+    assert np.all(ds.meta["contact_vertex"] >= 0) and np.abs(ds.displacements).max() > 1e-3
     report = (tmp_path / "p_report.md").read_text()
     assert "Held-out reconstruction" in report and "per site" in report and "chart prior" in report
     from warpavatar.prior.chart import ChartPrior
@@ -414,7 +416,7 @@ def test_prior_build_reports_a_prior_per_kind(tmp_path):
         disp[i] = -normals * (depth * rng.uniform(0.5, 1.5) * np.exp(-0.5 * (r / sigma) ** 2))[:, None]
     meta = {"kind": kinds, "region": np.array(["cheek_left"] * N), "target_vertex": centres.astype(np.int32),
             "contact_vertex": centres.astype(np.int32)}
-    PriorDataset(disp, meta, {"seed": 0}).save_dataset(tmp_path / "d.npz")
+    PriorDataset.from_dense(disp, meta, {"seed": 0}).save_dataset(tmp_path / "d.npz")
     r = subprocess.run([sys.executable, "-m", "warpavatar.cli", "prior-build", str(tmp_path / "d.npz"), "--components", "3",
                         "--holdout", "0.25", "--chart-radius", "0.06", "--chart-resolution", "31"],
                        capture_output=True, text=True, timeout=600)

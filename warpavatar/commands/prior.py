@@ -21,8 +21,8 @@ def register(subparsers) -> None:
     p.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True, help="continue from OUT.partial.npz if present (default on)")
     p.set_defaults(func=_cmd_sim_prior)
 
-    p = subparsers.add_parser("prior-build", help="build the priors and the report of an existing sim-prior dataset (no simulation)")
-    p.add_argument("dataset", help="dataset .npz written by sim-prior")
+    p = subparsers.add_parser("prior-build", help="build the priors and the report of existing sim-prior datasets (no simulation)")
+    p.add_argument("dataset", nargs="+", help="dataset .npz written by sim-prior; several (e.g. runs of other seeds) are built as one")
     p.add_argument("--components", type=int, default=50, help="PCA components kept (default 50)")
     p.add_argument("--pca-out", default=None, help="PCA .npz (default: DATASET_pca.npz)")
     _chart_and_holdout_options(p)
@@ -119,19 +119,21 @@ def _cmd_prior_build(args) -> None:
 
     from ..errors import UserError
     from ..models.procedural_head import build_procedural_head
-    from ..prior.dataset import load_dataset
+    from ..prior.dataset import concatenate_datasets, load_dataset
 
     _check_prior_options(args)
-    ds = load_dataset(args.dataset)
+    ds = concatenate_datasets([load_dataset(path) for path in args.dataset], names=args.dataset)
     head = build_procedural_head()
-    if ds.displacements.shape[1] != head.vertex_count:
-        raise UserError(f"{args.dataset}: displacements of {ds.displacements.shape[1]} vertices; the procedural head has {head.vertex_count}")
+    if ds.vertex_count != head.vertex_count:
+        raise UserError(f"{args.dataset[0]}: displacements of {ds.vertex_count} vertices; the procedural head has {head.vertex_count}")
     if "contact_vertex" not in ds.meta or (ds.meta["contact_vertex"] < 0).any():
-        raise UserError(f"{args.dataset}: no contact_vertex per event (a dataset of an older version); regenerate it with sim-prior")
-    stem = pathlib.Path(args.dataset).with_suffix("")
+        raise UserError(f"{args.dataset[0]}: no contact_vertex per event (a dataset of an older version); regenerate it with sim-prior")
+    stem = pathlib.Path(args.dataset[0]).with_suffix("")
     pca_out = pathlib.Path(args.pca_out) if args.pca_out else pathlib.Path(f"{stem}_pca.npz")
     cfg = ds.config or {}
-    header = [f"- events: {ds.event_count} (seed {cfg.get('seed')}, batch {cfg.get('batch')}; priors rebuilt by prior-build)",
+    seeds = sorted({part.get("seed") for part in cfg.get("parts", [cfg])}, key=str)
+    header = [f"- events: {ds.event_count} (seed {', '.join(map(str, seeds))}, batch {cfg.get('batch')}; priors rebuilt by prior-build"
+              + (f" from {len(args.dataset)} datasets" if len(args.dataset) > 1 else "") + ")",
               f"- generation settings: {json.dumps(cfg.get('settings', {}))}"]
     for path in _write_priors(ds, head, stem, pca_out, args, header=header, seed=int(cfg.get("seed", 0))):
         print(f"wrote {path}")
@@ -150,13 +152,22 @@ def _write_priors(ds, head, stem, pca_out, args, *, header: list, seed: int | No
 
     seed = args.seed if seed is None else seed
     source = f"warpavatar sim-prior --events {ds.event_count} --seed {seed}"
-    prior = build_pca(ds.displacements, args.components, source=source)
+    # the held-out events drawn in the dataset's order; then every part read in contact-vertex
+    # order, so each contact's chart is built once and reused while its events pass (the PCAs do
+    # not depend on the order)
+    n_test = int(round(args.holdout * ds.event_count))
+    test = np.zeros(ds.event_count, dtype=bool)
+    if n_test >= 1 and ds.event_count - n_test >= 2:
+        test[np.random.default_rng(seed).choice(ds.event_count, n_test, replace=False)] = True
+    order = np.argsort(ds.meta["contact_vertex"], kind="stable")
+    ds, test = ds.subset(order), test[order]
+    prior = build_pca(ds, args.components, source=source)
     prior.save(pca_out)
     chart_out = pathlib.Path(f"{stem}_chart.npz")
     surface = ChartSurface(head.v_template.numpy(), head.faces.numpy())
     chart_kw = dict(radius=args.chart_radius, resolution=args.chart_resolution)
     centres = ds.meta["contact_vertex"]
-    build_chart_prior(ds.displacements, centres, surface, n_components=args.components, source=source, **chart_kw).save(chart_out)
+    build_chart_prior(ds, centres, surface, n_components=args.components, source=source, **chart_kw).save(chart_out)
     # one chart prior per contact kind, beside the pooled one: the fit picks the kind its tracked
     # contact resembles (FitConfig.prior_contact_kind)
     kind_outs = []
@@ -165,27 +176,23 @@ def _write_priors(ds, head, stem, pca_out, args, *, header: list, seed: int | No
         if sel.sum() < 2:
             continue
         kind_out = pathlib.Path(f"{stem}_chart_{kind}.npz")
-        build_chart_prior(ds.displacements[sel], centres[sel], surface, n_components=args.kind_components,
+        build_chart_prior(ds.subset(np.nonzero(sel)[0]), centres[sel], surface, n_components=args.kind_components,
                           source=f"{source} (kind {kind}: {int(sel.sum())} events)", **chart_kw).save(kind_out)
         kind_outs.append(kind_out)
 
-    # held-out reconstruction: priors of the other events reconstruct a random share of them
-    n_test = int(round(args.holdout * ds.event_count))
+    # held-out reconstruction: priors of the other events reconstruct the held-out share
     curve, site_curve, chart_curve, by_kind = [], [], [], None
     sites = event_sites(ds.meta["region"], ds.meta["target_vertex"], head.v_template.numpy())
-    if n_test >= 1 and ds.event_count - n_test >= 2:
-        rng = np.random.default_rng(seed)
-        test = np.zeros(ds.event_count, dtype=bool)
-        test[rng.choice(ds.event_count, n_test, replace=False)] = True
+    if test.any():
+        train_ds, test_ds = ds.subset(np.nonzero(~test)[0]), ds.subset(np.nonzero(test)[0])
         ks = [k for k in (5, 10, 20, 30, 50, 100) if k <= ds.event_count - n_test - 1] or [ds.event_count - n_test - 1]
-        curve = reconstruction_curve(ds.displacements[~test], ds.displacements[test], ks)
-        site_curve = site_reconstruction_curve(ds.displacements[~test], sites[~test], ds.displacements[test], sites[test], ks)
-        chart_curve = chart_reconstruction_curve(ds.displacements[~test], centres[~test], ds.displacements[test], centres[test],
-                                                 surface, components=ks, **chart_kw)
+        curve = reconstruction_curve(train_ds, test_ds, ks)
+        site_curve = site_reconstruction_curve(train_ds, sites[~test], test_ds, sites[test], ks)
+        chart_curve = chart_reconstruction_curve(train_ds, centres[~test], test_ds, centres[test], surface, components=ks, **chart_kw)
         kinds = ds.meta["kind"]
         if len(set(kinds.tolist())) > 1:
-            by_kind = chart_reconstruction_by_kind(ds.displacements[~test], centres[~test], kinds[~test], ds.displacements[test],
-                                                   centres[test], kinds[test], surface, components=ks, **chart_kw)
+            by_kind = chart_reconstruction_by_kind(train_ds, centres[~test], kinds[~test], test_ds, centres[test], kinds[test],
+                                                   surface, components=ks, **chart_kw)
     ev_png = pathlib.Path(f"{stem}_variance.png")
     comp_png = pathlib.Path(f"{stem}_components.png")
     plot_explained_variance(prior, ev_png, curve=curve)

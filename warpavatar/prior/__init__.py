@@ -5,10 +5,10 @@ and the contact-centred chart prior (:mod:`.chart`). The avatar fit places one o
 supervise its contact blend shapes; synth uses the scenarios and the simulation for its
 ground truth. See docs/prior.md."""
 
-from .pca import deformation_error, DEFAULT_PRIOR_PATH, FLAME_VERTEX_COUNT, PcaPrior, pca_of_linear_image, build_pca, reconstruction_curve, event_sites, site_reconstruction_curve, import_decaf_deforms, load_default_prior, plot_explained_variance, plot_components
+from .pca import deformation_error, DEFAULT_PRIOR_PATH, FLAME_VERTEX_COUNT, PcaPrior, pca_of_linear_image, event_count, event_chunks, select_events, IncrementalPca, streaming_rank, build_pca, reconstruction_curve, event_sites, site_reconstruction_curve, import_decaf_deforms, load_default_prior, plot_explained_variance, plot_components
 from .chart import ChartSurface, ContactChart, ChartPrior, contact_frame, contact_points, contact_vertex, build_chart_prior, chart_reconstruction_curve, chart_reconstruction_by_kind, load_default_chart_prior, DEFAULT_CHART_PRIOR_PATH, PARAMETRISATION, discrete_exponential_map
 from .scenarios import SCENARIO_KINDS, ScenarioParams, HeadSurface, sample_scenario, pressed_vertex, presses_target, scenario_hand_frames, scenario_hand_frames_many, offset_for_depth, offsets_for_depth, hand_penetration_depth, classify_contact
-from .dataset import SimSettings, simulate_deformation, PriorDataset, load_dataset, generate_prior_dataset
+from .dataset import SimSettings, simulate_deformation, DISPLACEMENT_ENERGY_TAIL, DISPLACEMENT_FLOOR, DATASET_FORMAT, sparse_events, PriorDataset, load_dataset, concatenate_datasets, generate_prior_dataset
 
 __all__ = [
     "deformation_error",
@@ -16,6 +16,11 @@ __all__ = [
     "FLAME_VERTEX_COUNT",
     "PcaPrior",
     "pca_of_linear_image",
+    "event_count",
+    "event_chunks",
+    "select_events",
+    "IncrementalPca",
+    "streaming_rank",
     "build_pca",
     "reconstruction_curve",
     "event_sites",
@@ -51,7 +56,12 @@ __all__ = [
     "classify_contact",
     "SimSettings",
     "simulate_deformation",
+    "DISPLACEMENT_ENERGY_TAIL",
+    "DISPLACEMENT_FLOOR",
+    "DATASET_FORMAT",
+    "sparse_events",
     "PriorDataset",
     "load_dataset",
+    "concatenate_datasets",
     "generate_prior_dataset",
 ]

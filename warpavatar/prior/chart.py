@@ -151,11 +151,16 @@ class ChartSurface:
         self.max_edge = float(length.max()) if len(length) else 0.0
         self._charts: dict = {}
 
+    CACHED_CHARTS = 256
+
     def chart(self, centre: int, radius: float, resolution: int) -> "ContactChart":
         """The chart of half-width ``radius`` [m] and ``resolution``² grid points at vertex
-        ``centre`` (cached per arguments)."""
+        ``centre`` (the last :attr:`CACHED_CHARTS` are cached; prior-build reads its events in
+        contact-vertex order, so each chart is built once per pass)."""
         key = (int(centre), float(radius), int(resolution))
         if key not in self._charts:
+            if len(self._charts) >= self.CACHED_CHARTS:  # ~0.5 MB each at 81²: forget the oldest
+                self._charts.pop(next(iter(self._charts)))
             self._charts[key] = ContactChart.build(self, *key)
         return self._charts[key]
 
@@ -486,20 +491,39 @@ class ChartPrior:
             return cls(pca, float(z["radius"]), G)
 
 
+def _centred_chunks(events, centres, surface: ChartSurface, size: int = 256):
+    """Yield (contact vertices [B], dense displacements [B, V, 3]) of ``events`` (array or
+    dataset, :func:`~warpavatar.prior.pca.event_chunks`) with their ``centres`` [N], after
+    checking the shapes."""
+    from .pca import event_chunks, event_count
+
+    centres = np.asarray(centres, dtype=np.int64)
+    N = event_count(events)
+    if centres.shape != (N,):
+        raise UserError(f"centres: expected shape [{N}], got {list(centres.shape)}")
+    start = 0
+    for d in event_chunks(events, size):
+        if d.shape[1] != len(surface.vertices):
+            raise UserError(f"displacements: expected shape [N, {len(surface.vertices)}, 3], got {list(d.shape)}")
+        yield centres[start : start + len(d)], d
+        start += len(d)
+
+
 def build_chart_prior(displacements, centres, surface: ChartSurface, *, n_components: int, radius: float = 0.06,
                       resolution: int = 61, source: str = "") -> ChartPrior:
-    """PCA of events [N, V, 3] (head frame) charted at their contact vertices ``centres`` [N]."""
-    from .pca import build_pca
+    """PCA of events (head frame) charted at their contact vertices ``centres`` [N]:
+    ``displacements`` an array [N, V, 3] (exact PCA) or a
+    :class:`~warpavatar.prior.dataset.PriorDataset` (charted and merged a chunk at a time,
+    :class:`~warpavatar.prior.pca.IncrementalPca` of :func:`~warpavatar.prior.pca.streaming_rank`)."""
+    from .pca import IncrementalPca, streaming_rank
 
-    d = np.asarray(displacements)
-    centres = np.asarray(centres, dtype=np.int64)
-    if d.ndim != 3 or d.shape[1:] != (len(surface.vertices), 3):
-        raise UserError(f"displacements: expected shape [N, {len(surface.vertices)}, 3], got {list(d.shape)}")
-    if centres.shape != (len(d),):
-        raise UserError(f"centres: expected shape [{len(d)}], got {list(centres.shape)}")
-    charts = np.stack([surface.chart(int(c), radius, resolution).encode(e) for c, e in zip(centres, d)])
-    return ChartPrior(build_pca(charts.reshape(len(d), resolution * resolution, 3), n_components, source=source), float(radius),
-                      int(resolution))
+    if n_components < 1:
+        raise UserError(f"n_components: expected >= 1, got {n_components}")
+    G = int(resolution)
+    acc = IncrementalPca(G * G, rank=streaming_rank(n_components) if hasattr(displacements, "chunks") else None)
+    for c, d in _centred_chunks(displacements, centres, surface):
+        acc.update(np.stack([surface.chart(int(ci), radius, G).encode(e) for ci, e in zip(c, d)]).reshape(len(d), G * G, 3))
+    return ChartPrior(acc.prior(n_components, source=source), float(radius), G)
 
 
 def chart_reconstruction_curve(train, train_centres, test, test_centres, surface: ChartSurface, *,
@@ -508,24 +532,27 @@ def chart_reconstruction_curve(train, train_centres, test, test_centres, surface
     charted at its contact vertex, projected onto the leading k components, decoded back to the
     head's vertices and compared with its own per-vertex displacement (so the chart's sampling
     loss counts as error). Rows as in :func:`warpavatar.prior.pca.reconstruction_curve`, plus
-    ``chart_only`` (the error of the chart round trip without any PCA truncation)."""
-    test = np.asarray(test, dtype=np.float64)
-    V = test.shape[1]
+    ``chart_only`` (the error of the chart round trip without any PCA truncation). Arrays or
+    datasets, as :func:`build_chart_prior` reads them."""
     prior = build_chart_prior(train, train_centres, surface, n_components=max(components), radius=radius, resolution=resolution)
-    charts = [surface.chart(int(c), radius, resolution) for c in test_centres]
-    coeffs = np.stack([prior.project(ch.encode(e)) for ch, e in zip(charts, test)])
-    ref2 = float((test**2).sum())
-    n_vec = test.shape[0] * V
-    trip = np.stack([ch.decode(ch.encode(e), V) for ch, e in zip(charts, test)])
-    chart_only = float(np.sqrt(((trip - test) ** 2).sum() / ref2)) if ref2 > 0 else 0.0
+    ks = [min(k, prior.n_components) for k in components]
+    V = len(surface.vertices)
+    err2, ref2, trip2, n_vec = np.zeros(len(ks)), 0.0, 0.0, 0
+    for c, te in _centred_chunks(test, test_centres, surface):
+        for ci, e in zip(c, te):
+            ch = surface.chart(int(ci), radius, resolution)
+            encoded = ch.encode(e)
+            coeffs = prior.project(encoded)
+            trip2 += float(((ch.decode(encoded, V) - e) ** 2).sum())
+            err2 += [float(((ch.decode(prior.reconstruct(coeffs[:k]), V) - e) ** 2).sum()) for k in ks]
+            ref2 += float((e**2).sum())
+            n_vec += V
+    chart_only = float(np.sqrt(trip2 / ref2)) if ref2 > 0 else 0.0
     rows = []
-    for k in components:
-        kk = min(k, prior.n_components)
-        rec = np.stack([ch.decode(prior.reconstruct(c[:kk]), V) for ch, c in zip(charts, coeffs)])
-        err2 = float(((rec - test) ** 2).sum())
-        rows.append({"components": int(k), "used": kk, "rms_mm": 1000.0 * np.sqrt(err2 / n_vec),
-                     "relative": float(np.sqrt(err2 / ref2)) if ref2 > 0 else 0.0, "test_rms_mm": 1000.0 * np.sqrt(ref2 / n_vec),
-                     "chart_only": chart_only})
+    for k, kk, e in zip(components, ks, err2):
+        rows.append({"components": int(k), "used": kk, "rms_mm": 1000.0 * np.sqrt(e / n_vec) if n_vec else 0.0,
+                     "relative": float(np.sqrt(e / ref2)) if ref2 > 0 else 0.0,
+                     "test_rms_mm": 1000.0 * np.sqrt(ref2 / n_vec) if n_vec else 0.0, "chart_only": chart_only})
     return rows
 
 
@@ -539,7 +566,9 @@ def chart_reconstruction_by_kind(train, train_centres, train_kinds, test, test_c
     Kinds with fewer than ``min_train`` training events or no test event are skipped.
 
     Returns {"kinds": {kind: rows}, "pooled": rows ({"components", "relative", "rms_mm"}),
-    "skipped": [kind, ...]}."""
+    "skipped": [kind, ...]}. Arrays or datasets, as :func:`build_chart_prior` reads them."""
+    from .pca import select_events
+
     train_kinds, test_kinds = np.asarray(train_kinds), np.asarray(test_kinds)
     rows_by_kind, skipped = {}, []
     for kind in sorted(set(train_kinds.tolist()) | set(test_kinds.tolist())):
@@ -547,7 +576,7 @@ def chart_reconstruction_by_kind(train, train_centres, train_kinds, test, test_c
         if tr.sum() < max(2, int(min_train)) or te.sum() == 0:
             skipped.append(kind)
             continue
-        rows_by_kind[kind] = chart_reconstruction_curve(np.asarray(train)[tr], np.asarray(train_centres)[tr], np.asarray(test)[te],
+        rows_by_kind[kind] = chart_reconstruction_curve(select_events(train, tr), np.asarray(train_centres)[tr], select_events(test, te),
                                                         np.asarray(test_centres)[te], surface, components=components,
                                                         radius=radius, resolution=resolution)
     pooled = []

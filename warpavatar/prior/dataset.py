@@ -15,7 +15,8 @@ import numpy as np
 from ..errors import UserError
 from ..fileio import atomic_path
 
-__all__ = ["SimSettings", "simulate_deformation", "PriorDataset", "load_dataset", "generate_prior_dataset"]
+__all__ = ["SimSettings", "simulate_deformation", "DISPLACEMENT_ENERGY_TAIL", "DISPLACEMENT_FLOOR", "DATASET_FORMAT", "sparse_events", "PriorDataset", "load_dataset",
+           "concatenate_datasets", "generate_prior_dataset"]
 
 
 # -- simulation ---------------------------------------------------------------------------------
@@ -181,12 +182,58 @@ def simulate_deformation(
 
 # -- dataset ------------------------------------------------------------------------------------
 
+# an event keeps its largest displacements that together hold all but this share of its squared
+# displacement: the dropped rim is at most 1 % of the event's RMS (a tenth of a percent of the
+# prior's held-out error, which adds in quadrature), and the event ~3x smaller than at the floor
+# alone (measured on ten procedural-head XPBD events: 150-400 of the 575-990 vertices above the floor)
+DISPLACEMENT_ENERGY_TAIL = 1.0e-4
+
+# displacements below this length [m] are never stored (0.1 µm: far below the float16 rounding
+# of a millimetre dent, ~0.5 µm)
+DISPLACEMENT_FLOOR = 1.0e-7
+
+# the on-disk layout of save_dataset: each event's non-negligible vertices, float16 in mm
+DATASET_FORMAT = "sparse-float16-mm/1"
+
+_META_FIELDS = ("kind", "region", "target_vertex", "contact_vertex", "depth", "gap", "slide_length", "seed", "hand_pose", "residual")
+
+
+def sparse_events(displacements, *, floor: float = DISPLACEMENT_FLOOR, energy_tail: float = DISPLACEMENT_ENERGY_TAIL):
+    """Dense displacements [N, V, 3] m → (offsets int64 [N + 1], vertex ids int32 [M],
+    values float16 [M, 3] mm): event i's kept vertices are ``ids[offsets[i]:offsets[i + 1]]``
+    (ascending), their displacements in mm beside them. Kept: the fewest largest displacements
+    holding at least 1 − ``energy_tail`` of the event's Σ|d|², none shorter than ``floor`` [m]
+    (energy_tail 0: every vertex at or above the floor)."""
+    d = np.asarray(displacements, dtype=np.float32)
+    if d.ndim != 3 or d.shape[2] != 3:
+        raise ValueError(f"displacements: expected shape [N, V, 3], got {list(d.shape)}")
+    sq = (d.astype(np.float64) ** 2).sum(2)  # [N, V]
+    keep = sq >= floor**2
+    if energy_tail > 0 and d.shape[1]:
+        order = np.argsort(-sq, axis=1, kind="stable")
+        ranked = np.take_along_axis(sq, order, 1)
+        before = np.cumsum(ranked, axis=1) - ranked  # energy of the larger ones
+        needed = before < (1.0 - energy_tail) * ranked.sum(1, keepdims=True)
+        chosen = np.zeros_like(keep)
+        np.put_along_axis(chosen, order, needed, 1)
+        keep &= chosen
+    event, vertex = np.nonzero(keep)
+    offsets = np.zeros(len(d) + 1, dtype=np.int64)
+    np.cumsum(keep.sum(1), out=offsets[1:])
+    return offsets, vertex.astype(np.int32), (d[event, vertex] * 1000.0).astype(np.float16)
+
+
 @dataclass
 class PriorDataset:
-    """Simulated contact events.
+    """Simulated contact events, stored sparse: each event's displacement only where it is not
+    negligible (:func:`sparse_events`), float16 in mm (a 4000-event dense float32 copy of the
+    8666-vertex head is 416 MB; this one about 2 kB per event).
 
-    ``displacements`` [N, V, 3] float32 m: skin displacement of each event's last frame (the
-    hand holding at depth, after the slide for jaw_slide), canonical head frame.
+    ``vertex_count`` V of the head; ``offsets`` int64 [N + 1], ``vertex_ids`` int32 [M],
+    ``values_mm`` float16 [M, 3]: event i's skin displacement at its last frame (the hand holding
+    at depth, after the slide for jaw_slide), canonical head frame, at vertices
+    ``vertex_ids[offsets[i]:offsets[i + 1]]``. Read it dense with :meth:`event_displacements`
+    (some events) or :meth:`chunks` (all of them, a bounded number at a time).
     ``meta``: per-event arrays [N]: kind (str), region (str), target_vertex (int),
     contact_vertex (int: the head vertex under the hand's deepest vertex in the last frame, see
     :func:`warpavatar.prior.chart.contact_points`; −1 in files of older versions), depth [m],
@@ -195,32 +242,129 @@ class PriorDataset:
     hand_pose [N, 48].
     ``config``: the generation settings (dict; resuming requires the same)."""
 
-    displacements: np.ndarray
+    vertex_count: int
+    offsets: np.ndarray
+    vertex_ids: np.ndarray
+    values_mm: np.ndarray
     meta: dict
     config: dict = field(default_factory=dict)
 
+    @classmethod
+    def from_dense(cls, displacements, meta: dict, config: dict | None = None) -> "PriorDataset":
+        """The dataset of dense displacements [N, V, 3] m (negligible values dropped, :func:`sparse_events`)."""
+        offsets, ids, values = sparse_events(displacements)
+        return cls(int(np.shape(displacements)[1]), offsets, ids, values, dict(meta), dict(config or {}))
+
     @property
     def event_count(self) -> int:
-        return int(self.displacements.shape[0])
+        return int(len(self.offsets) - 1)
+
+    @property
+    def displacements(self) -> np.ndarray:
+        """All events dense, [N, V, 3] float32 m (N·V·12 bytes: for small datasets; large ones
+        are read with :meth:`chunks`)."""
+        return self.event_displacements(np.arange(self.event_count))
+
+    def event_displacements(self, indices) -> np.ndarray:
+        """Dense displacements [len(indices), V, 3] float32 m of the given events."""
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        out = np.zeros((len(idx), self.vertex_count, 3), dtype=np.float32)
+        for row, i in enumerate(idx):
+            a, b = self.offsets[i], self.offsets[i + 1]
+            out[row, self.vertex_ids[a:b]] = self.values_mm[a:b].astype(np.float32) * 1e-3
+        return out
+
+    def chunks(self, indices=None, size: int = 256):
+        """Yield (event indices [B], dense displacements [B, V, 3] float32 m) over ``indices``
+        (default all events, in order), at most ``size`` events at a time."""
+        idx = np.arange(self.event_count) if indices is None else np.asarray(indices, dtype=np.int64).reshape(-1)
+        for s in range(0, len(idx), max(int(size), 1)):
+            yield idx[s : s + size], self.event_displacements(idx[s : s + size])
+
+    def subset(self, indices) -> "PriorDataset":
+        """The events ``indices`` (in that order) as a dataset of their own."""
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        counts = self.offsets[idx + 1] - self.offsets[idx]
+        offsets = np.zeros(len(idx) + 1, dtype=np.int64)
+        np.cumsum(counts, out=offsets[1:])
+        take = np.concatenate([np.arange(self.offsets[i], self.offsets[i + 1]) for i in idx]) if len(idx) else np.zeros(0, np.int64)
+        return PriorDataset(self.vertex_count, offsets, self.vertex_ids[take], self.values_mm[take],
+                            {k: np.asarray(v)[idx] for k, v in self.meta.items()}, dict(self.config))
 
     def save_dataset(self, path) -> None:
-        """Write an .npz (atomically): ``displacements``, the meta fields, ``config_json``."""
+        """Write a compressed .npz (atomically): ``format`` (:data:`DATASET_FORMAT`),
+        ``vertex_count``, ``offsets``, ``vertex_ids``, ``values_mm``, the meta fields and
+        ``config_json``."""
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
-                np.savez(fh, displacements=self.displacements.astype(np.float32), config_json=json.dumps(self.config),
-                         **{k: np.asarray(v) for k, v in self.meta.items()})
+                np.savez_compressed(fh, format=np.str_(DATASET_FORMAT), vertex_count=np.int64(self.vertex_count),
+                                    offsets=self.offsets.astype(np.int64), vertex_ids=self.vertex_ids.astype(np.int32),
+                                    values_mm=self.values_mm.astype(np.float16), config_json=json.dumps(self.config),
+                                    **{k: np.asarray(v) for k, v in self.meta.items()})
 
 
 def load_dataset(path) -> PriorDataset:
-    """Read a dataset written by :meth:`PriorDataset.save_dataset`."""
+    """Read a dataset written by :meth:`PriorDataset.save_dataset` (or a dense one of an older
+    version: ``displacements`` [N, V, 3] m, stored sparse on reading)."""
     path = pathlib.Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such file")
-    with np.load(path, allow_pickle=False) as z:
-        if "displacements" not in z.files:
-            raise UserError(f"{path}: not a prior dataset (no 'displacements' array)")
-        meta = {k: z[k] for k in z.files if k not in ("displacements", "config_json")}
-        return PriorDataset(z["displacements"], meta, json.loads(str(z["config_json"])) if "config_json" in z.files else {})
+    try:
+        z = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise UserError(f"{path}: not a prior dataset ({exc})") from None
+    with z:
+        files = set(z.files)
+        meta = {k: z[k] for k in z.files if k in _META_FIELDS}
+        config = json.loads(str(z["config_json"])) if "config_json" in files else {}
+        if "displacements" in files:  # dense, as written before DATASET_FORMAT
+            d = z["displacements"]
+            if d.ndim != 3 or d.shape[2] != 3:
+                raise UserError(f"{path}: displacements: expected shape [N, V, 3], got {list(d.shape)}")
+            ds = PriorDataset.from_dense(d, meta, config)
+        elif "format" in files:
+            if str(z["format"]) != DATASET_FORMAT:
+                raise UserError(f"{path}: dataset format {str(z['format'])!r}; this version reads {DATASET_FORMAT!r}")
+            missing = [k for k in ("vertex_count", "offsets", "vertex_ids", "values_mm") if k not in files]
+            if missing:
+                raise UserError(f"{path}: prior dataset without {', '.join(missing)}")
+            V, offsets, ids, values = int(z["vertex_count"]), z["offsets"], z["vertex_ids"], z["values_mm"]
+            M = len(ids)
+            if (offsets.ndim != 1 or len(offsets) < 1 or offsets[0] != 0 or offsets[-1] != M or (np.diff(offsets) < 0).any()
+                    or values.shape != (M, 3) or (M and (ids.min() < 0 or ids.max() >= V))):
+                raise UserError(f"{path}: inconsistent sparse events: offsets [N + 1] rising from 0 to {M} (the vertex_ids "
+                                f"count), values_mm [{M}, 3] and vertex ids in [0, {V}) expected")
+            ds = PriorDataset(V, offsets.astype(np.int64), ids.astype(np.int32), values.astype(np.float16), meta, config)
+        else:
+            raise UserError(f"{path}: not a prior dataset (no 'format' or 'displacements' field)")
+    bad = [k for k, v in ds.meta.items() if len(v) != ds.event_count]
+    if bad:
+        raise UserError(f"{path}: per-event fields {', '.join(bad)}: expected {ds.event_count} entries (one per event)")
+    return ds
+
+
+def concatenate_datasets(datasets, *, names=None) -> PriorDataset:
+    """The events of several datasets of one head as one (e.g. runs of different seeds from
+    separate GPU calls); ``config`` keeps the first one's settings and lists every part's under
+    ``parts``. ``names`` (the files, for messages)."""
+    datasets = list(datasets)
+    names = list(names) if names is not None else [f"dataset {i}" for i in range(len(datasets))]
+    if not datasets:
+        raise UserError("datasets: expected at least one")
+    V = datasets[0].vertex_count
+    for ds, name in zip(datasets, names):
+        if ds.vertex_count != V:
+            raise UserError(f"{name}: events of a {ds.vertex_count}-vertex head; {names[0]} has {V}")
+        if set(ds.meta) != set(datasets[0].meta):
+            raise UserError(f"{name}: per-event fields {sorted(ds.meta)}; {names[0]} has {sorted(datasets[0].meta)}")
+    if len(datasets) == 1:
+        return datasets[0]
+    shift = np.cumsum([0] + [len(ds.vertex_ids) for ds in datasets[:-1]])
+    offsets = np.concatenate([[0]] + [ds.offsets[1:] + s for ds, s in zip(datasets, shift)]).astype(np.int64)
+    meta = {k: np.concatenate([np.asarray(ds.meta[k]) for ds in datasets]) for k in datasets[0].meta}
+    config = dict(datasets[0].config, parts=[ds.config for ds in datasets])
+    return PriorDataset(V, offsets, np.concatenate([ds.vertex_ids for ds in datasets]),
+                        np.concatenate([ds.values_mm for ds in datasets]), meta, config)
 
 
 def _plan(head_surf, hand, events, seed, kinds, batch, sample_kwargs):
@@ -329,7 +473,9 @@ def generate_prior_dataset(
     params, batches = _plan(surf, hand, events, seed, kinds, batch, sample_kwargs)
     hand_faces = hand.faces.cpu().numpy()
 
-    disp = np.zeros((events, V, 3), dtype=np.float32)
+    # each event's sparse displacement (vertex ids, float16 mm), filled batch by batch
+    event_ids = [np.zeros(0, np.int32)] * events
+    event_values = [np.zeros((0, 3), np.float16)] * events
     contact = np.full(events, -1, dtype=np.int32)
     residual = np.full(events, np.nan, dtype=np.float32)
     done = np.zeros(len(batches), dtype=bool)
@@ -339,16 +485,23 @@ def generate_prior_dataset(
             saved = json.loads(str(z["config_json"]))
             if saved != json.loads(json.dumps(config)):
                 raise UserError(f"{ckpt}: checkpoint of a different run ({saved.get('events')} events, seed {saved.get('seed')}); delete it or use --no-resume")
-            if "contact_vertex" not in z.files:
-                raise UserError(f"{ckpt}: checkpoint of an older version (no contact_vertex); delete it or use --no-resume")
+            if "values_mm" not in z.files:
+                raise UserError(f"{ckpt}: checkpoint of an older version (dense displacements); delete it or use --no-resume")
             done[:] = z["done"]
-            disp[:] = z["displacements"]
+            o = z["offsets"]
+            ids, values = z["vertex_ids"], z["values_mm"]
+            for i in range(events):
+                event_ids[i], event_values[i] = ids[o[i] : o[i + 1]], values[o[i] : o[i + 1]]
             contact[:] = z["contact_vertex"]
-            if "residual" in z.files:
-                residual[:] = z["residual"]
-            if "depth" in z.files:  # the depths the bound by the tissue left (see _bounded_by_tissue)
-                for i, d in enumerate(z["depth"]):
-                    params[i] = dataclasses.replace(params[i], depth=float(d))
+            residual[:] = z["residual"]
+            for i, d in enumerate(z["depth"]):  # the depths the bound by the tissue left (see _bounded_by_tissue)
+                params[i] = dataclasses.replace(params[i], depth=float(d))
+
+    def compact():
+        offsets = np.zeros(events + 1, dtype=np.int64)
+        np.cumsum([len(a) for a in event_ids], out=offsets[1:])
+        return offsets, np.concatenate(event_ids), np.concatenate(event_values)
+
     t0 = time.perf_counter()
     new = 0
     for b, members in enumerate(batches):
@@ -368,15 +521,18 @@ def generate_prior_dataset(
         T = max(len(t) for t in trajectories)
         trajectories = [np.concatenate([t, np.repeat(t[-1:], T - len(t), 0)]) for t in trajectories]  # pad: hold
         out, residual[members] = _simulate_copies(surf.vertices, surf.faces, fields, trajectories, hand_faces, settings, device=device)
-        disp[members] = out[-1]
+        o, ids, values = sparse_events(out[-1])
+        for k, i in enumerate(members):
+            event_ids[i], event_values[i] = ids[o[k] : o[k + 1]], values[o[k] : o[k + 1]]
         contact[members] = contact_points(surf.vertices, surf.faces, np.stack([t[-1] for t in trajectories]))[0]
         done[b] = True
         new += 1
         if ckpt is not None:
             with atomic_path(ckpt) as tmp:
                 with open(tmp, "wb") as fh:
-                    np.savez(fh, config_json=json.dumps(config), done=done, displacements=disp, contact_vertex=contact, residual=residual,
-                             depth=np.array([p.depth for p in params], dtype=np.float64))
+                    offsets, ids, values = compact()
+                    np.savez(fh, config_json=json.dumps(config), done=done, offsets=offsets, vertex_ids=ids, values_mm=values,
+                             contact_vertex=contact, residual=residual, depth=np.array([p.depth for p in params], dtype=np.float64))
         if progress is not None:
             progress(int(sum(len(batches[k]) for k in np.nonzero(done)[0])), events, time.perf_counter() - t0)
     complete = bool(done.all())
@@ -395,5 +551,6 @@ def generate_prior_dataset(
         "hand_pose": np.array([p.pose for p in params], dtype=np.float32),
         "residual": residual,
     }
-    meta = {k: v[keep] for k, v in meta.items()}
-    return PriorDataset(disp[keep], meta, dict(config, complete=complete))
+    offsets, ids, values = compact()
+    full = PriorDataset(V, offsets, ids, values, meta, dict(config, complete=complete))
+    return full if keep.all() else full.subset(np.nonzero(keep)[0])

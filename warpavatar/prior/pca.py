@@ -12,7 +12,7 @@ import numpy as np
 from ..errors import UserError
 from ..fileio import atomic_path
 
-__all__ = ["deformation_error", "DEFAULT_PRIOR_PATH", "FLAME_VERTEX_COUNT", "PcaPrior", "pca_of_linear_image", "build_pca", "reconstruction_curve", "event_sites", "site_reconstruction_curve", "import_decaf_deforms", "load_default_prior", "plot_explained_variance", "plot_components"]
+__all__ = ["deformation_error", "DEFAULT_PRIOR_PATH", "FLAME_VERTEX_COUNT", "PcaPrior", "pca_of_linear_image", "event_count", "event_chunks", "select_events", "IncrementalPca", "streaming_rank", "build_pca", "reconstruction_curve", "event_sites", "site_reconstruction_curve", "import_decaf_deforms", "load_default_prior", "plot_explained_variance", "plot_components"]
 
 
 DEFAULT_PRIOR_PATH = pathlib.Path(__file__).parents[1] / "assets" / "contact_prior_procedural.npz"
@@ -174,58 +174,160 @@ def pca_of_linear_image(directions, variances, max_components: int) -> tuple[np.
     return rows.T, w[:keep]
 
 
-def build_pca(displacements, n_components: int, *, source: str = "") -> PcaPrior:
-    """PCA of displacements [N, V, 3] (m): the top ``n_components`` principal directions.
+def event_count(events) -> int:
+    """N of ``events``: an array [N, V, 3] or a :class:`~warpavatar.prior.dataset.PriorDataset`."""
+    return int(events.event_count) if hasattr(events, "chunks") else int(np.shape(events)[0])
 
-    Computed from the N × N Gram matrix of the centred data in float64 (N is a few thousand at
-    most, 3V tens of thousands: far cheaper than an SVD of N × 3V), so the variances are exact to
-    float64 rounding. ``n_components`` is capped at N − 1 (the rank of centred data)."""
-    d = np.asarray(displacements)
-    if d.ndim != 3 or d.shape[2] != 3:
-        raise UserError(f"displacements: expected shape [N, V, 3], got {list(d.shape)}")
-    N, V, _ = d.shape
-    if N < 2:
-        raise UserError(f"displacements: need at least 2 samples, got {N}")
+
+def event_chunks(events, size: int = 256):
+    """Yield dense float64 chunks [B, V, 3] of ``events`` in order: an array [N, V, 3] (one chunk:
+    it is in memory already) or a :class:`~warpavatar.prior.dataset.PriorDataset` (decoded
+    ``size`` events at a time, so no more than that is ever dense)."""
+    if hasattr(events, "chunks"):
+        for _, d in events.chunks(size=size):
+            yield d.astype(np.float64)
+    else:
+        d = np.asarray(events)
+        if d.ndim != 3 or d.shape[2] != 3:
+            raise UserError(f"displacements: expected shape [N, V, 3], got {list(d.shape)}")
+        yield d.astype(np.float64)
+
+
+def select_events(events, mask):
+    """The events where ``mask`` (bool [N]) is set, of the same type as ``events``."""
+    m = np.asarray(mask, dtype=bool)
+    return events.subset(np.nonzero(m)[0]) if hasattr(events, "chunks") else np.asarray(events)[m]
+
+
+class IncrementalPca:
+    """Principal directions of samples [P, 3] seen a chunk at a time.
+
+    Each :meth:`update` merges a chunk into the kept directions as in incremental PCA (Ross et
+    al. 2008): the kept directions scaled by their singular values, the chunk centred on its own
+    mean and one row for the shift between the two means span the centred data of everything
+    seen, and their SVD (from the Gram matrix of those few rows, in float64) gives the new
+    directions. ``rank``: directions kept between chunks (None: all, and the result is the exact
+    PCA; a bound keeps memory at (rank + chunk) × 3P, exact while no more samples than that have
+    been seen, and otherwise truncates the spectrum's tail, which moves the leading directions
+    little: tests/test_prior.py measures it). The mean and the total variance are always exact."""
+
+    def __init__(self, point_count: int, *, rank: int | None = None):
+        if rank is not None and rank < 1:
+            raise ValueError(f"rank: expected None or >= 1, got {rank}")
+        self.point_count, self.rank = int(point_count), rank
+        self.n = 0
+        self.mean = np.zeros(3 * self.point_count)
+        self.scatter = 0.0  # Σ |x − mean|² over every sample seen
+        self.directions = np.zeros((0, 3 * self.point_count))  # orthonormal rows
+        self.singular_values = np.zeros(0)
+
+    def update(self, samples) -> None:
+        """Add samples [B, P, 3] (m)."""
+        x = np.asarray(samples, dtype=np.float64)
+        if x.ndim != 3 or x.shape[1:] != (self.point_count, 3):
+            raise ValueError(f"samples: expected shape [B, {self.point_count}, 3], got {list(x.shape)}")
+        B = len(x)
+        if B == 0:
+            return
+        x = x.reshape(B, -1)
+        chunk_mean = x.mean(0)
+        rows = x - chunk_mean
+        n = self.n
+        shift = np.sqrt(n * B / (n + B)) * (self.mean - chunk_mean)
+        self.scatter += float((rows**2).sum()) + float(shift @ shift)
+        if n:
+            rows = np.vstack([self.singular_values[:, None] * self.directions, rows, shift[None]])
+        self.mean = (n * self.mean + B * chunk_mean) / (n + B)
+        self.n = n + B
+        w, u = np.linalg.eigh(rows @ rows.T)
+        w, u = w[::-1], u[:, ::-1]
+        keep = int((w > max(w[0], 0.0) * 1e-12).sum()) if w[0] > 0 else 0
+        if self.rank is not None:
+            keep = min(keep, self.rank)
+        s = np.sqrt(w[:keep])
+        raw = (u[:, :keep].T @ rows) / s[:, None]  # unit rows, orthogonal up to rounding
+        q, _ = np.linalg.qr(raw.T)  # re-orthonormalise, keeping the order
+        signs = np.sign(np.einsum("ij,ij->j", q, raw.T))
+        self.directions = (q * np.where(signs == 0, 1.0, signs)).T
+        self.singular_values = s
+
+    def prior(self, n_components: int, *, source: str = "") -> "PcaPrior":
+        """The leading ``n_components`` (at most N − 1, the rank of centred data) as a float32
+        :class:`PcaPrior`: variances 1/(N − 1) normalised, ratios against the exact total."""
+        N = self.n
+        if N < 2:
+            raise UserError(f"displacements: need at least 2 samples, got {N}")
+        if n_components < 1:
+            raise UserError(f"n_components: expected >= 1, got {n_components}")
+        k = int(min(n_components, N - 1, len(self.singular_values)))
+        if k < 1:
+            raise UserError("displacements: all samples are equal (no variance)")
+        var = self.singular_values[:k] ** 2 / (N - 1)
+        total = self.scatter / (N - 1)
+        P = self.point_count
+        return PcaPrior(
+            mean=self.mean.reshape(P, 3).astype(np.float32),
+            basis=self.directions[:k].reshape(k, P, 3).astype(np.float32),
+            explained_variance=var.astype(np.float32),
+            explained_variance_ratio=(var / total if total > 0 else np.zeros(k)).astype(np.float32),
+            total_variance=total,
+            n_samples=N,
+            source=source,
+        )
+
+
+def streaming_rank(n_components: int) -> int:
+    """Directions :class:`IncrementalPca` keeps when a prior of ``n_components`` is built from a
+    dataset read in chunks: twice as many (at least 64 more), so the truncated tail stays far
+    below the components that are kept."""
+    return max(2 * int(n_components), int(n_components) + 64)
+
+
+def build_pca(displacements, n_components: int, *, source: str = "", chunk: int = 256) -> PcaPrior:
+    """PCA of displacements (m): the top ``n_components`` principal directions.
+
+    ``displacements``: an array [N, V, 3] — one :class:`IncrementalPca` update over all of it, the
+    exact PCA from the N × N Gram matrix of the centred data in float64 (N is a few thousand at
+    most, 3V tens of thousands: far cheaper than an SVD of N × 3V) — or a
+    :class:`~warpavatar.prior.dataset.PriorDataset`, read ``chunk`` events at a time and kept to
+    :func:`streaming_rank` directions between chunks (exact up to that many events).
+    ``n_components`` is capped at N − 1 (the rank of centred data)."""
     if n_components < 1:
         raise UserError(f"n_components: expected >= 1, got {n_components}")
-    x = d.reshape(N, -1).astype(np.float64)
-    mean = x.mean(0)
-    x -= mean
-    gram = x @ x.T
-    w, u = np.linalg.eigh(gram)
-    w, u = w[::-1], u[:, ::-1]
-    total = float(np.trace(gram)) / (N - 1)
-    k = int(min(n_components, N - 1, int((w > w[0] * 1e-12).sum()) if w[0] > 0 else 0))
-    if k < 1:
-        raise UserError("displacements: all samples are equal (no variance)")
-    s = np.sqrt(np.maximum(w[:k], 0.0))
-    basis = (x.T @ u[:, :k]) / s  # [3V, k], unit columns
-    basis, _ = np.linalg.qr(basis)  # re-orthonormalise (rounding), keeps the column order
-    signs = np.sign(np.einsum("ij,ij->j", basis, x.T @ u[:, :k]))
-    basis *= np.where(signs == 0, 1.0, signs)
-    var = w[:k] / (N - 1)
-    return PcaPrior(
-        mean=mean.reshape(V, 3).astype(np.float32),
-        basis=basis.T.reshape(k, V, 3).astype(np.float32),
-        explained_variance=var.astype(np.float32),
-        explained_variance_ratio=(var / total if total > 0 else np.zeros(k)).astype(np.float32),
-        total_variance=total,
-        n_samples=N,
-        source=source,
-    )
+    acc = None
+    for d in event_chunks(displacements, chunk):
+        if acc is None:
+            acc = IncrementalPca(d.shape[1], rank=streaming_rank(n_components) if hasattr(displacements, "chunks") else None)
+        acc.update(d)
+    if acc is None:
+        raise UserError("displacements: need at least 2 samples, got 0")
+    return acc.prior(n_components, source=source)
+
+
+def _curve_rows(components, used, err2, ref2, n_vec) -> list[dict]:
+    return [{"components": int(k), "used": int(u), "rms_mm": 1000.0 * np.sqrt(e / n_vec) if n_vec else 0.0,
+             "relative": float(np.sqrt(e / ref2)) if ref2 > 0 else 0.0, "test_rms_mm": 1000.0 * np.sqrt(ref2 / n_vec) if n_vec else 0.0}
+            for k, u, e in zip(components, used, err2)]
+
+
+def _project_errors(prior: PcaPrior, test, ks) -> np.ndarray:
+    """Σ over ``test`` [M, V, 3] of the squared reconstruction error with the leading k components, per k."""
+    coeffs = prior.project(test)
+    return np.array([float(((prior.reconstruct(coeffs[..., :k]) - test) ** 2).sum()) for k in ks])
 
 
 def reconstruction_curve(train, test, components=(5, 10, 20, 30, 50, 100)) -> list[dict]:
-    """Held-out error: PCA of ``train`` [N, V, 3], reconstruct ``test`` [M, V, 3] with the leading k
-    components for each k; rows {components, rms_mm, relative, test_rms_mm} (k capped at the rank)."""
+    """Held-out error: PCA of ``train``, reconstruct ``test`` with the leading k components for
+    each k (arrays [N, V, 3] or datasets, see :func:`build_pca`); rows {components, used, rms_mm,
+    relative, test_rms_mm} (k capped at the rank)."""
     prior = build_pca(train, max(components))
-    coeffs = prior.project(test)
-    rows = []
-    for k in components:
-        kk = min(k, prior.n_components)
-        err = deformation_error(prior.reconstruct(coeffs[..., :kk]), test)
-        rows.append({"components": int(k), "used": kk, "rms_mm": err["rms_mm"], "relative": err["relative"], "test_rms_mm": err["sim_rms_mm"]})
-    return rows
+    ks = [min(k, prior.n_components) for k in components]
+    err2, ref2, n_vec = np.zeros(len(ks)), 0.0, 0
+    for te in event_chunks(test):
+        err2 += _project_errors(prior, te, ks)
+        ref2 += float((te**2).sum())
+        n_vec += te.shape[0] * te.shape[1]
+    return _curve_rows(components, ks, err2, ref2, n_vec)
 
 
 # regions that span both sides of the face: their events form one site per side
@@ -248,30 +350,22 @@ def site_reconstruction_curve(train, train_sites, test, test_sites, components=(
     training events of its own site (the prior a capture at that site would give). Rows as in
     :func:`reconstruction_curve`; ``relative`` = RMS error over all test events / their RMS
     displacement; ``used`` = the largest component count any site could use (sites with fewer
-    than 2 training events reconstruct their test events as zero)."""
-    train, test = np.asarray(train), np.asarray(test)
+    than 2 training events reconstruct their test events as zero). Arrays or datasets, as
+    :func:`build_pca` reads them."""
     train_sites, test_sites = np.asarray(train_sites).astype(str), np.asarray(test_sites).astype(str)
     err2 = np.zeros(len(components))
     used = np.zeros(len(components), dtype=np.int64)
-    ref2 = float((test.astype(np.float64) ** 2).sum())
+    ref2, n_vec = 0.0, 0
     for site in np.unique(test_sites):
-        te = test[test_sites == site].astype(np.float64)
-        tr = train[train_sites == site]
-        if len(tr) < 2:
-            err2 += float((te**2).sum())
-            continue
-        prior = build_pca(tr, min(max(components), len(tr) - 1))
-        coeffs = prior.project(te)
-        for i, k in enumerate(components):
-            kk = min(k, prior.n_components)
-            used[i] = max(used[i], kk)
-            err2[i] += float(((prior.reconstruct(coeffs[..., :kk]) - te) ** 2).sum())
-    n_vec = test.shape[0] * test.shape[1]
-    rows = []
-    for i, k in enumerate(components):
-        rows.append({"components": int(k), "used": int(used[i]), "rms_mm": 1000.0 * np.sqrt(err2[i] / n_vec),
-                     "relative": float(np.sqrt(err2[i] / ref2)) if ref2 > 0 else 0.0, "test_rms_mm": 1000.0 * np.sqrt(ref2 / n_vec)})
-    return rows
+        tr = train_sites == site
+        prior = build_pca(select_events(train, tr), min(max(components), int(tr.sum()) - 1)) if tr.sum() >= 2 else None
+        ks = [min(k, prior.n_components) for k in components] if prior is not None else [0] * len(components)
+        used = np.maximum(used, ks)
+        for te in event_chunks(select_events(test, test_sites == site)):
+            ref2 += float((te**2).sum())
+            n_vec += te.shape[0] * te.shape[1]
+            err2 += _project_errors(prior, te, ks) if prior is not None else float((te**2).sum())
+    return _curve_rows(components, used, err2, ref2, n_vec)
 
 
 def import_decaf_deforms(path) -> np.ndarray:
