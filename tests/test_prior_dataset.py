@@ -200,3 +200,46 @@ def test_prior_build_reads_several_datasets(tmp_path):
     r = subprocess.run([sys.executable, "-m", "warpavatar.cli", "prior-build", str(paths[0]), str(tmp_path / "missing.npz")],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1 and "missing.npz" in r.stderr
+
+
+def test_two_pass_build_equals_the_in_memory_priors_and_curves(sphere):
+    # build_dataset_priors (prior-build's streaming two passes) against the in-memory functions on
+    # the dense array, the same held-out split: every prior and every curve
+    from warpavatar.prior.build import build_dataset_priors
+    from warpavatar.prior.chart import chart_reconstruction_by_kind
+    from warpavatar.prior.pca import event_sites
+
+    v, f = sphere
+    rng = np.random.default_rng(7)
+    dense, sites = _dents(rng, v, 48)
+    meta = _meta(48, sites, kinds=("index_poke", "palm_cheek", "chin_rest"))
+    meta["region"] = np.array(["cheek_left", "jaw", "chin"] * 16)
+    ds = PriorDataset.from_dense(dense, meta)
+    surf = ChartSurface(v, f)
+    kw = dict(radius=0.03, resolution=15)
+    built = build_dataset_priors(ds, surf, components=6, kind_components=4, holdout=0.25, seed=1, chunk=10,
+                                 progress=lambda *a: None, **kw)
+    arr, test, kinds = ds.displacements, built.test, meta["kind"]
+    assert test.sum() == 12
+    np.testing.assert_allclose(built.pca.explained_variance, build_pca(arr, 6).explained_variance, rtol=1e-5)
+    np.testing.assert_allclose(built.chart.pca.explained_variance, build_chart_prior(arr, sites, surf, n_components=6, **kw).pca.explained_variance, rtol=1e-5)
+    for k in ("index_poke", "palm_cheek", "chin_rest"):
+        sel = kinds == k
+        ref = build_chart_prior(arr[sel], sites[sel], surf, n_components=4, **kw)
+        np.testing.assert_allclose(built.kind_charts[k].pca.explained_variance, ref.pca.explained_variance, rtol=1e-5)
+    ks = [r["components"] for r in built.curve]
+    tr, te = arr[~test], arr[test]
+    s = event_sites(meta["region"], meta["target_vertex"], v)
+    refs = [(built.curve, reconstruction_curve(tr, te, ks)),
+            (built.site_curve, site_reconstruction_curve(tr, s[~test], te, s[test], ks)),
+            (built.chart_curve, chart_reconstruction_curve(tr, sites[~test], te, sites[test], surf, components=ks, **kw))]
+    by_kind = chart_reconstruction_by_kind(tr, sites[~test], kinds[~test], te, sites[test], kinds[test], surf, components=ks, **kw)
+    refs += [(built.by_kind["kinds"][k], by_kind["kinds"][k]) for k in by_kind["kinds"]] + [(built.by_kind["pooled"], by_kind["pooled"])]
+    assert sorted(built.by_kind["kinds"]) == sorted(by_kind["kinds"]) and built.by_kind["skipped"] == by_kind["skipped"]
+    for mine, ref in refs:
+        assert len(mine) == len(ref)
+        for a, b in zip(mine, ref):
+            assert a.keys() == b.keys() and a.get("used") == b.get("used")
+            for key in ("relative", "rms_mm", "chart_only"):
+                if key in a:
+                    assert abs(a[key] - b[key]) <= 1e-6 * max(1.0, abs(b[key])), (key, a, b)

@@ -141,58 +141,35 @@ def _cmd_prior_build(args) -> None:
 
 def _write_priors(ds, head, stem, pca_out, args, *, header: list, seed: int | None = None) -> list:
     """Per-vertex PCA, chart prior (pooled, and one per contact kind), plots and the report
-    (held-out curves) of a dataset."""
+    (held-out curves) of a dataset (:func:`warpavatar.prior.build.build_dataset_priors`)."""
     import pathlib
 
     import numpy as np
 
-    from ..prior.chart import ChartSurface, build_chart_prior, chart_reconstruction_by_kind, chart_reconstruction_curve
+    from ..prior.build import build_dataset_priors
+    from ..prior.chart import ChartSurface
     from ..fileio import atomic_path
-    from ..prior.pca import build_pca, event_sites, plot_components, plot_explained_variance, reconstruction_curve, site_reconstruction_curve
+    from ..prior.pca import plot_components, plot_explained_variance
 
     seed = args.seed if seed is None else seed
     source = f"warpavatar sim-prior --events {ds.event_count} --seed {seed}"
-    # the held-out events drawn in the dataset's order; then every part read in contact-vertex
-    # order, so each contact's chart is built once and reused while its events pass (the PCAs do
-    # not depend on the order)
-    n_test = int(round(args.holdout * ds.event_count))
-    test = np.zeros(ds.event_count, dtype=bool)
-    if n_test >= 1 and ds.event_count - n_test >= 2:
-        test[np.random.default_rng(seed).choice(ds.event_count, n_test, replace=False)] = True
-    order = np.argsort(ds.meta["contact_vertex"], kind="stable")
-    ds, test = ds.subset(order), test[order]
-    prior = build_pca(ds, args.components, source=source)
+    surface = ChartSurface(head.v_template.numpy(), head.faces.numpy())
+    built = build_dataset_priors(ds, surface, components=args.components, kind_components=args.kind_components,
+                                 radius=args.chart_radius, resolution=args.chart_resolution, holdout=args.holdout, seed=seed,
+                                 source=source)
+    prior = built.pca
     prior.save(pca_out)
     chart_out = pathlib.Path(f"{stem}_chart.npz")
-    surface = ChartSurface(head.v_template.numpy(), head.faces.numpy())
-    chart_kw = dict(radius=args.chart_radius, resolution=args.chart_resolution)
-    centres = ds.meta["contact_vertex"]
-    build_chart_prior(ds, centres, surface, n_components=args.components, source=source, **chart_kw).save(chart_out)
+    built.chart.save(chart_out)
     # one chart prior per contact kind, beside the pooled one: the fit picks the kind its tracked
     # contact resembles (FitConfig.prior_contact_kind)
     kind_outs = []
-    for kind in sorted(set(ds.meta["kind"].tolist())):
-        sel = ds.meta["kind"] == kind
-        if sel.sum() < 2:
-            continue
+    for kind, kind_prior in built.kind_charts.items():
         kind_out = pathlib.Path(f"{stem}_chart_{kind}.npz")
-        build_chart_prior(ds.subset(np.nonzero(sel)[0]), centres[sel], surface, n_components=args.kind_components,
-                          source=f"{source} (kind {kind}: {int(sel.sum())} events)", **chart_kw).save(kind_out)
+        kind_prior.save(kind_out)
         kind_outs.append(kind_out)
-
-    # held-out reconstruction: priors of the other events reconstruct the held-out share
-    curve, site_curve, chart_curve, by_kind = [], [], [], None
-    sites = event_sites(ds.meta["region"], ds.meta["target_vertex"], head.v_template.numpy())
-    if test.any():
-        train_ds, test_ds = ds.subset(np.nonzero(~test)[0]), ds.subset(np.nonzero(test)[0])
-        ks = [k for k in (5, 10, 20, 30, 50, 100) if k <= ds.event_count - n_test - 1] or [ds.event_count - n_test - 1]
-        curve = reconstruction_curve(train_ds, test_ds, ks)
-        site_curve = site_reconstruction_curve(train_ds, sites[~test], test_ds, sites[test], ks)
-        chart_curve = chart_reconstruction_curve(train_ds, centres[~test], test_ds, centres[test], surface, components=ks, **chart_kw)
-        kinds = ds.meta["kind"]
-        if len(set(kinds.tolist())) > 1:
-            by_kind = chart_reconstruction_by_kind(train_ds, centres[~test], kinds[~test], test_ds, centres[test], kinds[test],
-                                                   surface, components=ks, **chart_kw)
+    curve, site_curve, chart_curve, by_kind = built.curve, built.site_curve, built.chart_curve, built.by_kind
+    n_test, sites, ks = int(built.test.sum()), built.sites, [r["components"] for r in built.curve]
     ev_png = pathlib.Path(f"{stem}_variance.png")
     comp_png = pathlib.Path(f"{stem}_components.png")
     plot_explained_variance(prior, ev_png, curve=curve)

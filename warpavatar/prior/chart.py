@@ -53,6 +53,7 @@ __all__ = [
     "contact_points",
     "contact_vertex",
     "build_chart_prior",
+    "chart_errors",
     "chart_reconstruction_curve",
     "chart_reconstruction_by_kind",
     "load_default_chart_prior",
@@ -151,7 +152,7 @@ class ChartSurface:
         self.max_edge = float(length.max()) if len(length) else 0.0
         self._charts: dict = {}
 
-    CACHED_CHARTS = 256
+    CACHED_CHARTS = 64
 
     def chart(self, centre: int, radius: float, resolution: int) -> "ContactChart":
         """The chart of half-width ``radius`` [m] and ``resolution``² grid points at vertex
@@ -159,7 +160,7 @@ class ChartSurface:
         contact-vertex order, so each chart is built once per pass)."""
         key = (int(centre), float(radius), int(resolution))
         if key not in self._charts:
-            if len(self._charts) >= self.CACHED_CHARTS:  # ~0.5 MB each at 81²: forget the oldest
+            if len(self._charts) >= self.CACHED_CHARTS:  # ~0.8 MB each at 81²: forget the oldest
                 self._charts.pop(next(iter(self._charts)))
             self._charts[key] = ContactChart.build(self, *key)
         return self._charts[key]
@@ -526,6 +527,19 @@ def build_chart_prior(displacements, centres, surface: ChartSurface, *, n_compon
     return ChartPrior(acc.prior(n_components, source=source), float(radius), G)
 
 
+def chart_errors(prior: ChartPrior, chart: ContactChart, displacement, ks) -> tuple[np.ndarray, float]:
+    """One event's displacement [V, 3] charted by ``chart`` (at its contact vertex), projected
+    on the leading k components of ``prior`` for each k in ``ks`` and decoded back to the head's
+    vertices: (squared per-vertex error per k [len(ks)], squared error of the chart round trip
+    alone), both summed over the vertices."""
+    e = np.asarray(displacement, dtype=np.float64)
+    V = len(e)
+    encoded = chart.encode(e)
+    coeffs = prior.project(encoded)
+    trip2 = float(((chart.decode(encoded, V) - e) ** 2).sum())
+    return np.array([float(((chart.decode(prior.reconstruct(coeffs[:k]), V) - e) ** 2).sum()) for k in ks]), trip2
+
+
 def chart_reconstruction_curve(train, train_centres, test, test_centres, surface: ChartSurface, *,
                                components=(5, 10, 20, 30, 50, 100), radius: float = 0.06, resolution: int = 61) -> list[dict]:
     """Held-out error of the chart prior, measured on the PER-VERTEX fields: each test event is
@@ -540,11 +554,9 @@ def chart_reconstruction_curve(train, train_centres, test, test_centres, surface
     err2, ref2, trip2, n_vec = np.zeros(len(ks)), 0.0, 0.0, 0
     for c, te in _centred_chunks(test, test_centres, surface):
         for ci, e in zip(c, te):
-            ch = surface.chart(int(ci), radius, resolution)
-            encoded = ch.encode(e)
-            coeffs = prior.project(encoded)
-            trip2 += float(((ch.decode(encoded, V) - e) ** 2).sum())
-            err2 += [float(((ch.decode(prior.reconstruct(coeffs[:k]), V) - e) ** 2).sum()) for k in ks]
+            e_err2, e_trip2 = chart_errors(prior, surface.chart(int(ci), radius, resolution), e, ks)
+            err2 += e_err2
+            trip2 += e_trip2
             ref2 += float((e**2).sum())
             n_vec += V
     chart_only = float(np.sqrt(trip2 / ref2)) if ref2 > 0 else 0.0

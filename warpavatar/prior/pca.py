@@ -12,7 +12,7 @@ import numpy as np
 from ..errors import UserError
 from ..fileio import atomic_path
 
-__all__ = ["deformation_error", "DEFAULT_PRIOR_PATH", "FLAME_VERTEX_COUNT", "PcaPrior", "pca_of_linear_image", "event_count", "event_chunks", "select_events", "IncrementalPca", "streaming_rank", "build_pca", "reconstruction_curve", "event_sites", "site_reconstruction_curve", "import_decaf_deforms", "load_default_prior", "plot_explained_variance", "plot_components"]
+__all__ = ["deformation_error", "DEFAULT_PRIOR_PATH", "FLAME_VERTEX_COUNT", "PcaPrior", "pca_of_linear_image", "event_count", "event_chunks", "select_events", "IncrementalPca", "streaming_rank", "build_pca", "project_errors", "reconstruction_curve", "event_sites", "site_reconstruction_curve", "import_decaf_deforms", "load_default_prior", "plot_explained_variance", "plot_components"]
 
 
 DEFAULT_PRIOR_PATH = pathlib.Path(__file__).parents[1] / "assets" / "contact_prior_procedural.npz"
@@ -310,7 +310,7 @@ def _curve_rows(components, used, err2, ref2, n_vec) -> list[dict]:
             for k, u, e in zip(components, used, err2)]
 
 
-def _project_errors(prior: PcaPrior, test, ks) -> np.ndarray:
+def project_errors(prior: PcaPrior, test, ks) -> np.ndarray:
     """Σ over ``test`` [M, V, 3] of the squared reconstruction error with the leading k components, per k."""
     coeffs = prior.project(test)
     return np.array([float(((prior.reconstruct(coeffs[..., :k]) - test) ** 2).sum()) for k in ks])
@@ -324,7 +324,7 @@ def reconstruction_curve(train, test, components=(5, 10, 20, 30, 50, 100)) -> li
     ks = [min(k, prior.n_components) for k in components]
     err2, ref2, n_vec = np.zeros(len(ks)), 0.0, 0
     for te in event_chunks(test):
-        err2 += _project_errors(prior, te, ks)
+        err2 += project_errors(prior, te, ks)
         ref2 += float((te**2).sum())
         n_vec += te.shape[0] * te.shape[1]
     return _curve_rows(components, ks, err2, ref2, n_vec)
@@ -364,7 +364,7 @@ def site_reconstruction_curve(train, train_sites, test, test_sites, components=(
         for te in event_chunks(select_events(test, test_sites == site)):
             ref2 += float((te**2).sum())
             n_vec += te.shape[0] * te.shape[1]
-            err2 += _project_errors(prior, te, ks) if prior is not None else float((te**2).sum())
+            err2 += project_errors(prior, te, ks) if prior is not None else float((te**2).sum())
     return _curve_rows(components, used, err2, ref2, n_vec)
 
 
