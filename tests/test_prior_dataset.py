@@ -243,3 +243,16 @@ def test_two_pass_build_equals_the_in_memory_priors_and_curves(sphere):
             for key in ("relative", "rms_mm", "chart_only"):
                 if key in a:
                     assert abs(a[key] - b[key]) <= 1e-6 * max(1.0, abs(b[key])), (key, a, b)
+
+
+def test_prior_build_bench_at_a_small_size(tmp_path):
+    # the bench's streaming and in-memory builds agree on its analytic events, and it writes its report
+    from warpavatar.bench.prior_build import main
+
+    assert main(["--events", "24", "--components", "3", "--kind-components", "2", "--chart-resolution", "15",
+                 "--out", str(tmp_path)]) == 0
+    import json
+
+    row = json.loads((tmp_path / "results.json").read_text())["rows"][0]
+    assert row["events"] == 24 and row["curve_diff"] < 1e-6 and row["pca_variance_diff"] < 1e-5 and row["chart_variance_diff"] < 1e-5
+    assert "| 24 |" in (tmp_path / "report.md").read_text()
