@@ -119,7 +119,7 @@ def test_tissue_depth_ratio_is_the_deepest_press_over_the_tissue_under_it(sphere
     left, right = left / np.linalg.norm(left), right / np.linalg.norm(right)
     frame = np.stack([right * (R - 0.005), left * (R - 0.003), z_dir * (R + 0.01)])  # 5 mm into 10, 3 mm into 4, one outside
     clear = frame + np.array([0.0, 0.0, 0.05])  # all outside
-    got = tissue_depth_ratio(np.stack([frame, clear]), v, sphere.faces, thickness)
+    got = tissue_depth_ratio(np.stack([frame, clear]), sphere, thickness)
     assert got[1] == 0.0
     # the thin side's 3 mm over 4 (0.75, less the facets' sag of up to ~0.15 mm), not the thick side's 5 over 10 (0.5)
     assert 0.71 < got[0] <= 0.75 + 1e-3

@@ -393,12 +393,14 @@ def _bounded_by_tissue(members, params, placed, surf, hand, thickness, fraction,
 
     placed = list(placed)
     for _ in range(rounds):
+        # every event's frames from the press on, in one query
+        pressed = [placed[k][params[i].press_frame :] for k, i in enumerate(members)]
+        per_frame = tissue_depth_ratio(np.concatenate(pressed), surf, thickness, device=device)
+        ends = np.cumsum([len(f) for f in pressed])
         over = []
-        for k, i in enumerate(members):
-            p = params[i]
-            ratio = float(tissue_depth_ratio(placed[k][p.press_frame :], surf.vertices, surf.faces, thickness).max())
+        for k, (i, ratio) in enumerate(zip(members, np.maximum.reduceat(per_frame, ends - [len(f) for f in pressed]))):
             if ratio > fraction * (1.0 + 1e-3):
-                over.append((k, i, ratio))
+                over.append((k, i, float(ratio)))
         if not over:
             break
         for k, i, ratio in over:

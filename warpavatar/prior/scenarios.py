@@ -106,6 +106,30 @@ class HeadSurface:
 
         return smoothed_vertex_normals(self.vertices, self.faces)
 
+    def head_mesh(self, device="cpu"):
+        """(vertices float32 [V, 3], faces int64 [F, 3] tensors, their
+        :class:`~warpavatar.ops.mesh_sdf.MeshSequence`) of the rest head on ``device``, built
+        once per device: every query reuses the same tensors, so the BVH is never refit (a
+        prior run placed each batch, each tissue check and each palm redraw on a BVH of its own,
+        ~0.04 s a build here)."""
+        from ..ops.mesh_sdf import MeshSequence
+
+        cache = self.__dict__.setdefault("_head_meshes", {})
+        key = str(torch.device(device))
+        if key not in cache:
+            V_t = torch.as_tensor(self.vertices, dtype=torch.float32, device=device)
+            faces = torch.as_tensor(self.faces, dtype=torch.int64, device=device)
+            cache[key] = (V_t, faces, MeshSequence(V_t, faces))
+        return cache[key]
+
+    @functools.cached_property
+    def closed(self) -> bool:
+        """Whether the head is a closed, consistently wound surface
+        (:func:`~warpavatar.ops.mesh_sdf.is_closed_surface`; checked once, ~0.1 s here)."""
+        from ..ops.mesh_sdf import is_closed_surface
+
+        return bool(is_closed_surface(torch.as_tensor(self.faces, dtype=torch.int64)))
+
     @classmethod
     def from_model(cls, head, vertices=None):
         v = head.v_template if vertices is None else vertices
@@ -397,28 +421,30 @@ def hand_penetration_depth(hand_points, head_vertices, head_faces, *, meshes=Non
     return _penetration(pts.to(meshes.device), verts, faces, meshes, _FULL_RADIUS).cpu().numpy()
 
 
-def tissue_depth_ratio(hand_points, head_vertices, head_faces, thickness) -> np.ndarray:
+def tissue_depth_ratio(hand_points, head, thickness, *, device="cpu") -> np.ndarray:
     """How deep the hand presses relative to the tissue under it, per frame: the max over hand
     points inside the rest head of (penetration / tissue thickness at the nearest head vertex).
-    ``hand_points`` [K, N, 3], ``thickness`` [V] m. A palm set on the cheek also reaches the
-    nose, a second finger other skin than the first: the target's tissue alone does not say
-    whether a press is possible."""
-    from ..ops.mesh_sdf import MeshSequence
-
-    pts = torch.as_tensor(np.asarray(hand_points), dtype=torch.float32)
+    ``hand_points`` [K, N, 3] (every event's frames together, for one query), ``head`` a
+    :class:`HeadSurface` (or a head model), ``thickness`` [V] m. A palm set on the cheek also
+    reaches the nose, a second finger other skin than the first: the target's tissue alone does
+    not say whether a press is possible."""
+    surf = _surface(head)
+    verts, faces, meshes = surf.head_mesh(device)
+    pts = torch.as_tensor(np.asarray(hand_points), dtype=torch.float32, device=meshes.device)
     if pts.ndim == 2:
         pts = pts[None]
-    verts = torch.as_tensor(np.asarray(head_vertices), dtype=torch.float32)
-    faces = torch.as_tensor(np.asarray(head_faces), dtype=torch.int64)
-    meshes = MeshSequence(verts, faces)
-    depth = -_signed_distance(pts.to(meshes.device), verts, faces, meshes, _FULL_RADIUS).cpu()  # [K, N], > 0 inside
-    t = torch.as_tensor(np.asarray(thickness), dtype=torch.float64)
+    depth = -_signed_distance(pts, verts, faces, meshes, _FULL_RADIUS)  # [K, N], > 0 inside
+    t = torch.as_tensor(np.asarray(thickness), dtype=torch.float64, device=meshes.device)
     out = np.zeros(len(pts))
-    for k in range(len(pts)):
-        inside = depth[k] > 0
-        if inside.any():
-            nearest = torch.cdist(pts[k][inside].double(), verts.double()).argmin(1)
-            out[k] = float((depth[k][inside] / t[nearest]).max())
+    inside = depth > 0
+    frame, point = torch.nonzero(inside, as_tuple=True)
+    if len(frame):
+        # nearest head vertex of each inside point (brute force over the few inside points)
+        nearest = torch.cat([torch.cdist(pts[frame[c : c + 4096], point[c : c + 4096]].double(), verts.double()).argmin(1)
+                             for c in range(0, len(frame), 4096)])
+        ratio = depth[frame, point] / t[nearest]
+        best = torch.zeros(len(pts), dtype=torch.float64, device=meshes.device).scatter_reduce(0, frame, ratio, reduce="amax")
+        out = best.cpu().numpy()
     return out
 
 
@@ -685,8 +711,6 @@ def scenario_hand_frames_many(params_list, head, hand, head_vertices=None, *, de
     and BVH once, one batched hand forward, one mesh query for all coarse scans, then one per
     bisection step). Returns a list (and with ``return_info`` a list of info dicts as well).
     Raises ValueError naming the event and the depth when an event cannot be placed."""
-    from ..ops.mesh_sdf import MeshSequence
-
     params_list = list(params_list)
     if not params_list:
         return ([], []) if return_info else []
@@ -709,15 +733,13 @@ def scenario_hand_frames_many(params_list, head, hand, head_vertices=None, *, de
             names.append(f"event {i} ({p.kind}, slide frame {k}): ")
             sets.append(shifted)
             dirs.append(d)
-    V_t = torch.as_tensor(surf.vertices, dtype=torch.float32, device=device)  # one tensor for the BVH and every query: no refits
-    faces = torch.as_tensor(surf.faces, dtype=torch.int64, device=device)
-    meshes = MeshSequence(V_t, faces)
+    V_t, faces, meshes = surf.head_mesh(device)
     offsets = _depth_search(
         torch.as_tensor(np.stack(sets), device=device),
         torch.as_tensor(np.stack(dirs), device=device),
         torch.as_tensor(job_set, dtype=torch.int64, device=device),
         torch.as_tensor(job_depth, dtype=torch.float64, device=device),
-        V_t, faces, meshes, lo=-0.15, hi=0.04, job_names=names,
+        V_t, faces, meshes, lo=-0.15, hi=0.04, job_names=names, closed=surf.closed,
     )
     out, infos, j = [], [], 0
     for p, (placed, d, R, slid) in zip(params_list, placements):
