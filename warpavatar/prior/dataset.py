@@ -368,7 +368,10 @@ def concatenate_datasets(datasets, *, names=None) -> PriorDataset:
 
 
 def _plan(head_surf, hand, events, seed, kinds, batch, sample_kwargs):
-    """Event parameters and their batches (deterministic in the arguments)."""
+    """Event parameters and their batches (deterministic in the arguments). Drawn on the CPU
+    whatever the simulation's device: a palm's redraws hang on where its placed hand presses
+    first (:func:`~warpavatar.prior.scenarios.presses_target`), and float rounding of another
+    device could flip such a decision and with it the events of a seed."""
     from .scenarios import sample_scenario
 
     params = []
