@@ -766,6 +766,44 @@ def test_contact_gate_and_the_prior_of_the_contact_kind(seq_dir, tmp_path):
         Trainer(data, _config(prior_path=str(pooled), prior_contact_kind="elbow"), tmp_path / "y", head=head)
 
 
+def test_the_prior_mixture_component_nearest_the_contact(seq_dir, tmp_path):
+    # a kind's mixture beside its chart prior: the fit places the component whose centroid is
+    # nearest the tracked contact's vertex position and depth, and records which; without the
+    # mixture (or with prior_mixture off) the kind's prior itself
+    import shutil
+
+    from warpavatar.avatar.frames import build_models, contact_centre, frame_data_from_params, resolve_params
+    from warpavatar.avatar.trainer import Trainer
+    from warpavatar.prior.chart import ChartPrior, ChartSurface, build_chart_prior
+    from warpavatar.prior.mixture import ChartMixture, contact_conditions
+
+    seq = load_sequence(seq_dir)
+    head, _ = build_models("right")
+    data = frame_data_from_params(seq, resolve_params(seq, "ground_truth"), head, build_models("right")[1])
+    pooled = tmp_path / "c.npz"
+    shutil.copy(_CHART["path"], pooled)
+    surface = ChartSurface(head.v_template.numpy(), head.faces.numpy())
+    kw = dict(n_components=16, radius=0.03, resolution=15)
+    events, centres = _dent_events(head, 40, seed=5)
+    build_chart_prior(events, centres, surface, source="index dents", **kw).save(tmp_path / "c_index_poke.npz")
+    near = build_chart_prior(events[:20], centres[:20], surface, source="near", **kw)
+    far = build_chart_prior(events[20:], centres[20:], surface, source="far", **kw)
+    centre = contact_centre(head, data)
+    condition = contact_conditions(head.v_template.numpy(), [centre["vertex"]], [centre["depth_m"]])[0]
+    ChartMixture([far, near], np.stack([condition + [0.05, 0, 0, 0], condition + [0.001, 0, 0, 0]]), np.ones(4),
+                 "index_poke").save(tmp_path / "c_index_poke_mixture.npz")
+    tr = Trainer(data, _config(prior_path=str(pooled)), tmp_path / "mixed", head=head)
+    info = tr.avatar.prior_info
+    assert info["contact_kind_used"] == "index_poke" and info["mixture"]["component"] == 1 and info["mixture"]["components"] == 2
+    assert abs(info["mixture"]["distance"] - 0.001) < 1e-9
+    k = tr.avatar.config.contact_components
+    assert np.allclose(tr.avatar.prior_basis.numpy(), near.at_vertex(surface, centre["vertex"]).basis[:k], atol=1e-6)
+    tr = Trainer(data, _config(prior_path=str(pooled), prior_mixture=False), tmp_path / "single", head=head)
+    assert tr.avatar.prior_info["mixture"] is None
+    single = ChartPrior.load(tmp_path / "c_index_poke.npz").at_vertex(surface, centre["vertex"])
+    assert np.allclose(tr.avatar.prior_basis.numpy(), single.basis[:k], atol=1e-6)
+
+
 def test_fit_ablation_averages_seeds(seq_dir, tmp_path):
     """fit-ablation with two seeds: every (variant, seed) fitted into its own folder with that
     seed, the table's numbers the mean and sample standard deviation of the per-seed evaluations

@@ -191,12 +191,19 @@ def test_prior_build_reads_several_datasets(tmp_path):
         paths.append(tmp_path / f"part{part}.npz")
         PriorDataset.from_dense(dense, meta, {"seed": part, "batch": 8}).save_dataset(paths[-1])
     r = subprocess.run([sys.executable, "-m", "warpavatar.cli", "prior-build", *map(str, paths), "--components", "3",
-                        "--kind-components", "2", "--holdout", "0.25", "--chart-radius", "0.04", "--chart-resolution", "21"],
+                        "--kind-components", "2", "--holdout", "0.25", "--chart-radius", "0.04", "--chart-resolution", "21",
+                        "--kind-mixtures", "2"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     report = (tmp_path / "part0_report.md").read_text()
     assert "- events: 16 (seed 0, 1," in report and "from 2 datasets" in report
     assert "Held-out reconstruction (4 events" in report
+    # the mixtures: one file per kind, and their held-out table beside the single priors
+    from warpavatar.prior.mixture import ChartMixture
+
+    for kind in ("index_poke", "palm_cheek"):
+        assert len(ChartMixture.load(tmp_path / f"part0_chart_{kind}_mixture.npz").components) == 2
+    assert "by its mixture of 2" in report
     r = subprocess.run([sys.executable, "-m", "warpavatar.cli", "prior-build", str(paths[0]), str(tmp_path / "missing.npz")],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1 and "missing.npz" in r.stderr
@@ -256,3 +263,65 @@ def test_prior_build_bench_at_a_small_size(tmp_path):
     row = json.loads((tmp_path / "results.json").read_text())["rows"][0]
     assert row["events"] == 24 and row["curve_diff"] < 1e-6 and row["pca_variance_diff"] < 1e-5 and row["chart_variance_diff"] < 1e-5
     assert "| 24 |" in (tmp_path / "report.md").read_text()
+
+
+def test_kind_mixtures_split_a_kind_by_where_it_presses(tmp_path, sphere):
+    # one kind whose events press narrow dents on one side of the sphere and wide ones on the
+    # other: a mixture of 2 clusters by contact position separates them (each cluster's prior is
+    # that cluster's chart PCA) and reconstructs held-out events better than the kind's single
+    # prior with as many components; the mixture file round-trips
+    from warpavatar.prior.build import build_dataset_priors
+    from warpavatar.prior.mixture import ChartMixture, cluster_conditions, contact_conditions
+
+    v, f = sphere
+    rng = np.random.default_rng(8)
+    left = np.nonzero((v[:, 0] > 0.06) & (v[:, 2] > 0))[0]
+    right = np.nonzero((v[:, 0] < -0.06) & (v[:, 2] > 0))[0]
+    n = 40
+    centre = v.mean(0)
+    normal = (v - centre) / np.linalg.norm(v - centre, axis=1, keepdims=True)
+    dense = np.zeros((n, len(v), 3), np.float32)
+    sites = np.zeros(n, np.int64)
+    for i in range(n):
+        wide = i % 2 == 1
+        c = rng.choice(right if wide else left)
+        sigma = 0.02 if wide else 0.008
+        r = np.linalg.norm(v - v[c], axis=1)
+        t1 = np.cross(normal, [0.0, 1.0, 0.0])
+        t2 = np.cross(normal, t1)
+        g = 0.004 * np.exp(-0.5 * (r / sigma) ** 2)
+        # four shapes per side in random mix (a dent, two drags, a rim): rank 4 per side, 8 in all
+        a = rng.uniform(-1, 1, 4) + [2, 0, 0, 0]
+        dense[i] = (-normal * a[0] + t1 * a[1] + t2 * a[2] + normal * (a[3] * (r / sigma) ** 2)[:, None]) * g[:, None]
+        sites[i] = c
+    meta = _meta(n, sites, kinds=("palm_cheek",))
+    meta["depth"] = rng.uniform(0.003, 0.005, n).astype(np.float32)
+    ds = PriorDataset.from_dense(dense, meta)
+    surf = ChartSurface(v, f)
+    kw = dict(radius=0.04, resolution=31)
+    built = build_dataset_priors(ds, surf, components=4, kind_components=2, holdout=0.25, seed=2, kind_mixtures=2,
+                                 progress=lambda *a: None, **kw)
+    mixture = built.kind_mixtures["palm_cheek"]
+    cond = contact_conditions(v, sites, meta["depth"])
+    _, _, labels = cluster_conditions(cond, 2, seed=2)
+    assert set(labels[0::2]) != set(labels[1::2]) and len(set(labels[0::2])) == 1  # the sides are the clusters
+    for j, comp in enumerate(mixture.components):
+        sel = labels == j
+        ref = build_chart_prior(ds.displacements[sel], sites[sel], surf, n_components=2, **kw)
+        np.testing.assert_allclose(comp.pca.explained_variance, ref.pca.explained_variance, rtol=1e-3)
+        assert mixture.choose(cond[np.nonzero(sel)[0][0]])[0] == j
+    # 5 components: each cluster's prior spans its side's 4 shapes, the kind's single one not all 8
+    mixed, single = built.by_kind_mixture["palm_cheek"][0], built.chart_curve[0]  # one kind: the pooled chart prior is the kind's
+    assert mixed["components"] == single["components"] == 5
+    # the error beyond the chart's own round trip (which the wide dents, cut at 4 cm, set at ~14 %;
+    # measured: mixture 2 %, single prior 10 %)
+    beyond = [np.sqrt(max(r["relative"] ** 2 - r["chart_only"] ** 2, 0.0)) for r in (mixed, single)]
+    assert beyond[0] < 0.4 * beyond[1], (mixed, single)
+    mixture.save(tmp_path / "m.npz")
+    back = ChartMixture.load(tmp_path / "m.npz")
+    np.testing.assert_array_equal(back.centroids, mixture.centroids)
+    np.testing.assert_array_equal(back.components[1].basis, mixture.components[1].basis)
+    assert back.kind == "palm_cheek"
+    np.savez(tmp_path / "bad.npz", kind=np.str_("chart"))
+    with pytest.raises(UserError, match="not a chart-prior mixture"):
+        ChartMixture.load(tmp_path / "bad.npz")

@@ -271,12 +271,12 @@ def _prior_note(rows: list[dict]) -> str:
 def run_fit_ablation(sequence_path, out, *, preset: str = "tiny", iterations: int | None = None, device: str = "cpu",
                      tracked=None, gt_params: bool = False, export_resolution: int | None = None, variants=None,
                      track_iterations: int | None = None, prior_kind: str | None = None, prior_path=None,
-                     prior_contact_kind: str | None = None, seeds=None, simulate: bool = True, depth: str = "none",
-                     geometry: str | None = None) -> dict:
+                     prior_contact_kind: str | None = None, prior_mixture: bool | None = None, seeds=None, simulate: bool = True,
+                     depth: str = "none", geometry: str | None = None) -> dict:
     """Fit, export and evaluate every variant of ``ABLATIONS`` on one sequence (same parameters:
     ``tracked``, else the tracker is run once into OUT/track unless ``gt_params``).
-    ``prior_kind`` / ``prior_path`` / ``prior_contact_kind``: the FitConfig prior of every variant
-    that uses one (None: the FitConfig defaults). ``seeds``: fit each variant once per seed
+    ``prior_kind`` / ``prior_path`` / ``prior_contact_kind`` / ``prior_mixture``: the FitConfig
+    prior of every variant that uses one (None: the FitConfig defaults). ``seeds``: fit each variant once per seed
     (FitConfig.seed; default [0]) into OUT/<variant> (one seed) or OUT/<variant>_seed<S>; a row
     then holds the mean of its seeds' metrics, their standard deviation (``spread``) and each
     seed's (``per_seed``). ``simulate``: the evaluation's PBD re-simulation (B_N vs PBD).
@@ -320,6 +320,8 @@ def run_fit_ablation(sequence_path, out, *, preset: str = "tiny", iterations: in
             overrides["prior_path"] = str(pathlib.Path(prior_path).resolve())
         if prior_contact_kind is not None:
             overrides["prior_contact_kind"] = prior_contact_kind
+        if prior_mixture is not None:
+            overrides["prior_mixture"] = bool(prior_mixture)
         if iterations is not None:
             overrides["iterations"] = int(iterations)
         t0 = time.perf_counter()

@@ -57,6 +57,11 @@ class FitConfig:
     # pooled prior's leading components are the wide fields of palms and jaw slides (most of the
     # variance), which cannot form a fingertip dent (a 4-component fit made it 20 mm wide vs 4 mm)
     prior_contact_kind: str = "auto"
+    # "chart", with a kind's prior chosen: where a mixture of that kind lies beside it
+    # (FILE_<kind>_mixture.npz, prior-build --kind-mixtures), the cluster nearest the tracked
+    # contact's vertex and depth supervises instead (prior.mixture.ChartMixture.choose). Why: one
+    # basis per kind does not span kinds whose dents change with where and how deep they press
+    prior_mixture: bool = True
     # frames whose tracked hand stays farther than this [m] outside the head model get no contact
     # deformation (ContactDeformer.frame_gate; None: every frame may deform). Why: without it a
     # hovering frame carried the pressing frames' dent (6-14 mm deep on the demo; docs/fit.md)

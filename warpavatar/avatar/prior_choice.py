@@ -67,6 +67,29 @@ def _chart_prior_of_kind(path: pathlib.Path, choice: str, head, data: "FrameData
     return companion, info
 
 
+def _mixture_component(chart, path: pathlib.Path, kind_info: dict, head, centre, enabled: bool):
+    """(chart prior, info) of a fit: the component of the kind's mixture (``<path stem>_mixture.npz``
+    beside the kind's chart prior ``path``) nearest the tracked contact's condition (its vertex's
+    rest position on the template, its depth), or ``chart`` itself (info None) without a kind,
+    a contact or a mixture, or when ``enabled`` is False."""
+    from ..prior.mixture import ChartMixture, contact_conditions
+
+    kind = kind_info.get("contact_kind_used")
+    if not enabled or centre is None or kind in (None, "pooled"):
+        return chart, None
+    mixture_path = path.with_name(f"{path.stem}_mixture.npz")
+    if not mixture_path.exists():
+        return chart, None
+    try:
+        mixture = ChartMixture.load(mixture_path)
+    except (ValueError, KeyError) as exc:
+        raise UserError(f"{mixture_path}: not a chart-prior mixture ({exc})") from None
+    condition = contact_conditions(head.v_template.detach().cpu().numpy(), [centre["vertex"]], [centre["depth_m"]])[0]
+    j, distance = mixture.choose(condition)
+    return mixture.components[j], {"source": str(mixture_path), "component": j, "components": len(mixture.components),
+                                   "distance": distance, "condition": [float(x) for x in condition]}
+
+
 def fit_prior(config: FitConfig, head, data: "FrameData | None"):
     """(prior or None, info dict) of a fit, per ``config.prior_kind`` (docs/fit_prior.md):
 
@@ -82,7 +105,9 @@ def fit_prior(config: FitConfig, head, data: "FrameData | None"):
     info (fit_config.json "prior"): kind (asked), used ("chart" / "localized" / "global": what
     supervises N), source (file), components, and per kind: localized, radius_m, vertex_count
     (localised); centre_vertex, centre_frame, depth_mm, chart_vertex_count, contact_kind (asked),
-    contact_kind_used (the companion's kind, or "pooled"), contact_kind_evidence (chart); fallback
+    contact_kind_used (the companion's kind, or "pooled"), contact_kind_evidence, mixture (None, or
+    the component chosen of the kind's mixture: source, component, components, distance in the
+    mixture's scaled condition space, condition: contact position m and depth m) (chart); fallback
     (a reason, or None)."""
     if not config.use_prior:
         return None, {"kind": None, "used": None, "localized": False, "radius_m": None, "vertex_count": None, "components": None}
@@ -99,9 +124,10 @@ def fit_prior(config: FitConfig, head, data: "FrameData | None"):
             chart = ChartPrior.load(path)
         except (ValueError, KeyError) as exc:
             raise UserError(f"{path}: not a chart prior ({exc})") from None
+        chart, mixture_info = _mixture_component(chart, path, kind_info, head, centre, config.prior_mixture)
         info = {"kind": "chart", "used": "chart", "source": str(path), "components": None, "centre_vertex": None,
                 "centre_frame": None, "depth_mm": None, "chart_vertex_count": None, "chart_radius_m": chart.radius,
-                "fallback": None, **kind_info}
+                "fallback": None, **kind_info, "mixture": mixture_info}
         if centre is None:
             shipped = _prior_file("global", None)
             prior = _load_pca_prior(shipped)

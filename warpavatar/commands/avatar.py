@@ -129,6 +129,9 @@ def _prior_args(p) -> None:
     p.add_argument("--prior-contact-kind", default=None, choices=["auto", "pooled", *SCENARIO_KINDS],
                    help="chart prior: the events it is built from: auto (default: the kind the tracked contact resembles, "
                         "from PRIOR_<kind>.npz beside the chart file), pooled (all kinds: the chart file itself) or one kind")
+    p.add_argument("--no-prior-mixture", action="store_true",
+                   help="chart prior: place the kind's single prior even where its mixture PRIOR_<kind>_mixture.npz lies beside it "
+                        "(default: the mixture's cluster nearest the tracked contact)")
 
 
 def _check_positive(value, name):
@@ -155,6 +158,8 @@ def _cmd_fit(args: argparse.Namespace) -> None:
         overrides["prior_path"] = str(pathlib.Path(args.prior_path).resolve())
     if args.prior_contact_kind is not None:
         overrides["prior_contact_kind"] = args.prior_contact_kind
+    if args.no_prior_mixture:
+        overrides["prior_mixture"] = False
     if args.no_contact_gate:
         overrides["contact_gate"] = None
     overrides["depth"] = args.depth
@@ -280,7 +285,7 @@ def _cmd_ablation(args: argparse.Namespace) -> None:
     r = run_fit_ablation(args.sequence, args.out, preset=args.preset, iterations=args.iterations, device=args.device, tracked=args.tracked,
                          gt_params=args.gt_params, export_resolution=args.export_resolution, variants=args.variants,
                          prior_kind=args.prior_kind, prior_path=args.prior_path, prior_contact_kind=args.prior_contact_kind,
-                         seeds=args.seeds, simulate=not args.no_sim, depth=args.depth, geometry=args.geometry)
+                         prior_mixture=False if args.no_prior_mixture else None, seeds=args.seeds, simulate=not args.no_sim, depth=args.depth, geometry=args.geometry)
     from ..pipeline import _prior_note
 
     print(f"preset {r['preset']}, {r['iterations']} iterations, parameters {r['params']}, {r['seconds']:.0f} s, "

@@ -41,6 +41,9 @@ def _chart_and_holdout_options(p) -> None:
     p.add_argument("--holdout", type=finite_float, default=0.2, help="fraction of events held out for the reconstruction report (default 0.2)")
     p.add_argument("--kind-components", type=int, default=20,
                    help="components of each per-kind chart prior OUT_chart_<kind>.npz (default 20; the full avatar uses 20)")
+    p.add_argument("--kind-mixtures", type=int, default=0,
+                   help="also split each kind's events into M clusters by contact position and depth and write a chart prior per "
+                        "cluster, OUT_chart_<kind>_mixture.npz, which a fit places by its tracked contact (default 0: none)")
 
 
 def _check_prior_options(args) -> None:
@@ -52,6 +55,8 @@ def _check_prior_options(args) -> None:
         raise UserError(f"--chart-radius, --chart-resolution: expected > 0 and >= 2, got {args.chart_radius}, {args.chart_resolution}")
     if args.kind_components < 1:
         raise UserError(f"--kind-components: expected >= 1, got {args.kind_components}")
+    if args.kind_mixtures < 0 or args.kind_mixtures == 1:
+        raise UserError(f"--kind-mixtures: expected 0 (none) or >= 2 clusters, got {args.kind_mixtures}")
     if not 0.0 <= args.holdout < 1.0:
         raise UserError(f"--holdout: expected a fraction in [0, 1), got {args.holdout}")
 
@@ -156,7 +161,7 @@ def _write_priors(ds, head, stem, pca_out, args, *, header: list, seed: int | No
     surface = ChartSurface(head.v_template.numpy(), head.faces.numpy())
     built = build_dataset_priors(ds, surface, components=args.components, kind_components=args.kind_components,
                                  radius=args.chart_radius, resolution=args.chart_resolution, holdout=args.holdout, seed=seed,
-                                 source=source)
+                                 source=source, kind_mixtures=args.kind_mixtures)
     prior = built.pca
     prior.save(pca_out)
     chart_out = pathlib.Path(f"{stem}_chart.npz")
@@ -168,6 +173,10 @@ def _write_priors(ds, head, stem, pca_out, args, *, header: list, seed: int | No
         kind_out = pathlib.Path(f"{stem}_chart_{kind}.npz")
         kind_prior.save(kind_out)
         kind_outs.append(kind_out)
+    for kind, mixture in built.kind_mixtures.items():
+        mixture_out = pathlib.Path(f"{stem}_chart_{kind}_mixture.npz")
+        mixture.save(mixture_out)
+        kind_outs.append(mixture_out)
     curve, site_curve, chart_curve, by_kind = built.curve, built.site_curve, built.chart_curve, built.by_kind
     n_test, sites, ks = int(built.test.sum()), built.sites, [r["components"] for r in built.curve]
     ev_png = pathlib.Path(f"{stem}_variance.png")
@@ -209,6 +218,16 @@ def _write_priors(ds, head, stem, pca_out, args, *, header: list, seed: int | No
                 cells = [f"{100 * r['relative']:.1f} %" + (f" ({r['used']})" if r["used"] < k else "")
                          for r in (by_kind["kinds"][n][i] for n in names)]
                 lines.append(f"| {k} | " + " | ".join(cells) + f" | {100 * by_kind['pooled'][i]['relative']:.1f} % |")
+        mix = built.by_kind_mixture
+        if mix and by_kind:
+            names = [n for n in sorted(mix) if n in by_kind["kinds"]]
+            lines += ["", f"The same held-out events of each kind, by its kind's single chart prior and by its mixture of "
+                      f"{args.kind_mixtures} (clusters of the training events by contact position and depth; each held-out event "
+                      "placed in the cluster nearest its own), relative RMS error single / mixture:", "",
+                      "| components | " + " | ".join(names) + " |", "|" + " --- |" * (len(names) + 1)]
+            for i, k in enumerate(ks):
+                cells = [f"{100 * by_kind['kinds'][n][i]['relative']:.1f} % / {100 * mix[n][i]['relative']:.1f} %" for n in names]
+                lines.append(f"| {k} | " + " | ".join(cells) + " |")
     report = pathlib.Path(f"{stem}_report.md")
     with atomic_path(report) as tmp:
         tmp.write_text("\n".join(lines) + "\n")

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..errors import UserError
 from .chart import ChartPrior, ChartSurface, chart_errors
+from .mixture import ChartMixture, cluster_conditions, contact_conditions
 from .pca import IncrementalPca, PcaPrior, event_sites, project_errors, streaming_rank
 
 __all__ = ["PRIOR_CURVE_COMPONENTS", "DatasetPriors", "build_dataset_priors"]
@@ -36,7 +37,10 @@ class DatasetPriors:
     test_rms_mm} (``chart_only`` too for the chart) of the per-vertex PCA, the per-site PCAs and
     the chart prior built from the training events, on the held-out ones ([] when nothing is
     held out); ``by_kind``: {"kinds": {kind: rows}, "pooled": rows, "skipped": [kind]} of a chart
-    prior per kind (None with one kind)."""
+    prior per kind (None with one kind). ``kind_mixtures`` {kind: :class:`ChartMixture` of all
+    its events} and ``by_kind_mixture`` {kind: rows} of the mixtures of the training events on
+    the held-out ones, each event placed in the component nearest its condition (empty without
+    ``kind_mixtures``)."""
 
     pca: PcaPrior
     chart: ChartPrior
@@ -47,6 +51,8 @@ class DatasetPriors:
     site_curve: list
     chart_curve: list
     by_kind: dict | None
+    kind_mixtures: dict
+    by_kind_mixture: dict
 
 
 class _Errors:
@@ -74,13 +80,16 @@ class _Errors:
 
 
 def build_dataset_priors(ds, surface: ChartSurface, *, components: int, kind_components: int, radius: float, resolution: int,
-                         holdout: float, seed: int, source: str = "", chunk: int = 256, progress=None) -> DatasetPriors:
+                         holdout: float, seed: int, source: str = "", kind_mixtures: int = 0, chunk: int = 256,
+                         progress=None) -> DatasetPriors:
     """Priors and held-out curves of the dataset ``ds`` (:class:`~warpavatar.prior.dataset.PriorDataset`).
 
     components / kind_components: of the pooled priors / of each kind's chart prior.
     radius [m], resolution: the chart. holdout: share of events held out for the curves, drawn
     with ``numpy.random.default_rng(seed)`` in the dataset's order (none when fewer than 2
     would remain). source: the priors' note (each kind's adds its kind and count).
+    kind_mixtures: M >= 2 also builds a :class:`ChartMixture` of M clusters for each kind with at
+    least 2M events (clusters of fewer than 2 events dropped), and its held-out curve.
     progress(stage, done, total) after each chunk (default: a line on stderr)."""
     N = ds.event_count
     if N < 2:
@@ -118,22 +127,52 @@ def build_dataset_priors(ds, surface: ChartSurface, *, components: int, kind_com
             for k in kind_names:
                 if (train & (kinds == k)).sum() >= 2 and (test & (kinds == k)).any():
                     acc[("train_kind", k)] = IncrementalPca(P, rank=streaming_rank(max(ks)))
+    # the mixtures' clusters, from the events' conditions alone (no displacement needed):
+    # labels[("mix", kind)] over all of the kind's events, [("train_mix", kind)] over its
+    # training share (−1: not in the mixture)
+    labels, clusters = {}, {}
+    if kind_mixtures >= 2:
+        if "depth" not in ds.meta:
+            raise UserError("dataset: no depth per event, which the mixtures' conditions need; regenerate it with sim-prior")
+        cond = contact_conditions(surface.vertices, centres, ds.meta["depth"])
+        for k in kind_names:
+            for key, sel in ((("mix", k), kinds == k), (("train_mix", k), train & (kinds == k))):
+                if key[0] == "train_mix" and not (test & (kinds == k)).any():
+                    continue
+                members = np.nonzero(sel)[0]
+                if len(members) < 2 * kind_mixtures:
+                    continue
+                centroids, scale, lab = cluster_conditions(cond[members], kind_mixtures, seed=seed)
+                labels[key] = np.full(N, -1, dtype=np.int64)
+                labels[key][members] = lab
+                clusters[key] = (centroids, scale)
+                rank = streaming_rank(kind_components if key[0] == "mix" else max(ks))
+                for j in range(kind_mixtures):
+                    if (lab == j).sum() >= 2:
+                        acc[(*key, j)] = IncrementalPca(P, rank=rank)
     order = np.argsort(centres, kind="stable")  # each contact's chart built once per pass
     done = 0
     for idx, d in ds.chunks(order, size=chunk):
         charts = np.stack([surface.chart(int(c), radius, G).encode(e) for c, e in zip(centres[idx], d)]).reshape(len(idx), P, 3)
         acc["pca"].update(d)
         acc["chart"].update(charts)
-        for key, sel in _routes(acc, idx, kinds, sites, train):
-            acc[key].update((charts if key[0] in ("kind", "train_kind") or key == "train_chart" else d)[sel])
+        for key, sel in _routes(acc, idx, kinds, sites, train, labels):
+            acc[key].update((d if key == "train_pca" or key[0] == "site" else charts)[sel])
         done += len(idx)
         progress("priors", done, N)
     pca = acc["pca"].prior(components, source=source)
     chart = ChartPrior(acc["chart"].prior(components, source=source), float(radius), G)
     kind_charts = {k: ChartPrior(acc[("kind", k)].prior(kind_components, source=f"{source} (kind {k}: {int((kinds == k).sum())} events)"),
                                  float(radius), G) for k in kind_names if ("kind", k) in acc}
+    mixtures = {}
+    for (tag, k), (centroids, scale) in clusters.items():
+        kept = [j for j in range(kind_mixtures) if (tag, k, j) in acc]
+        if tag == "mix" and kept:
+            comps = [ChartPrior(acc[("mix", k, j)].prior(kind_components, source=f"{source} (kind {k}, cluster {j}: "
+                                                          f"{int((labels[('mix', k)] == j).sum())} events)"), float(radius), G) for j in kept]
+            mixtures[k] = ChartMixture(comps, centroids[kept], scale, k)
     if not test.any():
-        return DatasetPriors(pca, chart, kind_charts, test, sites, [], [], [], None)
+        return DatasetPriors(pca, chart, kind_charts, test, sites, [], [], [], None, mixtures, {})
 
     # pass 2: the held-out events against the training priors
     kk = lambda prior: [min(k, prior.n_components) for k in ks]  # noqa: E731
@@ -147,6 +186,15 @@ def build_dataset_priors(ds, surface: ChartSurface, *, components: int, kind_com
     per_kind = {k: _Errors(ks) for k in kind_priors}
     for k, e in per_kind.items():
         e.used[:] = kk(kind_priors[k].pca)
+    train_mixtures = {}  # kind: (ChartMixture of the training share, its _Errors)
+    for (tag, k), (centroids, scale) in clusters.items():
+        kept = [j for j in range(kind_mixtures) if (tag, k, j) in acc]
+        if tag == "train_mix" and kept:
+            comps = [ChartPrior(acc[("train_mix", k, j)].prior(max(ks)), float(radius), G) for j in kept]
+            errors = _Errors(ks)
+            errors.used[:] = np.min([kk(c.pca) for c in comps], axis=0)
+            train_mixtures[k] = (ChartMixture(comps, centroids[kept], scale, k), errors)
+    test_cond = contact_conditions(surface.vertices, centres, ds.meta["depth"]) if train_mixtures else None
     test_order = order[test[order]]
     done = 0
     for idx, d in ds.chunks(test_order, size=chunk):
@@ -174,12 +222,18 @@ def build_dataset_priors(ds, surface: ChartSurface, *, components: int, kind_com
             charted.ref2 += float((e**2).sum())
             charted.vectors += V
             k = kinds[i]
+            targets = []
             if k in per_kind:
-                err2, trip2 = chart_errors(kind_priors[k], ch, e, per_kind[k].used)
-                per_kind[k].err2 += err2
-                per_kind[k].trip2 += trip2
-                per_kind[k].ref2 += float((e**2).sum())
-                per_kind[k].vectors += V
+                targets.append((kind_priors[k], per_kind[k]))
+            if k in train_mixtures:
+                mixture, errors = train_mixtures[k]
+                targets.append((mixture.components[mixture.choose(test_cond[i])[0]], errors))
+            for prior, errors in targets:
+                err2, trip2 = chart_errors(prior, ch, e, errors.used)
+                errors.err2 += err2
+                errors.trip2 += trip2
+                errors.ref2 += float((e**2).sum())
+                errors.vectors += V
         done += len(idx)
         progress("held-out", done, len(test_order))
     by_kind = None
@@ -193,12 +247,14 @@ def build_dataset_priors(ds, surface: ChartSurface, *, components: int, kind_com
             pooled.append({"components": int(k), "relative": float(np.sqrt(err / ref)) if ref > 0 else 0.0,
                            "rms_mm": 1000.0 * float(np.sqrt(err / (n * V))) if n else 0.0})
         by_kind = {"kinds": rows, "pooled": pooled if rows else [], "skipped": [k for k in kind_names if k not in per_kind]}
-    return DatasetPriors(pca, chart, kind_charts, test, sites, flat.rows(ks), per_site.rows(ks), charted.rows(ks, chart=True), by_kind)
+    by_kind_mixture = {k: errors.rows(ks, chart=True) for k, (_, errors) in sorted(train_mixtures.items())}
+    return DatasetPriors(pca, chart, kind_charts, test, sites, flat.rows(ks), per_site.rows(ks), charted.rows(ks, chart=True), by_kind,
+                         mixtures, by_kind_mixture)
 
 
-def _routes(acc, idx, kinds, sites, train):
+def _routes(acc, idx, kinds, sites, train, labels):
     """(accumulator key, bool [B] of the chunk's events it takes) for every accumulator but the
-    pooled two."""
+    pooled two; ``labels`` the mixtures' cluster labels (see build_dataset_priors)."""
     k, s, t = kinds[idx], sites[idx], train[idx]
     for key in acc:
         if key in ("pca", "chart"):
@@ -209,6 +265,8 @@ def _routes(acc, idx, kinds, sites, train):
             sel = k == key[1]
         elif key[0] == "train_kind":
             sel = t & (k == key[1])
+        elif key[0] in ("mix", "train_mix"):
+            sel = labels[key[:2]][idx] == key[2]
         else:  # ("site", s)
             sel = t & (s == key[1])
         if sel.any():
