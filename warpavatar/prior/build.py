@@ -4,7 +4,8 @@
 A dataset of 20,000 events is 2.1 GB dense and the chart of a contact vertex takes ~0.1 s to
 build, so the build reads the events a chunk at a time in contact-vertex order and charts each
 event once per pass: the first pass feeds every PCA (all events, per kind, the training share,
-per site), the second projects the held-out events onto the training priors. The in-memory
+per site, each kind's training share, each mixture cluster), the second projects the held-out
+events onto the training priors. The in-memory
 functions of :mod:`warpavatar.prior.pca` and :mod:`warpavatar.prior.chart`
 (``reconstruction_curve`` and its kin) give the same curves for arrays; tests compare the two."""
 
@@ -59,12 +60,11 @@ class _Errors:
     """Squared errors of held-out events with the leading k components, per k."""
 
     def __init__(self, ks):
-        self.ks = list(ks)
-        self.err2 = np.zeros(len(self.ks))
+        self.err2 = np.zeros(len(ks))
         self.ref2 = 0.0
         self.trip2 = 0.0
         self.vectors = 0
-        self.used = np.zeros(len(self.ks), dtype=np.int64)
+        self.used = np.zeros(len(ks), dtype=np.int64)
 
     def rows(self, components, *, chart: bool = False) -> list[dict]:
         n, ref2 = self.vectors, self.ref2
