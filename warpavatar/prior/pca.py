@@ -209,7 +209,7 @@ class IncrementalPca:
     directions. ``rank``: directions kept between chunks (None: all, and the result is the exact
     PCA; a bound keeps memory at (rank + chunk) × 3P, exact while no more samples than that have
     been seen, and otherwise truncates the spectrum's tail, which moves the leading directions
-    little: tests/test_prior.py measures it). The mean and the total variance are always exact."""
+    little: tests/test_prior_dataset.py measures it). The mean and the total variance are always exact."""
 
     def __init__(self, point_count: int, *, rank: int | None = None):
         if rank is not None and rank < 1:
