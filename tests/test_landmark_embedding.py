@@ -116,16 +116,16 @@ def test_embedding_files_round_trip_and_bad_ones_are_refused(tmp_path):
 
 def test_tracking_fits_a_preprocessed_sequence_with_the_detector_embedding():
     from warpavatar.data.sequence import Sequence
-    from warpavatar.tracking.outputs import _models
+    from warpavatar.tracking.outputs import models_for_sequence
 
     def sequence(**meta):
         return Sequence(images=np.zeros((1, 8, 8, 3), np.uint8), face_masks=np.zeros((1, 8, 8), bool), cameras=[_camera()],
                         frame_names=["0"], meta=meta)
 
     default = build_procedural_head()
-    assert not torch.equal(_models(sequence(landmarks={"face": MEDIAPIPE_LAYOUT}), "cpu")[0].landmark_faces, default.landmark_faces)
-    assert torch.equal(_models(sequence(landmarks={"face": "ibug68"}), "cpu")[0].landmark_faces, default.landmark_faces)
-    assert torch.equal(_models(sequence(), "cpu")[0].landmark_faces, default.landmark_faces)
+    assert not torch.equal(models_for_sequence(sequence(landmarks={"face": MEDIAPIPE_LAYOUT}), "cpu")[0].landmark_faces, default.landmark_faces)
+    assert torch.equal(models_for_sequence(sequence(landmarks={"face": "ibug68"}), "cpu")[0].landmark_faces, default.landmark_faces)
+    assert torch.equal(models_for_sequence(sequence(), "cpu")[0].landmark_faces, default.landmark_faces)
 
 
 def test_calibration_command_writes_an_embedding_and_a_report(tmp_path):
