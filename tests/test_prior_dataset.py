@@ -93,6 +93,7 @@ def test_dataset_files_of_older_and_broken_layouts(tmp_path, sphere):
         ("ids.npz", dict(vertex_ids=ds.vertex_ids + len(v)), "inconsistent sparse events"),
         ("format.npz", dict(format=np.str_("dense/9")), "dataset format 'dense/9'"),
         ("meta.npz", dict(depth=np.zeros(3, np.float32)), "per-event fields depth"),
+        ("nan.npz", dict(values_mm=np.full_like(ds.values_mm, np.nan)), "values_mm holds NaN"),
     ]:
         np.savez(tmp_path / name, **dict(fields, **change))
         with pytest.raises(UserError, match=message):
@@ -325,3 +326,6 @@ def test_kind_mixtures_split_a_kind_by_where_it_presses(tmp_path, sphere):
     np.savez(tmp_path / "bad.npz", kind=np.str_("chart"))
     with pytest.raises(UserError, match="not a chart-prior mixture"):
         ChartMixture.load(tmp_path / "bad.npz")
+    ChartMixture(mixture.components, mixture.centroids, np.zeros_like(mixture.scale), "palm_cheek").save(tmp_path / "zero.npz")
+    with pytest.raises(UserError, match="scale > 0"):
+        ChartMixture.load(tmp_path / "zero.npz")

@@ -194,7 +194,6 @@ def build_dataset_priors(ds, surface: ChartSurface, *, components: int, kind_com
             errors = _Errors(ks)
             errors.used[:] = np.min([kk(c.pca) for c in comps], axis=0)
             train_mixtures[k] = (ChartMixture(comps, centroids[kept], scale, k), errors)
-    test_cond = contact_conditions(surface.vertices, centres, ds.meta["depth"]) if train_mixtures else None
     test_order = order[test[order]]
     done = 0
     for idx, d in ds.chunks(test_order, size=chunk):
@@ -227,7 +226,7 @@ def build_dataset_priors(ds, surface: ChartSurface, *, components: int, kind_com
                 targets.append((kind_priors[k], per_kind[k]))
             if k in train_mixtures:
                 mixture, errors = train_mixtures[k]
-                targets.append((mixture.components[mixture.choose(test_cond[i])[0]], errors))
+                targets.append((mixture.components[mixture.choose(cond[i])[0]], errors))
             for prior, errors in targets:
                 err2, trip2 = chart_errors(prior, ch, e, errors.used)
                 errors.err2 += err2

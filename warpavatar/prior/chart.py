@@ -463,16 +463,32 @@ class ChartPrior:
         """.npz: the PCA's fields (:meth:`~warpavatar.prior.pca.PcaPrior.npz_fields`) with mean
         [G, G, 3] and basis [K, G, G, 3], radius and resolution (scalars), kind = "chart",
         parametrisation = "dem" (how the charts were built: :data:`PARAMETRISATION`)."""
-        fields = dict(self.pca.npz_fields(), mean=self.mean.astype(np.float32), basis=self.basis.astype(np.float32))
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
                 np.savez(fh, kind=np.str_("chart"), parametrisation=np.str_(PARAMETRISATION), radius=np.float64(self.radius),
-                         resolution=np.int64(self.resolution), **fields)
+                         resolution=np.int64(self.resolution), **self.npz_fields())
+
+    def npz_fields(self) -> dict:
+        """The PCA's fields (:meth:`~warpavatar.prior.pca.PcaPrior.npz_fields`) with mean
+        [G, G, 3] and basis [K, G, G, 3] float32: what :meth:`save` writes beside the chart's
+        scalars, and each component of a :class:`~warpavatar.prior.mixture.ChartMixture`."""
+        return dict(self.pca.npz_fields(), mean=self.mean.astype(np.float32), basis=self.basis.astype(np.float32))
+
+    @classmethod
+    def from_npz(cls, z, radius: float, resolution: int, where: str) -> "ChartPrior":
+        """The chart prior of fields ``z`` written from :meth:`npz_fields` (an opened .npz or a
+        view of one), with the chart's ``radius`` and ``resolution``; ``where`` names them in
+        the one-line error of a wrong-shaped mean or basis."""
+        from .pca import PcaPrior
+
+        G = int(resolution)
+        mean, basis = z["mean"], z["basis"]
+        if mean.shape != (G, G, 3) or basis.ndim != 4 or basis.shape[1:] != mean.shape:
+            raise UserError(f"{where}: expected mean [{G}, {G}, 3] and basis [K, {G}, {G}, 3], got {list(mean.shape)} and {list(basis.shape)}")
+        return cls(PcaPrior.from_npz(z, mean.reshape(G * G, 3), basis.reshape(len(basis), G * G, 3)), float(radius), G)
 
     @classmethod
     def load(cls, path) -> "ChartPrior":
-        from .pca import PcaPrior
-
         path = pathlib.Path(path)
         if not path.exists():
             raise FileNotFoundError(f"{path}: no such file")
@@ -484,12 +500,7 @@ class ChartPrior:
                 made = "ray-cast height-field charts (no parametrisation tag)" if tag is None else f"{tag!r} charts"
                 raise UserError(f"{path}: chart prior made of {made}; this version decodes {PARAMETRISATION!r} "
                                 f"(discrete exponential map) charts: rebuild it with `warpavatar prior-build`")
-            mean, basis = z["mean"], z["basis"]
-            G = int(z["resolution"])
-            if mean.shape != (G, G, 3) or basis.ndim != 4 or basis.shape[1:] != mean.shape:
-                raise UserError(f"{path}: expected mean [{G}, {G}, 3] and basis [K, {G}, {G}, 3], got {list(mean.shape)} and {list(basis.shape)}")
-            pca = PcaPrior.from_npz(z, mean.reshape(G * G, 3), basis.reshape(len(basis), G * G, 3))
-            return cls(pca, float(z["radius"]), G)
+            return cls.from_npz(z, float(z["radius"]), int(z["resolution"]), str(path))
 
 
 def _centred_chunks(events, centres, surface: ChartSurface, size: int = 256):

@@ -278,7 +278,8 @@ class PriorDataset:
         """Yield (event indices [B], dense displacements [B, V, 3] float32 m) over ``indices``
         (default all events, in order), at most ``size`` events at a time."""
         idx = np.arange(self.event_count) if indices is None else np.asarray(indices, dtype=np.int64).reshape(-1)
-        for s in range(0, len(idx), max(int(size), 1)):
+        size = max(int(size), 1)
+        for s in range(0, len(idx), size):
             yield idx[s : s + size], self.event_displacements(idx[s : s + size])
 
     def subset(self, indices) -> "PriorDataset":
@@ -321,6 +322,8 @@ def load_dataset(path) -> PriorDataset:
             d = z["displacements"]
             if d.ndim != 3 or d.shape[2] != 3:
                 raise UserError(f"{path}: displacements: expected shape [N, V, 3], got {list(d.shape)}")
+            if not np.isfinite(d).all():
+                raise UserError(f"{path}: displacements holds NaN or infinite values")
             ds = PriorDataset.from_dense(d, meta, config)
         elif "format" in files:
             if str(z["format"]) != DATASET_FORMAT:
@@ -334,6 +337,8 @@ def load_dataset(path) -> PriorDataset:
                     or values.shape != (M, 3) or (M and (ids.min() < 0 or ids.max() >= V))):
                 raise UserError(f"{path}: inconsistent sparse events: offsets [N + 1] rising from 0 to {M} (the vertex_ids "
                                 f"count), values_mm [{M}, 3] and vertex ids in [0, {V}) expected")
+            if not np.isfinite(values).all():
+                raise UserError(f"{path}: values_mm holds NaN or infinite displacements")
             ds = PriorDataset(V, offsets.astype(np.int64), ids.astype(np.int32), values.astype(np.float16), meta, config)
         else:
             raise UserError(f"{path}: not a prior dataset (no 'format' or 'displacements' field)")

@@ -93,8 +93,7 @@ class ChartMixture:
         for j, comp in enumerate(self.components):
             if comp.radius != first.radius or comp.resolution != first.resolution:
                 raise ValueError("components: expected one chart radius and resolution")
-            for name, value in dict(comp.pca.npz_fields(), mean=comp.mean.astype(np.float32), basis=comp.basis.astype(np.float32)).items():
-                fields[f"c{j}_{name}"] = value
+            fields.update({f"c{j}_{name}": value for name, value in comp.npz_fields().items()})
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
                 np.savez(fh, kind=np.str_("chart_mixture"), parametrisation=np.str_(PARAMETRISATION), radius=np.float64(first.radius),
@@ -104,8 +103,6 @@ class ChartMixture:
 
     @classmethod
     def load(cls, path) -> "ChartMixture":
-        from .pca import PcaPrior
-
         path = pathlib.Path(path)
         if not path.exists():
             raise FileNotFoundError(f"{path}: no such file")
@@ -118,15 +115,9 @@ class ChartMixture:
             centroids, scale = z["centroids"], z["scale"]
             if M < 1 or centroids.shape[0] != M or centroids.ndim != 2 or scale.shape != (centroids.shape[1],):
                 raise UserError(f"{path}: expected centroids [{M}, C] and scale [C], got {list(centroids.shape)} and {list(scale.shape)}")
-            components = []
-            for j in range(M):
-                view = _Prefixed(z, f"c{j}_")
-                mean, basis = view["mean"], view["basis"]
-                if mean.shape != (G, G, 3) or basis.ndim != 4 or basis.shape[1:] != mean.shape:
-                    raise UserError(f"{path}: component {j}: expected mean [{G}, {G}, 3] and basis [K, {G}, {G}, 3], "
-                                    f"got {list(mean.shape)} and {list(basis.shape)}")
-                pca = PcaPrior.from_npz(view, mean.reshape(G * G, 3), basis.reshape(len(basis), G * G, 3))
-                components.append(ChartPrior(pca, float(z["radius"]), G))
+            if not (np.isfinite(centroids).all() and np.isfinite(scale).all() and (scale > 0).all()):
+                raise UserError(f"{path}: centroids and scale: expected finite values, scale > 0")
+            components = [ChartPrior.from_npz(_Prefixed(z, f"c{j}_"), float(z["radius"]), G, f"{path}: component {j}") for j in range(M)]
             return cls(components, centroids, scale, str(z["contact_kind"]))
 
 
