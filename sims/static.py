@@ -89,7 +89,8 @@ class SolverStatic:
             margin [m] (:func:`~warpavatar.kernels.fem.contact_penalty`).
         query_distance: colliders farther than this from a particle are ignored [m]; must exceed
             the deepest a particle can be inside a collider at the start of a solve.
-        winding_number: inside test by winding number (open hand meshes).
+        winding_number: inside test by winding number (open hand meshes, and any collider whose
+            far points the angle-weighted normal may misclassify: a posed hand, :func:`simulate_press`).
         gravity: [m/s²] (default zero: the head carries the tissue's weight).
         min_det: line-search floor on every tet's volume ratio J = det F.
         check_every: conjugate-gradient iterations between convergence checks (host syncs).

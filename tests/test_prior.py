@@ -250,6 +250,10 @@ def test_resume_and_heldout(tmp_path, coarse_sphere, hand):
     ckpt = tmp_path / "run.partial.npz"
     part = generate_prior_dataset(coarse_sphere, hand, checkpoint=ckpt, max_batches=1, **kw)
     assert not part.config["complete"] and part.event_count == 4 and ckpt.exists()
+    # a time limit already passed still simulates one batch: the same as max_batches=1
+    timed = generate_prior_dataset(coarse_sphere, hand, checkpoint=tmp_path / "timed.partial.npz", time_limit=1e-9, **kw)
+    assert not timed.config["complete"]
+    np.testing.assert_array_equal(timed.displacements, part.displacements)
     resumed = generate_prior_dataset(coarse_sphere, hand, checkpoint=ckpt, **kw)
     assert resumed.config["complete"] and resumed.event_count == 8
     full = generate_prior_dataset(coarse_sphere, hand, **kw)

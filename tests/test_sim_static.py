@@ -385,3 +385,37 @@ def test_hand_sample_friction_drags_the_skin_and_its_gradient_is_exact():
     v = np.random.default_rng(6).normal(size=full.shape) * free[:, None]
     fd, analytic = _directional_fd(solver, full, v, 2e-7, control)
     assert fd == pytest.approx(analytic, rel=5e-3)
+
+
+def test_contact_sign_of_a_posed_hand_agrees_with_trimesh_to_the_query_distance():
+    """The static press classifies points against the hand by winding number (simulate_press's
+    default for solver="static"): over points up to the 2 cm query distance around a palm posed
+    by a prior event, the penalty acts exactly on those trimesh calls inside, among them the skin
+    point that Warp's angle-weighted-normal sign called 17 mm inside (its press stalled)."""
+    import pathlib
+
+    import trimesh
+
+    from warpavatar.kernels import fem
+    from warpavatar.sims.tissue import HandCollider
+
+    data = np.load(pathlib.Path(__file__).parent / "data" / "palm_press_hand.npz")
+    hand = HandCollider(data["vertices"], data["faces"], winding_number=True)
+    mesh = trimesh.Trimesh(data["vertices"].astype(np.float64), data["faces"], process=False)
+    rng = np.random.default_rng(0)
+    lo, hi = mesh.bounds[0] - 0.02, mesh.bounds[1] + 0.02
+    points = np.concatenate([data["misread_point"][None], rng.uniform(lo, hi, size=(4000, 3))]).astype(np.float32)
+    distance = np.abs(trimesh.proximity.signed_distance(mesh, points))
+    points = points[(distance > 1e-4) & (distance < 0.019)]  # clear of the surface, inside the query distance
+    inside = mesh.contains(points)
+    n = len(points)
+    ones = wp.array(np.ones(n, np.float32), dtype=float)
+    outputs = [wp.zeros(n, dtype=wp.float64), wp.zeros(n, dtype=wp.vec3), wp.zeros(n, dtype=wp.mat33), wp.zeros(n, dtype=float)]
+    wp.launch(fem.contact_penalty, n,
+              [wp.array(points, dtype=wp.vec3), ones, ones, wp.array(np.ones(n, np.int32), dtype=wp.int32),
+               wp.zeros(n, dtype=wp.int32), wp.array(np.array([[hand.id]], dtype=np.uint64), dtype=wp.uint64, ndim=2),
+               ones, 0.0, 1.0e-6, 0.02, 1, wp.vec3(0.0, 0.0, 0.0)], outputs)
+    pushed = outputs[3].numpy() < 0
+    assert inside.sum() > 50 and (~inside).sum() > 500 and not inside[0]
+    assert not pushed[0]
+    np.testing.assert_array_equal(pushed, inside)

@@ -17,6 +17,15 @@ def register(subparsers) -> None:
     p.add_argument("--batch", type=int, default=8, help="events simulated together in one batched model (default 8)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="Warp device for the simulation")
     p.add_argument("--pca-out", default=None, help="PCA .npz (default: OUT_pca.npz beside --out)")
+    p.add_argument("--solver", default="xpbd", choices=["xpbd", "static"],
+                   help="tissue solver: xpbd (fixed sweeps; the shipped priors) or static (elastic equilibrium to --force-tolerance; docs/tissue.md)")
+    p.add_argument("--force-tolerance", type=finite_float, default=1.0e-5,
+                   help="static solver: stop when every free particle's net force is below this [N] (default 1e-5)")
+    p.add_argument("--newton-iterations", type=int, default=200, help="static solver: Newton iterations at most per hand pose (default 200)")
+    p.add_argument("--time-limit", type=finite_float, default=None,
+                   help="start no new batch after this many seconds; the dataset then holds the batches done (the checkpoint resumes the rest)")
+    p.add_argument("--build", action=argparse.BooleanOptionalAction, default=True,
+                   help="build the priors and the report after simulating (default on; --no-build: the dataset only, for prior-build later)")
     _chart_and_holdout_options(p)
     p.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True, help="continue from OUT.partial.npz if present (default on)")
     p.set_defaults(func=_cmd_sim_prior)
@@ -83,6 +92,10 @@ def _cmd_sim_prior(args) -> None:
     if args.batch < 1:
         raise UserError(f"--batch: expected >= 1, got {args.batch}")
     _check_prior_options(args)
+    if not args.force_tolerance > 0 or args.newton_iterations < 1:
+        raise UserError(f"--force-tolerance, --newton-iterations: expected > 0 and >= 1, got {args.force_tolerance}, {args.newton_iterations}")
+    if args.time_limit is not None and not args.time_limit > 0:
+        raise UserError(f"--time-limit: expected > 0 seconds, got {args.time_limit}")
     from ..prior.scenarios import SCENARIO_KINDS
 
     if args.kinds:
@@ -100,19 +113,28 @@ def _cmd_sim_prior(args) -> None:
 
     from ..models.procedural_hand import build_procedural_hand
     from ..models.procedural_head import build_procedural_head
-    from ..prior.dataset import generate_prior_dataset
+    from ..prior.dataset import SimSettings, generate_prior_dataset
 
     head = build_procedural_head()
     hand = build_procedural_hand(side="right")
+    settings = SimSettings(solver=args.solver, force_tolerance=args.force_tolerance, newton_iterations=args.newton_iterations)
     t0 = time.perf_counter()
-    ds = generate_prior_dataset(head, hand, events=args.events, seed=args.seed, kinds=args.kinds, batch=args.batch,
-                                device=args.device, checkpoint=ckpt, progress=_progress_printer())
+    ds = generate_prior_dataset(head, hand, events=args.events, seed=args.seed, kinds=args.kinds, batch=args.batch, settings=settings,
+                                device=args.device, checkpoint=ckpt, progress=_progress_printer(), time_limit=args.time_limit)
     seconds = time.perf_counter() - t0
+    complete = bool(ds.config.get("complete", True))
+    if not complete:
+        import sys
+
+        print(f"sim-prior: --time-limit reached after {ds.event_count} of {args.events} events; {out} holds those, "
+              f"{ckpt} resumes the rest", file=sys.stderr)
     ds.save_dataset(out)
-    written = _write_priors(ds, head, stem, pca_out, args,
-                            header=[f"- events: {ds.event_count} (seed {args.seed}, batch {args.batch}, device {args.device})",
-                                    f"- simulation time this run: {seconds:.0f} s"])
-    if ckpt.exists():
+    written = []
+    if args.build:
+        written = _write_priors(ds, head, stem, pca_out, args,
+                                header=[f"- events: {ds.event_count} (seed {args.seed}, batch {args.batch}, device {args.device}, solver {args.solver})",
+                                        f"- simulation time this run: {seconds:.0f} s"])
+    if complete and ckpt.exists():
         ckpt.unlink()
     for path in [out] + written:
         print(f"wrote {path}")

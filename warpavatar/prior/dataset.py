@@ -433,6 +433,7 @@ def generate_prior_dataset(
     max_batches: int | None = None,
     progress=None,
     max_depth_fraction: float | None = PRESS_DEPTH_FRACTION,
+    time_limit: float | None = None,
 ) -> PriorDataset:
     """Simulate ``events`` random contact events and return their final skin displacements.
 
@@ -456,6 +457,9 @@ def generate_prior_dataset(
             (a palm on the cheek also reaches the nose). None: the scenario library's depths
             alone, as the shipped priors were drawn. A kinematic hand pressed past the tissue
             has no elastic equilibrium: it would pass the bone (docs/tissue.md).
+        time_limit: [s] start no new batch after this long, though at least one per call (like
+            ``max_batches``: the result holds the completed events, ``config["complete"]``
+            False; the checkpoint resumes).
     """
     from .chart import contact_points
     from .scenarios import SCENARIO_KINDS, HeadSurface, scenario_hand_frames_many
@@ -514,10 +518,15 @@ def generate_prior_dataset(
 
     t0 = time.perf_counter()
     new = 0
-    for b, members in enumerate(batches):
+    # batches in a seeded shuffle of their (face-part) order, so that a run stopped early
+    # (max_batches, time_limit) holds events from all over the face, not its first regions
+    for b in np.random.default_rng([int(seed), len(batches)]).permutation(len(batches)):
+        members = batches[b]
         if done[b]:
             continue
         if max_batches is not None and new >= max_batches:
+            break
+        if time_limit is not None and new > 0 and time.perf_counter() - t0 > time_limit:
             break
         # the approach frames are collinear and the hold frames repeat the last one: simulating
         # hover → press (→ slide frames) follows the same path with far fewer settle phases
