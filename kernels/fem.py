@@ -310,9 +310,23 @@ def smooth_penalty(d: float, k: float, smoothing: float):
     return wp.vec3(0.5 * k * d * d + k * smoothing * smoothing / 24.0, k * d, k)
 
 
+@wp.func
+def _from_face(mesh: wp.uint64, face: int, bu: float, bv: float, x: wp.vec3):
+    """x minus the point (bu, bv) of the mesh's face, summed from x − each corner: for a fixed x
+    the result is smooth in (bu, bv) to float32 precision of those small differences, where
+    x − mesh_eval_position would carry the rounding of coordinates ~10 cm large (~4e-9 m, ~1e-4 N
+    at the penalty's stiffness: the residual floor a palm press met)."""
+    m = wp.mesh_get(mesh)
+    a = x - m.points[m.indices[3 * face]]
+    b = x - m.points[m.indices[3 * face + 1]]
+    c = x - m.points[m.indices[3 * face + 2]]
+    return bu * a + bv * b + (1.0 - bu - bv) * c
+
+
 @wp.kernel
 def contact_penalty(
-    q: wp.array(dtype=wp.vec3),
+    rest: wp.array(dtype=wp.vec3),
+    disp: wp.array(dtype=wp.vec3),
     particle_inv_mass: wp.array(dtype=float),
     particle_mass: wp.array(dtype=float),
     particle_collide: wp.array(dtype=wp.int32),
@@ -330,8 +344,9 @@ def contact_penalty(
     hessian: wp.array(dtype=wp.mat33),
     gap: wp.array(dtype=float),
 ):
-    """Per free particle: the penalty energy φ(d) of every collider it is near (d = signed
-    distance − margin, k = ``stiffness[i]`` [N/m], ε = ``smoothing`` [m]), its gradient φ'(d) n
+    """Per free particle at x = ``rest`` + ``disp``: the penalty energy φ(d) of every collider it is
+    near (d = signed distance − margin, the offset to the closest point formed from the rest
+    position and the displacement apart, :func:`_from_face`; k = ``stiffness[i]`` [N/m], ε = ``smoothing`` [m]), its gradient φ'(d) n
     and Gauss-Newton Hessian φ''(d) n nᵀ (n: outward normal at the closest point), plus gravity's
     potential −m g·x; ``gap[i]`` = the most negative d (0 when clear).
 
@@ -340,7 +355,7 @@ def contact_penalty(
     that grows from zero instead of one that switches on, which keeps Newton's active set from
     chattering; a particle pushed with force f still rests at d = −f/k."""
     i = wp.tid()
-    x = q[i]
+    x = rest[i] + disp[i]
     e = float(0.0)
     g = wp.vec3()
     h = wp.mat33()
@@ -359,8 +374,7 @@ def contact_penalty(
                     res = wp.mesh_query_point_sign_winding_number(mesh, x, query_distance)
                 if not res.result:
                     continue
-                p = wp.mesh_eval_position(mesh, res.face, res.u, res.v)
-                delta = x - p
+                delta = _from_face(mesh, res.face, res.u, res.v, rest[i]) + disp[i]
                 dist = wp.length(delta)
                 s = wp.where(res.sign < 0.0, -1.0, 1.0)
                 n = wp.mesh_eval_face_normal(mesh, res.face)
@@ -509,12 +523,14 @@ def friction_potential(y: float, eps: float):
 
 @wp.kernel
 def hand_sample_pair_terms(
-    q: wp.array(dtype=wp.vec3),
+    rest: wp.array(dtype=wp.vec3),
+    disp: wp.array(dtype=wp.vec3),
+    disp_start: wp.array(dtype=wp.vec3),
     pair_particles: wp.array(dtype=wp.vec3i),
     pair_weights: wp.array(dtype=wp.vec3),
     pair_normal: wp.array(dtype=wp.vec3),
     pair_point: wp.array(dtype=wp.vec3),
-    pair_target: wp.array(dtype=wp.vec3),
+    pair_hand_move: wp.array(dtype=wp.vec3),
     pair_normal_force: wp.array(dtype=float),
     stiffness: wp.array(dtype=float),
     margin: float,
@@ -530,16 +546,24 @@ def hand_sample_pair_terms(
 ):
     """Per pair, at the skin point x_b = Σ b_m x_m under the sample: the normal penalty φ(d)
     (stiffness: the b-weighted particle stiffnesses) plus lagged friction μ λ f0(|u_t|), with
-    λ = ``pair_normal_force`` (the normal force at pairing) and u_t = P_t (x_b − target) the slip
-    of the skin point against the hand since the solve began (P_t = I − n nᵀ). Writes the energy,
+    λ = ``pair_normal_force`` (the normal force at pairing) and u_t = P_t (Σ b_m (disp_m −
+    disp_start_m) − ``pair_hand_move``) the slip of the skin point against the hand since the
+    solve began (P_t = I − n nᵀ; disp: displacements from ``rest``, disp_start: those when the
+    solve began, hand_move: the sample's move since). The
+    gap and the slip are formed from displacements, the rest positions' part apart, so they are
+    smooth in u to float32 precision of millimetres instead of that of the coordinates. Writes the energy,
     the gradient G = ∂E/∂x_b, the Hessian K = φ'' n nᵀ + μ λ (f1/y) P_t (the friction part without
     its negative rank-one term, so K stays positive semi-definite), (φ, φ', φ'') and d."""
     p = wp.tid()
     ids = pair_particles[p]
     b = pair_weights[p]
     n = pair_normal[p]
-    x = b[0] * q[ids[0]] + b[1] * q[ids[1]] + b[2] * q[ids[2]]
-    d = wp.dot(n, pair_point[p] - x) - margin
+    du = b[0] * disp[ids[0]] + b[1] * disp[ids[1]] + b[2] * disp[ids[2]]
+    # skin point − sample, the rest part from corner 0 (an affine combination of small vectors:
+    # Σ b X − p would carry the rounding of Σ b ≈ 1 times the coordinates, ~4e-9 m at 5 cm)
+    x0 = rest[ids[0]]
+    rel = ((x0 - pair_point[p]) + b[1] * (rest[ids[1]] - x0) + b[2] * (rest[ids[2]] - x0)) + du
+    d = -wp.dot(n, rel) - margin
     k = b[0] * stiffness[ids[0]] + b[1] * stiffness[ids[1]] + b[2] * stiffness[ids[2]]
     phi = smooth_penalty(d, k, smoothing)
     e = phi[0]
@@ -547,7 +571,7 @@ def hand_sample_pair_terms(
     K = phi[2] * wp.outer(n, n)
     mu_lambda = friction * pair_normal_force[p]
     if mu_lambda > 0.0:
-        slip = x - pair_target[p]
+        slip = (du - (b[0] * disp_start[ids[0]] + b[1] * disp_start[ids[1]] + b[2] * disp_start[ids[2]])) - pair_hand_move[p]
         u = slip - wp.dot(slip, n) * n
         y = wp.length(u)
         f = friction_potential(y, friction_slip)

@@ -166,6 +166,7 @@ class SolverStatic:
         vec = lambda: wp.zeros(N, dtype=wp.vec3, device=dev)  # noqa: E731
         self._grad, self._r, self._z, self._p, self._hp, self._d, self._u0 = (vec() for _ in range(7))
         self._u, self._q = vec(), vec()  # the solve's variable (displacement from rest) and X + u
+        self._u_start = vec()  # u when the solve began (friction's slip is measured from it)
         self._p_grad = vec()
         self._zero_vec = vec()
         self._p_hess = wp.zeros(N, dtype=wp.mat33, device=dev)
@@ -203,7 +204,6 @@ class SolverStatic:
         self._last_point = None  # each sample thread's point at the previous solve's end (the hand's last pose)
         self._pair_face = None  # each sample thread's triangle at the last pairing (-1: none)
         self.pair_hysteresis = float(pair_hysteresis)
-        self._q_start_np = None
         self._skin = None if hand_samples is None or hand_samples.count == 0 else SkinSurface(model, hand_samples, query_distance)
         self._pairs = 0
         self._s_hess = wp.zeros(N, dtype=wp.mat33, device=dev)
@@ -220,10 +220,10 @@ class SolverStatic:
                      [u, m.tet_indices, m.tet_Dm_inv, m.tet_rest_volume, m.tet_compliance_volume, m.tet_compliance_deviatoric],
                      [self._tet_energy, self._corner, self._cof, self._det, self._twist, self._twist_coefficient])
 
-    def _contact_terms(self, q: wp.array, control: TissueControl) -> None:
+    def _contact_terms(self, u: wp.array, control: TissueControl) -> None:
         m = self.model
         self._launch(fem.contact_penalty, m.particle_count,
-                     [q, m.particle_inv_mass, m.particle_mass, m.particle_collide, m.particle_copy, control.collider_ids,
+                     [m.particle_q, u, m.particle_inv_mass, m.particle_mass, m.particle_collide, m.particle_copy, control.collider_ids,
                       self._stiffness, self.contact_margin, self.contact_smoothing, self.query_distance, int(self.winding_number), self.gravity],
                      [self._p_energy, self._p_grad, self._p_hess, self._gap])
 
@@ -249,7 +249,7 @@ class SolverStatic:
             weights=wp.array(found["weights"], dtype=wp.vec3, device=dev),
             normal=wp.array(found["normal"], dtype=wp.vec3, device=dev),
             point=wp.array(found["point"], dtype=wp.vec3, device=dev),
-            target=wp.array(found["target"], dtype=wp.vec3, device=dev),
+            hand_move=wp.array(found["hand_move"], dtype=wp.vec3, device=dev),
             normal_force=wp.zeros(P, dtype=float, device=dev),
             energy=wp.zeros(P, dtype=wp.float64, device=dev),
             force=wp.zeros(P, dtype=wp.vec3, device=dev),
@@ -285,16 +285,14 @@ class SolverStatic:
         keep = np.nonzero(found.numpy())[0]
         pairs = {k: v.numpy()[keep] for k, v in out.items()}
         pairs["thread"] = keep
-        # friction's sticking target: where the skin point under the sample was when the solve
-        # began, moved with the hand since (the sample's point at the previous solve's end)
-        start = self._q_start_np if self._q_start_np is not None else q.numpy()
-        anchor = np.einsum("pm,pmk->pk", pairs["weights"], start[pairs["particles"]])
+        # friction's slip is measured against the hand's move since the solve began (from the
+        # sample's point at the previous solve's end) and the skin's since then (self._u_start)
         before = pairs["point"] if self._last_point is None or len(self._last_point) != total else self._last_point[keep]
-        pairs["target"] = (anchor + (pairs["point"] - before)).astype(np.float32)
+        pairs["hand_move"] = (pairs["point"] - before).astype(np.float32)
         self._set_pairs(pairs)
         if self._pairs and self.friction > 0:
-            # the lagged normal force: |φ'| at the pairing pose
-            self._sample_terms(q, gather=False)
+            # the lagged normal force: |φ'| at the pairing pose (q = X + self._u)
+            self._sample_terms(self._u, gather=False)
             pa = self._pair_arrays
             pa["normal_force"].assign(np.abs(pa["penalty"].numpy()[:, 1]).astype(np.float32))
 
@@ -309,14 +307,15 @@ class SolverStatic:
         self._launch(fem.hand_sample_points, total, [control.collider_ids, sk.sample_face, sk.sample_uv], [points])
         self._last_point = points.numpy()
 
-    def _sample_terms(self, q: wp.array, *, gather: bool = True) -> None:
+    def _sample_terms(self, u: wp.array, *, gather: bool = True) -> None:
         """Add the hand-sample pairs' energy and gradient to the particle terms; their Hessian
         diagonal blocks into ``self._s_hess`` (``gather=False``: the per-pair terms only)."""
         if self._pairs == 0:
             return
         m, pa = self.model, self._pair_arrays
         self._launch(fem.hand_sample_pair_terms, self._pairs,
-                     [q, pa["particles"], pa["weights"], pa["normal"], pa["point"], pa["target"], pa["normal_force"], self._stiffness,
+                     [m.particle_q, u, self._u_start, pa["particles"], pa["weights"], pa["normal"], pa["point"], pa["hand_move"],
+                      pa["normal_force"], self._stiffness,
                       self.contact_margin, self.contact_smoothing, self.friction, self.friction_slip],
                      [pa["energy"], pa["force"], pa["stiffness"], pa["penalty"], pa["gap"]])
         if gather:
@@ -353,8 +352,8 @@ class SolverStatic:
         m = self.model
         self._launch(fem.displacement_positions, m.particle_count, [m.particle_q, u], [self._q])
         self._elastic_terms(u)
-        self._contact_terms(self._q, control)
-        self._sample_terms(self._q)
+        self._contact_terms(u, control)
+        self._sample_terms(u)
         self._launch(fem.gather_corner_vectors, m.particle_count, [self._corner, self._incident_start, self._incident, self._p_grad], [self._grad])
         energy = self._per_copy_sum(self._tet_energy, tets=True)
         contact = self._per_copy_sum(self._p_energy, tets=False)
@@ -450,7 +449,7 @@ class SolverStatic:
                      [m.particle_q, m.particle_inv_mass, m.particle_copy, control.head_transforms,
                       targets if targets is not None else self._no_targets, 0 if targets is None else 1], [q])
         self._launch(fem.position_displacements, N, [m.particle_q, q], [u])
-        self._q_start_np = q.numpy().copy() if self._skin is not None else None
+        wp.copy(self._u_start, u)
         self._pair_hand_samples(q, control, reset=True)
         energy = self._evaluate(u, control).numpy()
         newton = np.zeros(C, dtype=np.int64)

@@ -335,9 +335,12 @@ def test_batched_copies_match_single_runs_with_hand_samples():
 def test_a_copy_moved_with_its_hand_presses_the_same_dent():
     """``copy_offsets`` moves a replica, rest and skull alike (the prior's events each sit at the
     origin that way); pressed by the same hand moved the same, with hand samples (their skin BVH
-    spans every copy's box), it ends at the same displacement, in equilibrium."""
+    spans every copy's box), it ends at the same displacement, in equilibrium. At head scale too:
+    the contact gaps are formed from displacements (kernels/fem.py), so a copy 13 cm from the
+    origin reaches 1e-6 N (measured: with gaps from float32 world positions it stopped at 2.1e-5 N
+    after 200 Newton iterations, the copy at the origin converging in 18)."""
     radius, depth = 6e-4, 5e-4
-    offsets = np.array([[0.0, 0.0, 0.0], [0.021, -0.013, 0.008]])
+    offsets = np.array([[0.0, 0.0, 0.0], [0.1, -0.06, 0.08]])
     sv, sf = sphere_mesh(radius, 3)
     samples = hand_surface_samples(sv, sf, spacing=2e-4)
     model = build_slab(half_width=0.008, thickness=0.004, layers=2, spacing=0.002, copies=2, copy_offsets=offsets)
@@ -346,12 +349,13 @@ def test_a_copy_moved_with_its_hand_presses_the_same_dent():
     state, control = model.state(), model.control()
     for c in range(2):
         control.set_colliders(c, sphere_collider(radius, np.array([0.001, 0.001, radius - depth]) + offsets[c], subdivisions=3))
-    report = SolverStatic(model, contact_margin=0.0, hand_samples=samples).solve(state, control)
+    report = SolverStatic(model, contact_margin=0.0, hand_samples=samples, force_tolerance=1e-6, max_iterations=200).solve(state, control)
     assert report.converged.all(), report.residual_max
     rest = model.particle_q_np.reshape(2, P0, 3)[:, : model.skin_vertex_count]
     moved = model.skin_positions(state) - rest
     assert moved[0].min() < -0.8 * depth  # the dent is there
-    assert np.abs(moved[1] - moved[0]).max() < 2e-8  # float32 rounding of the moved rest positions
+    # each copy stops within the force tolerance on its own path: the same dent to 2e-4 of the depth
+    assert np.abs(moved[1] - moved[0]).max() < 2e-4 * depth
     with pytest.raises(ValueError, match="copy_offsets"):
         build_slab(half_width=0.004, thickness=0.002, layers=1, spacing=0.002, copies=2, copy_offsets=np.zeros((3, 3)))
 
@@ -412,7 +416,7 @@ def test_contact_sign_of_a_posed_hand_agrees_with_trimesh_to_the_query_distance(
     ones = wp.array(np.ones(n, np.float32), dtype=float)
     outputs = [wp.zeros(n, dtype=wp.float64), wp.zeros(n, dtype=wp.vec3), wp.zeros(n, dtype=wp.mat33), wp.zeros(n, dtype=float)]
     wp.launch(fem.contact_penalty, n,
-              [wp.array(points, dtype=wp.vec3), ones, ones, wp.array(np.ones(n, np.int32), dtype=wp.int32),
+              [wp.array(points, dtype=wp.vec3), wp.zeros(n, dtype=wp.vec3), ones, ones, wp.array(np.ones(n, np.int32), dtype=wp.int32),
                wp.zeros(n, dtype=wp.int32), wp.array(np.array([[hand.id]], dtype=np.uint64), dtype=wp.uint64, ndim=2),
                ones, 0.0, 1.0e-6, 0.02, 1, wp.vec3(0.0, 0.0, 0.0)], outputs)
     pushed = outputs[3].numpy() < 0
