@@ -25,6 +25,10 @@ class FitConfig:
     preset: str = "tiny"  # "tiny" (CPU, minutes) or "full" (GPU, the released sizes) AvatarConfig
     iterations: int = 1000  # optimisation steps in total (a resume continues up to this count)
     frames_per_step: int = 1  # frames drawn per step (each with config.rays_per_frame rays)
+    # empty-space skipping of the march (avatar/occupancy.py): cells per side of each frame's grid
+    # of the deformed SDF (0: off), rebuilt when this many steps old
+    occupancy_grid: int = 0
+    occupancy_refresh: int = 64
     checkpoint_every: int = 100  # write checkpoints/ckpt_NNNNNN.pt every K iterations (and at the end)
     keep_checkpoints: int = 2  # how many of the newest checkpoints to keep on disk
     image_every: int = 100  # render the validation frame every K iterations (0: only at the end)

@@ -116,6 +116,7 @@ def march_rays(
     *,
     steps: int,
     secant_steps: int,
+    proxy: Callable[[torch.Tensor], tuple] | None = None,
 ) -> MarchResult:
     """First outside-to-inside crossing of ``sdf_fn`` along each ray.
 
@@ -126,6 +127,11 @@ def march_rays(
         near, far: sampling range per ray [B, R].
         steps: uniform samples per ray (>= 2), endpoints included.
         secant_steps: regula-falsi refinements inside the first bracket.
+        proxy: empty-space skipping (:class:`~warpavatar.avatar.occupancy.OccupancyGrid`):
+            ``proxy(points [B, M, 3]) -> (values [B, M], skip [B, M] bool)``; where ``skip``, the
+            value stands for the SDF (it must have the SDF's sign and not exceed its magnitude)
+            and ``sdf_fn`` is not called. The crossing found is the same; the ends of its bracket
+            are evaluated by ``sdf_fn`` before the secant steps.
 
     Returns:
         :class:`MarchResult`. A ray counts as a hit when some sample pair goes from f > 0 to
@@ -147,22 +153,48 @@ def march_rays(
     f0 = _RaySubset(~ranged).sdf(sdf_fn, origins, directions, t[..., :1], float("inf"))
     f = f0.expand(B, R, steps).clone()
     marching = ranged.clone()
+    proxied = torch.zeros(B, R, steps, dtype=torch.bool, device=origins.device)
     block_size = _march_block(origins.device, steps)
     for s0 in range(0, steps, block_size):
         s1 = min(steps, s0 + block_size)
-        block = _RaySubset(marching).sdf(sdf_fn, origins, directions, t[..., s0:s1], float("inf"))
+        if proxy is None:
+            block = _RaySubset(marching).sdf(sdf_fn, origins, directions, t[..., s0:s1], float("inf"))
+        else:
+            k = s1 - s0
+            pts = (origins[:, :, None, :] + t[..., s0:s1, None] * directions[:, :, None, :]).reshape(B, R * k, 3)
+            value, skip = proxy(pts)
+            skip = skip & marching[..., None].expand(B, R, k).reshape(B, R * k)
+            need = marching[..., None].expand(B, R, k).reshape(B, R * k) & ~skip
+            block = torch.where(skip, value.to(origins.dtype), _evaluate_points(sdf_fn, pts, need, float("inf"))).reshape(B, R, k)
+            proxied[..., s0:s1] = skip.reshape(B, R, k)
         f[..., s0:s1] = torch.where(marching[..., None], block, f[..., s0:s1])
         if s1 < steps:
             lo = max(0, s0 - 1)  # the pair across the block boundary counts too
             found = ((f[..., lo : s1 - 1] > 0) & (f[..., lo + 1 : s1] <= 0)).any(-1)
             marching = marching & ~found
-    return _first_crossing(sdf_fn, origins, directions, t, f, ranged, secant_steps)
+    return _first_crossing(sdf_fn, origins, directions, t, f, ranged, secant_steps, proxied if proxy is not None else None)
 
 
-def _first_crossing(sdf_fn, origins, directions, t, f, ranged, secant_steps) -> MarchResult:
+def _evaluate_points(sdf_fn, points: torch.Tensor, mask: torch.Tensor, fill: float) -> torch.Tensor:
+    """``sdf_fn`` at the points [B, N, 3] where ``mask`` [B, N]; ``fill`` elsewhere. The selected
+    points go to the front of each frame, padded to the largest count (one host sync)."""
+    B, N, _ = points.shape
+    counts = mask.sum(1)
+    M = int(counts.max()) if B > 0 and N > 0 else 0
+    out = torch.full((B, N), fill, dtype=points.dtype, device=points.device)
+    if M == 0:
+        return out
+    order = torch.argsort((~mask).to(torch.uint8), dim=1, stable=True)[:, :M]  # [B, M]
+    valid = torch.arange(M, device=points.device)[None, :] < counts[:, None]
+    f = sdf_fn(torch.gather(points, 1, order[..., None].expand(-1, -1, 3))).to(points.dtype)
+    return out.scatter_(1, order, torch.where(valid, f, torch.full_like(f, fill)))
+
+
+def _first_crossing(sdf_fn, origins, directions, t, f, ranged, secant_steps, proxied=None) -> MarchResult:
     """The result of sampled rays: samples t and values f [B, R, S], ``ranged`` [B, R] (rays with
     a non-empty range); the first f > 0 → f <= 0 pair of each ranged ray is refined by
-    :func:`_secant`, the others keep their min-SDF sample."""
+    :func:`_secant`, the others keep their min-SDF sample. ``proxied`` [B, R, S]: samples whose
+    value is a bound, not the SDF; a bracket end among them is evaluated first."""
     crossing = (f[..., :-1] > 0) & (f[..., 1:] <= 0)  # [B, R, S-1]
     hit = crossing.any(-1) & ranged
     # index of the first crossing: argmax of a bool picks the first True
@@ -171,6 +203,11 @@ def _first_crossing(sdf_fn, origins, directions, t, f, ranged, secant_steps) -> 
     t_hi = torch.gather(t, -1, first[..., None] + 1)[..., 0]
     f_lo = torch.gather(f, -1, first[..., None])[..., 0]
     f_hi = torch.gather(f, -1, first[..., None] + 1)[..., 0]
+    if proxied is not None:
+        for tt, ff, idx in ((t_lo, f_lo, first), (t_hi, f_hi, first + 1)):
+            redo = hit & torch.gather(proxied, -1, idx[..., None])[..., 0]
+            exact = _RaySubset(redo).sdf(sdf_fn, origins, directions, tt[..., None], 1.0)[..., 0].to(ff.dtype)
+            ff.copy_(torch.where(redo, exact, ff))
     sdf_min, arg_min = f.min(-1)
     t_min = torch.gather(t, -1, arg_min[..., None])[..., 0]
     t_hit = _secant(sdf_fn, origins, directions, t_lo, t_hi, f_lo, f_hi, secant_steps, hit)

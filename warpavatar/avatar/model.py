@@ -360,8 +360,12 @@ class HeadAvatar(nn.Module):
         return self.contact.offsets(self.normalise(points_c), index) * self.norm_radius
 
     # ---- rendering -------------------------------------------------------------------------------
-    def render_rays(self, frame: FrameBatch | FrameState, rays: RayBatch) -> dict:
+    def render_rays(self, frame: FrameBatch | FrameState, rays: RayBatch, *, occupancy=None) -> dict:
         """Render rays of the frames (differentiable w.r.t. all networks).
+
+        ``occupancy``: an :class:`~warpavatar.avatar.occupancy.OccupancyGrid` of these frames
+        (the trainer's, keyed by frame index): the march skips the networks in cells clear of
+        the surface and finds the same surface points.
 
         Returns (shapes [B, R, ...]): "rgb" [.., 3] composited colour (0 on background),
         "label" long (0 background, 1 face, 2 hand), "face_hit" bool, "face_t" ray length [m] of
@@ -375,10 +379,13 @@ class HeadAvatar(nn.Module):
         o, d = rays.origins.float(), rays.directions.float()
         near, far = ray_sphere_interval(o, d, state.center, state.radius)
         world = self._metres_per_unit(state)
-        march = march_rays(
-            lambda p: self._chunked(lambda q: self._deformed_sdf_normalised(q, state)[0] * world, p),
-            o, d, near, far, steps=cfg.march_steps, secant_steps=cfg.secant_steps,
-        )  # fmt: skip
+        sdf_world = lambda p: self._chunked(lambda q: self._deformed_sdf_normalised(q, state)[0] * world, p)  # noqa: E731
+        proxy = None
+        if occupancy is not None:
+            index = state.frame.frame_index
+            occupancy.update(index, state.center, state.radius, sdf_world)
+            proxy = lambda p: occupancy.proxy(index, p)  # noqa: E731
+        march = march_rays(sdf_world, o, d, near, far, steps=cfg.march_steps, secant_steps=cfg.secant_steps, proxy=proxy)
         frozen = not cfg.render_trains_contact
         x0 = march.points(o, d).detach().requires_grad_(True)
         with torch.enable_grad():
@@ -448,7 +455,7 @@ class HeadAvatar(nn.Module):
             out["N"] = self.prior_basis.permute(1, 0, 2)[vids]  # [B, S, n_k, 3]
         return out
 
-    def losses(self, frame: FrameBatch | FrameState, rays: RayBatch | None = None, *, generator=None) -> dict:
+    def losses(self, frame: FrameBatch | FrameState, rays: RayBatch | None = None, *, generator=None, occupancy=None) -> dict:
         """All loss terms (tensors) and their weighted sum "total"; the frame needs image and masks.
 
         L = w_rgb·L_RGB + w_mask·L_mask + w_lbs·L_lbs + w_c·L_contact + w_r·L_reg + w_eik·L_eikonal.
@@ -463,7 +470,7 @@ class HeadAvatar(nn.Module):
             raise ValueError("frame: expected image and face_mask for the losses")
         if rays is None:
             rays = sample_rays(fr, cfg.rays_per_frame, generator=generator)
-        out = self.render_rays(state, rays)
+        out = self.render_rays(state, rays, occupancy=occupancy)
         gt_rgb = gather_pixels(fr.image.float(), rays.pixels)
         gt_face = gather_pixels(fr.face_mask.bool(), rays.pixels)
         gt_hand = gather_pixels(fr.hand_mask.bool(), rays.pixels) if fr.hand_mask is not None else torch.zeros_like(gt_face)
@@ -620,16 +627,17 @@ class HeadAvatar(nn.Module):
         return torch.gather(pts, 1, keep[..., None].expand(-1, -1, 3))
 
     # ---- training ------------------------------------------------------------------------------
-    def training_step(self, frame: FrameBatch, optimizers, *, generator=None) -> dict[str, float]:
+    def training_step(self, frame: FrameBatch, optimizers, *, generator=None, occupancy=None) -> dict[str, float]:
         """One optimisation step on a batch of frames: zero grads, losses, backward, step.
 
         ``optimizers``: an iterable of torch optimisers covering the parameters (e.g.
-        :meth:`make_optimizers`). Returns the loss terms as floats.
+        :meth:`make_optimizers`); ``occupancy``: see :meth:`render_rays`. Returns the loss terms
+        as floats.
         """
         optimizers = list(optimizers)
         for opt in optimizers:
             opt.zero_grad(set_to_none=True)
-        terms = self.losses(frame, generator=generator)
+        terms = self.losses(frame, generator=generator, occupancy=occupancy)
         terms["total"].backward()
         for opt in optimizers:
             opt.step()

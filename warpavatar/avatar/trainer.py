@@ -200,6 +200,14 @@ class Trainer:
                     self.avatar.prior_info["warmup"] = warm_start_blendshapes(self.avatar, data, steps=config.prior_warmup,
                                                                              samples=config.prior_warmup_samples, seed=config.seed)
         self.optimizers = make_optimizers(self.avatar, config)
+        self.occupancy = None
+        if int(config.occupancy_grid) != 0:
+            from .occupancy import OccupancyGrid
+
+            if int(config.occupancy_grid) < 2 or int(config.occupancy_refresh) < 1:
+                raise UserError(f"occupancy_grid: expected 0 (off) or >= 2 cells per side and occupancy_refresh >= 1, "
+                                f"got {config.occupancy_grid}, {config.occupancy_refresh}")
+            self.occupancy = OccupancyGrid(int(config.occupancy_grid), refresh_every=int(config.occupancy_refresh))
         self.generator = torch.Generator(device="cpu")
         self.generator.manual_seed(int(config.seed) + 1)
         self.iteration = 0
@@ -350,7 +358,9 @@ class Trainer:
         if self.config.anchor_weight > 0:
             logs = self._anchored_step(frame, optimizers)
         else:
-            logs = self.avatar.training_step(frame, optimizers, generator=self.generator)
+            logs = self.avatar.training_step(frame, optimizers, generator=self.generator, occupancy=self.occupancy)
+        if self.occupancy is not None:
+            self.occupancy.tick()
         self.iteration += 1
         logs = {"iteration": self.iteration, **logs}
         self.history.append(logs)
@@ -383,7 +393,7 @@ class Trainer:
         for opt in self.optimizers:
             opt.zero_grad(set_to_none=True)
         state = av.prepare(frame)  # once: the losses and the anchor share the frame's head-model state
-        terms = av.losses(state, generator=self.generator)
+        terms = av.losses(state, generator=self.generator, occupancy=self.occupancy)
         V = state.head_vertices.shape[1]
         ids = torch.randint(V, (int(cfg.anchor_samples),), generator=self.generator).to(state.head_vertices.device)
         pts = state.head_vertices[:, ids].detach()

@@ -12,7 +12,9 @@ contact CD first reached the reference's final values (– if never), and the ra
 reference's time to it.
 
 Variants: ``full`` (the full preset), ``full-hashgrid`` (the full preset with hash-grid
-encodings, ``fit --encoding hashgrid``), ``tiny``, ``tiny-hashgrid``. With ``--out``: report.md,
+encodings, ``fit --encoding hashgrid``), ``full-occupancy`` (empty-space skipping of the march,
+``FitConfig.occupancy_grid`` 32), ``full-hashgrid-occupancy`` (both), ``tiny``,
+``tiny-hashgrid``, ``tiny-occupancy``. With ``--out``: report.md,
 results.json and curves.png (face CD against training time); each variant's run folders stay
 under ``DIR/runs``.
 """
@@ -30,11 +32,17 @@ import time
 
 import numpy as np
 
+_HASH = {"geometry_encoding": "hashgrid", "render_encoding": "hashgrid"}
+_SKIP = {"occupancy_grid": 32}
+# name: (preset, AvatarConfig overrides, FitConfig overrides)
 VARIANTS = {
-    "full": ("full", {}),
-    "full-hashgrid": ("full", {"geometry_encoding": "hashgrid", "render_encoding": "hashgrid"}),
-    "tiny": ("tiny", {}),
-    "tiny-hashgrid": ("tiny", {"geometry_encoding": "hashgrid", "render_encoding": "hashgrid"}),
+    "full": ("full", {}, {}),
+    "full-hashgrid": ("full", _HASH, {}),
+    "full-occupancy": ("full", {}, _SKIP),
+    "full-hashgrid-occupancy": ("full", _HASH, _SKIP),
+    "tiny": ("tiny", {}, {}),
+    "tiny-hashgrid": ("tiny", _HASH, {}),
+    "tiny-occupancy": ("tiny", {}, _SKIP),
 }
 KEYS = (("chamfer_mm", "face CD"), ("contact_chamfer_mm", "contact CD"), ("aligned_chamfer_mm", "aligned CD"),
         ("aligned_contact_chamfer_mm", "aligned contact CD"))
@@ -90,9 +98,9 @@ def run_variant(name: str, seq, sequence_path, out: pathlib.Path, *, minutes: fl
     from ..avatar.trainer import Trainer
     from ..tracking.tracker import hand_side_of
 
-    preset, avatar_overrides = VARIANTS[name]
+    preset, avatar_overrides, fit_overrides = VARIANTS[name]
     config = FitConfig.preset_named(preset, device=device, depth="sensor", iterations=10**7, checkpoint_every=0, image_every=0,
-                                    progress=False, params_source="ground_truth")
+                                    progress=False, params_source="ground_truth", **fit_overrides)
     config = dataclasses.replace(config, avatar_overrides={**config.avatar_overrides, **avatar_overrides})
     if device == "cpu" and preset == "full":
         config = dataclasses.replace(config, cpu_threads=None)
