@@ -20,6 +20,11 @@ Rows:
   encodings in the geometry and colour networks (``fit --encoding hashgrid``, 16 levels × 2
   features, 2^19 rows); the reference is the step (or phase) with the positional encoding alone.
 
+* ``fit_step:occupancy`` and ``fit_step:occupancy:march``: the same step with empty-space
+  skipping (``FitConfig.occupancy_grid`` 32) once the grids are built, and its march phase; the
+  reference is the step (phase) without. ``fit_step:occupancy:rebuild``: a step that rebuilds
+  its frame's grid (paid once per ``occupancy_refresh`` steps and frame).
+
 * ``tiny_step:template_residual``: median wall time of a step of the tiny preset (its 256
   rays, the CPU fit's size) with the template-residual geometry (the preset's default); the
   reference is the same step with the free geometry network (``--geometry free``), two trainers
@@ -50,9 +55,11 @@ PHASES = ("march", "hand_hits", "render_rest", "lbs", "contact", "eikonal", "bac
 
 
 @torch.no_grad()
-def _march_rays_before(sdf_fn, origins, directions, near, far, *, steps, secant_steps):
+def _march_rays_before(sdf_fn, origins, directions, near, far, *, steps, secant_steps, proxy=None):
     """march_rays before the block-wise early stop: every ray takes all ``steps`` samples in one
-    pass (the bracket and its refinement are the library's, secant on hit rays included)."""
+    pass (the bracket and its refinement are the library's, secant on hit rays included); the
+    trainers this path times have no occupancy grid (``proxy`` is None)."""
+    assert proxy is None
     from ..avatar.marching import _first_crossing
 
     B, R = origins.shape[:2]
@@ -139,7 +146,8 @@ def _phases(trainer, device: str) -> dict:
 # ---- the cases ---------------------------------------------------------------------------------
 
 
-def _trainer(device: str, rays: int | None, resolution: int, *, preset: str = "full", overrides: dict | None = None):
+def _trainer(device: str, rays: int | None, resolution: int, *, preset: str = "full", overrides: dict | None = None,
+             fit_overrides: dict | None = None):
     from ..data.subject import make_subject
     from ..data.synth import generate_sequence
     from ..avatar.fit_config import FitConfig
@@ -155,7 +163,7 @@ def _trainer(device: str, rays: int | None, resolution: int, *, preset: str = "f
         avatar["rays_per_frame"] = int(rays)
     # no warm starts: they only set weights, and a step costs the same from any weights
     cfg = FitConfig.preset_named(preset, device=device, cpu_threads=None, progress=False, checkpoint_every=0, image_every=0,
-                                 geometry_warmup=0, prior_warmup=0, avatar_overrides=avatar)  # fmt: skip
+                                 geometry_warmup=0, prior_warmup=0, avatar_overrides=avatar, **(fit_overrides or {}))  # fmt: skip
     return Trainer(data, cfg, tempfile.mkdtemp(prefix="warpavatar_bench_fit_"), head=head)
 
 
@@ -229,7 +237,35 @@ def _cases(device: str, quick: bool, cuda: bool) -> list[BenchRow]:
     for phase in PHASES:
         rows.append(BenchRow(f"fit_step:{phase}", size, rays, max(new[phase], 1e-9), "same phase before", max(old[phase], 1e-9)))
     rows.extend(_hash_grid_rows(device, rays, resolution, repeats, trainer))
+    rows.extend(_occupancy_rows(device, rays, resolution, repeats, trainer))
     rows.append(_tiny_geometry_row(device, resolution, repeats))
+    return rows
+
+
+OCCUPANCY_GRID = 32
+
+
+def _occupancy_rows(device: str, rays: int, resolution: int, repeats: int, plain) -> list[BenchRow]:
+    """The full preset's step with empty-space skipping (``FitConfig.occupancy_grid``) against the
+    step without (``plain``), timed alternately once every frame's grid is built (a step that
+    rebuilds one is the ``rebuild`` row: the grid's cost per refresh and frame, to amortise over
+    ``occupancy_refresh`` steps); then the march phase of both."""
+    skipping = _trainer(device, rays, resolution, fit_overrides={"occupancy_grid": OCCUPANCY_GRID})
+    frames = skipping.data.frame_count
+    for _ in range(3 * frames):  # warm-up until the frames drawn have their grids
+        skipping.step()
+    t_skip, t_plain = [], []
+    for _ in range(repeats):
+        t_skip.append(_timed_step(skipping, device))
+        t_plain.append(_timed_step(plain, device))
+    size = f"R={rays} S={skipping.avatar.config.march_steps} {resolution}px G={OCCUPANCY_GRID}"
+    step_plain = sorted(t_plain)[len(t_plain) // 2]
+    rows = [BenchRow("fit_step:occupancy", size, rays, sorted(t_skip)[len(t_skip) // 2], "step without the grid", step_plain)]
+    new, old = _phases(skipping, device), _phases(plain, device)
+    rows.append(BenchRow("fit_step:occupancy:march", size, rays, max(new["march"], 1e-9), "march without the grid", max(old["march"], 1e-9)))
+    skipping.occupancy.clock += skipping.occupancy.refresh_every  # every grid stale: the next step rebuilds its frame's
+    rebuild = _timed_step(skipping, device)
+    rows.append(BenchRow("fit_step:occupancy:rebuild", size, rays, rebuild, "step without the grid", step_plain))
     return rows
 
 
