@@ -228,7 +228,7 @@ def simulate_press(
     settle_tolerance: float = 1.0e-6,
     friction: float = 0.5,
     contact_margin: float = 2.0e-4,
-    winding_number: bool | None = None,
+    winding_number: bool = True,
     hand_sample_spacing: float | None = 0.002,
     state: TissueState | None = None,
     solver: str = "xpbd",
@@ -255,12 +255,13 @@ def simulate_press(
             (:func:`~warpavatar.sims.tissue.hand_surface_samples`); None: skin vertices only.
         friction, contact_margin, winding_number: see :class:`SolverXPBD`. Friction defaults to
             0.5 (finger on skin): without it a finger tip pressing a vertex of a coarse skin can
-            make the vertex slip around the tip instead of denting. ``winding_number`` None: True
-            for "static", False for "xpbd" (as the shipped priors were simulated). The static
-            solver's penalty reaches every particle within its 2 cm query distance, and Warp's
-            angle-weighted-normal sign was measured wrong there: a skin particle 17 mm outside a
-            posed palm classified inside, pushed with 836 N, and its press stalled at 6e-3 N
-            (docs/tissue.md); the winding number classifies it as trimesh does.
+            make the vertex slip around the tip instead of denting. ``winding_number`` (default
+            True, both solvers): both reach every particle within their 2 cm query distance of
+            the hand, and Warp's angle-weighted-normal sign was measured wrong there: a skin
+            particle 17 mm outside a posed palm classified inside, pushed with 836 N by the
+            static solver (its press stalled at 6e-3 N) and projected onto the palm by XPBD (a
+            13.6 mm spike in a press whose dent is 3.8 mm; docs/tissue.md); the winding number
+            classifies as trimesh does. The shipped priors were simulated with the normal sign.
         state: start state (default: the rest state); updated in place.
         solver: "xpbd" (the steps above) or "static": each of the ``substeps`` hand poses of a
             frame's move is solved to equilibrium by :class:`~warpavatar.sims.static.SolverStatic`
@@ -280,8 +281,6 @@ def simulate_press(
         frames = np.repeat(frames[:, None], C, axis=1)
     if frames.ndim != 4 or frames.shape[1] != C or frames.shape[3] != 3:
         raise ValueError(f"hand_frames: expected shape [frames, Vh, 3] or [frames, {C}, Vh, 3], got {list(np.shape(hand_frames))}")
-    if winding_number is None:
-        winding_number = solver == "static"
     if solver == "static":
         return _press_static(model, frames, hand_faces, substeps=substeps, contact_margin=contact_margin, winding_number=winding_number,
                              hand_sample_spacing=hand_sample_spacing, friction=friction, force_tolerance=force_tolerance, state=state,

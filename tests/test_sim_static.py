@@ -392,10 +392,10 @@ def test_hand_sample_friction_drags_the_skin_and_its_gradient_is_exact():
 
 
 def test_contact_sign_of_a_posed_hand_agrees_with_trimesh_to_the_query_distance():
-    """The static press classifies points against the hand by winding number (simulate_press's
-    default for solver="static"): over points up to the 2 cm query distance around a palm posed
-    by a prior event, the penalty acts exactly on those trimesh calls inside, among them the skin
-    point that Warp's angle-weighted-normal sign called 17 mm inside (its press stalled)."""
+    """The presses classify points against the hand by winding number (simulate_press's
+    default): over points up to the 2 cm query distance around a palm posed by a prior event, the
+    static solver's penalty acts exactly on those trimesh calls inside, among them the skin point
+    that Warp's angle-weighted-normal sign called 17 mm inside (its static press stalled)."""
     import pathlib
 
     import trimesh
