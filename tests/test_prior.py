@@ -294,6 +294,8 @@ def test_a_static_prior_event_reaches_equilibrium_and_records_it(hand):
 
 def test_cli_errors_are_one_line(tmp_path):
     for argv in (["sim-prior", "--out", str(tmp_path / "x.npz"), "--events", "-1"],
+                 ["sim-prior", "--out", str(tmp_path / "x.npz"), "--events", "4", "--time-limit", "0"],
+                 ["sim-prior", "--out", str(tmp_path / "x.npz"), "--events", "4", "--solver", "static", "--force-tolerance", "0"],
                  ["prior-from-decaf", str(tmp_path / "missing.npy"), "--out", str(tmp_path / "p.npz")]):
         r = subprocess.run([sys.executable, "-m", "warpavatar.cli", *argv], capture_output=True, text=True, timeout=60)
         assert r.returncode == 2
@@ -309,6 +311,24 @@ def test_cli_prior_from_decaf(tmp_path):
     assert r.returncode == 0, r.stderr
     p = PcaPrior.load(out)
     assert p.basis.shape == (3, 5023, 3) and p.basis.dtype == np.float32
+
+
+def test_cli_sim_prior_static_time_limited_dataset_only(tmp_path):
+    # the static solver through the command, stopped by its time limit after one batch, the
+    # dataset alone (--no-build): the events done, their residuals within the tolerance, the
+    # checkpoint kept for the rest
+    out = tmp_path / "s.npz"
+    r = subprocess.run([sys.executable, "-m", "warpavatar.cli", "sim-prior", "--out", str(out), "--events", "4", "--batch", "2",
+                        "--kinds", "index_poke", "--solver", "static", "--force-tolerance", "1e-4", "--time-limit", "1e-9",
+                        "--no-build"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "--time-limit reached after 2 of 4 events" in r.stderr
+    from warpavatar.prior.dataset import load_dataset
+
+    ds = load_dataset(out)
+    assert ds.event_count == 2 and not ds.config["complete"] and ds.config["settings"]["solver"] == "static"
+    assert np.all(ds.meta["residual"] <= 1e-4) and np.abs(ds.displacements).max() > 1e-3
+    assert (tmp_path / "s.partial.npz").exists() and not (tmp_path / "s_pca.npz").exists()
 
 
 def test_cli_sim_prior_end_to_end(tmp_path):
