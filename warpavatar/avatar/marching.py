@@ -153,7 +153,8 @@ def march_rays(
     f0 = _RaySubset(~ranged).sdf(sdf_fn, origins, directions, t[..., :1], float("inf"))
     f = f0.expand(B, R, steps).clone()
     marching = ranged.clone()
-    proxied = torch.zeros(B, R, steps, dtype=torch.bool, device=origins.device)
+    # samples whose value is the proxy's bound (with a proxy only)
+    proxied = None if proxy is None else torch.zeros(B, R, steps, dtype=torch.bool, device=origins.device)
     block_size = _march_block(origins.device, steps)
     for s0 in range(0, steps, block_size):
         s1 = min(steps, s0 + block_size)
@@ -163,16 +164,16 @@ def march_rays(
             k = s1 - s0
             pts = (origins[:, :, None, :] + t[..., s0:s1, None] * directions[:, :, None, :]).reshape(B, R * k, 3)
             value, skip = proxy(pts)
-            skip = skip & marching[..., None].expand(B, R, k).reshape(B, R * k)
-            need = marching[..., None].expand(B, R, k).reshape(B, R * k) & ~skip
-            block = torch.where(skip, value.to(origins.dtype), _evaluate_points(sdf_fn, pts, need, float("inf"))).reshape(B, R, k)
+            active = marching[..., None].expand(B, R, k).reshape(B, R * k)
+            skip = skip & active
+            block = torch.where(skip, value.to(origins.dtype), _evaluate_points(sdf_fn, pts, active & ~skip, float("inf"))).reshape(B, R, k)
             proxied[..., s0:s1] = skip.reshape(B, R, k)
         f[..., s0:s1] = torch.where(marching[..., None], block, f[..., s0:s1])
         if s1 < steps:
             lo = max(0, s0 - 1)  # the pair across the block boundary counts too
             found = ((f[..., lo : s1 - 1] > 0) & (f[..., lo + 1 : s1] <= 0)).any(-1)
             marching = marching & ~found
-    return _first_crossing(sdf_fn, origins, directions, t, f, ranged, secant_steps, proxied if proxy is not None else None)
+    return _first_crossing(sdf_fn, origins, directions, t, f, ranged, secant_steps, proxied)
 
 
 def _evaluate_points(sdf_fn, points: torch.Tensor, mask: torch.Tensor, fill: float) -> torch.Tensor:
