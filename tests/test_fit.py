@@ -512,6 +512,51 @@ def test_cli_malformed_inputs_are_one_line_errors(seq_dir, fitted, tmp_path):
     r = _cli("fit", str(seq_dir), "--out", str(tmp_path / "y"), "--prior-path", str(tmp_path / "no_prior.npz"))
     lines = [ln for ln in r.stderr.strip().splitlines() if "Warp CUDA warning" not in ln]
     assert r.returncode == 2 and len(lines) == 1 and "--prior-path" in lines[0] and "no_prior.npz" in lines[0], r.stderr
+    for flag, value in (("--occupancy-grid", "1"), ("--frames-per-step", "0")):
+        r = _cli("fit", str(seq_dir), "--out", str(tmp_path / "w"), flag, value)
+        lines = [ln for ln in r.stderr.strip().splitlines() if "Warp CUDA warning" not in ln]
+        assert r.returncode == 2 and len(lines) == 1 and flag in lines[0] and not (tmp_path / "w").exists(), r.stderr
+
+
+def test_speed_options_reach_the_step_and_the_run_record(seq_dir, tmp_path, monkeypatch):
+    # fit --matmul-precision / --occupancy-grid / --frames-per-step: the step runs under the
+    # chosen precision (and torch's own setting is back afterwards), draws that many frames,
+    # keeps an occupancy grid, and fit_config.json records all three
+    from warpavatar.avatar.fit_config import FitConfig
+    from warpavatar.avatar.frames import build_models, frame_data_from_params, resolve_params
+    from warpavatar.avatar.model import HeadAvatar
+    from warpavatar.avatar.trainer import Trainer
+    from warpavatar.errors import UserError
+    from warpavatar.interop import matmul_precision
+
+    seq = load_sequence(seq_dir)
+    head, hand = build_models("right")
+    data = frame_data_from_params(seq, resolve_params(seq, "ground_truth"), head, hand)
+    cfg = FitConfig.tiny(iterations=2, geometry_warmup=0, prior_warmup=0, checkpoint_every=0, image_every=0, progress=False,
+                         matmul_precision="high", occupancy_grid=8, frames_per_step=2, avatar_overrides=SMALL)
+    seen = []
+    step = HeadAvatar.losses
+
+    def recording(self, frame, *args, **kwargs):
+        seen.append((torch.get_float32_matmul_precision(), getattr(frame, "frame", frame).frame_index.numel()))
+        return step(self, frame, *args, **kwargs)
+
+    monkeypatch.setattr(HeadAvatar, "losses", recording)
+    before = torch.get_float32_matmul_precision()
+    trainer = Trainer(data, cfg, tmp_path / "run", head=head)
+    history = trainer.fit()
+    assert seen == [("high", 2), ("high", 2)] and torch.get_float32_matmul_precision() == before
+    assert trainer.occupancy is not None and len(trainer.occupancy._grids) > 0
+    assert all(isinstance(v, float) for k, v in history[-1].items() if k != "iteration") and "anchor" in history[-1]
+    record = json.loads((tmp_path / "run" / "fit_config.json").read_text())["fit"]
+    assert (record["matmul_precision"], record["occupancy_grid"], record["frames_per_step"]) == ("high", 8, 2)
+    with pytest.raises(UserError, match="--matmul-precision"):
+        Trainer(data, dataclasses.replace(cfg, matmul_precision="medium"), tmp_path / "bad", head=head)
+    with pytest.raises(ValueError, match="matmul precision"), matmul_precision("bf16"):
+        pass
+    with matmul_precision("high"):
+        assert torch.get_float32_matmul_precision() == "high"
+    assert torch.get_float32_matmul_precision() == before
 
 
 def test_geometry_warm_start_fits_the_template_sdf(seq_dir, tmp_path):
@@ -1021,3 +1066,41 @@ def test_time_to_quality_reads_the_first_time_every_target_is_met():
     wrong_corner[0, 0] = 1.0
     mask = np.array([[False, True], [True, True]])
     assert psnr(wrong_corner, np.zeros((2, 2, 3)), mask) == float("inf") and psnr(wrong_corner, np.zeros((2, 2, 3))) < 10
+
+
+def test_time_to_quality_continues_a_stopped_variant_where_it_stopped(tmp_path, monkeypatch, seq_dir):
+    # the bench's state across calls (GPU calls are shorter than the reference's run): a variant
+    # interrupted after its first scoring keeps that scoring, and the next call continues its
+    # clock and its steps from the checkpoint; a finished variant is read back, not retrained
+    from warpavatar.bench import time_to_quality as ttq
+    from warpavatar.errors import UserError
+
+    monkeypatch.setitem(ttq.VARIANTS, "tiny-cold", ("tiny", {}, {"geometry_warmup": 0, "prior_warmup": 0}))
+    seq_path = seq_dir
+    seq = load_sequence(seq_path)
+    run = dict(minutes=0.05, evals=2, device="cpu", export_resolution=20, score_count=1)
+
+    class Interrupted(Exception):
+        pass
+
+    def stop_after_first(line):
+        raise Interrupted(line)
+
+    with pytest.raises(Interrupted):
+        ttq.run_variant("tiny-cold", seq, seq_path, tmp_path / "runs", log=stop_after_first, **run)
+    first = json.loads((tmp_path / "runs" / "tiny-cold" / "ttq_state.json").read_text())
+    assert len(first["curve"]) == 1 and not first["done"] and first["trained"] >= 1.5
+    lines = []
+    result = ttq.run_variant("tiny-cold", seq, seq_path, tmp_path / "runs", log=lines.append, **run)
+    assert "continuing at" in lines[0]
+    assert result["curve"][0] == first["curve"][0] and len(result["curve"]) == 2
+    assert result["curve"][1]["train_s"] >= 3.0 and result["curve"][1]["steps"] > first["curve"][0]["steps"]
+    assert not list((tmp_path / "runs" / "tiny-cold" / "checkpoints").glob("ckpt_*.pt"))
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("a finished variant was trained again")
+
+    monkeypatch.setattr("warpavatar.avatar.trainer.Trainer.__init__", no_training)
+    assert ttq.run_variant("tiny-cold", seq, seq_path, tmp_path / "runs", log=lines.append, **run) == result
+    with pytest.raises(UserError, match="started for 0.05 min"):
+        ttq.run_variant("tiny-cold", seq, seq_path, tmp_path / "runs", **{**run, "minutes": 0.1})

@@ -14,23 +14,23 @@ from warpavatar.models.procedural_head import build_procedural_head
 def _two_balls(points, centre):
     """Union of two balls (1-Lipschitz) about each frame's centre [B, 3]; points [B, M, 3] m."""
     a = torch.linalg.norm(points - centre[:, None], dim=-1) - 0.06
-    b = torch.linalg.norm(points - (centre[:, None] + torch.tensor([0.05, 0.03, 0.02])), dim=-1) - 0.03
+    b = torch.linalg.norm(points - (centre[:, None] + torch.tensor([0.05, 0.03, 0.02], device=points.device)), dim=-1) - 0.03
     return torch.minimum(a, b)
 
 
 def _rays(centre, count=400, seed=0):
     g = torch.Generator().manual_seed(seed)
     B = centre.shape[0]
-    origins = centre[:, None] + torch.tensor([0.0, 0.0, 0.5])
-    targets = centre[:, None] + (torch.rand(B, count, 3, generator=g) - 0.5) * 0.25
+    origins = centre[:, None] + torch.tensor([0.0, 0.0, 0.5], device=centre.device)
+    targets = centre[:, None] + (torch.rand(B, count, 3, generator=g).to(centre.device) - 0.5) * 0.25
     directions = torch.nn.functional.normalize(targets - origins, dim=-1)
     return origins.expand(B, count, 3).contiguous(), directions
 
 
-def test_march_with_the_grid_finds_the_same_surface_with_fewer_evaluations():
-    centre = torch.tensor([[0.0, 0.0, 0.0], [0.02, -0.01, 0.01]])
-    radius = torch.tensor([0.15, 0.15])
-    index = torch.tensor([3, 7])
+def test_march_with_the_grid_finds_the_same_surface_with_fewer_evaluations(device):
+    centre = torch.tensor([[0.0, 0.0, 0.0], [0.02, -0.01, 0.01]], device=device)
+    radius = torch.tensor([0.15, 0.15], device=device)
+    index = torch.tensor([3, 7], device=device)
     o, d = _rays(centre)
     near, far = ray_sphere_interval(o, d, centre, radius)
     calls = []
@@ -50,7 +50,7 @@ def test_march_with_the_grid_finds_the_same_surface_with_fewer_evaluations():
     torch.testing.assert_close(skipped.t[full.hit], full.t[full.hit], atol=1e-6, rtol=0)
     assert sum(calls) < 0.5 * evaluated_full
     # proxies are bounds with the SDF's sign, never above its magnitude
-    pts = o[:, :50, None] + torch.linspace(0, 0.8, 40)[None, None, :, None] * d[:, :50, None]
+    pts = o[:, :50, None] + torch.linspace(0, 0.8, 40, device=device)[None, None, :, None] * d[:, :50, None]
     pts = pts.reshape(2, -1, 3)
     value, skip = grid.proxy(index, pts)
     true = _two_balls(pts, centre)
@@ -86,13 +86,13 @@ def test_a_grid_is_rebuilt_when_stale_and_its_margin_covers_the_change_seen():
         OccupancyGrid(1)
 
 
-def test_the_avatar_renders_the_same_with_the_grid():
+def test_the_avatar_renders_the_same_with_the_grid(device):
     torch.manual_seed(0)
     head = build_procedural_head()
     cfg = AvatarConfig.tiny(march_steps=32, latent_count=8)
-    av = HeadAvatar(head, cfg)
+    av = HeadAvatar(head, cfg).to(device)
     cam = PinholeCamera.look_at((0.0, 0.0, 0.6), (0.0, -0.02, 0.0), (0.0, 1.0, 0.0), width=24, height=24, fx=45.0)
-    frame = FrameBatch(frame_index=torch.tensor([5]), cameras=[cam], pose=torch.zeros(1, 15), expression=torch.zeros(1, 10))
+    frame = FrameBatch(frame_index=torch.tensor([5]), cameras=[cam], pose=torch.zeros(1, 15), expression=torch.zeros(1, 10)).to(device)
     rays = sample_rays(frame)
     grid = OccupancyGrid(20)
     skipped = []

@@ -170,6 +170,24 @@ class WarpMesh:
             self.mesh.refit()
 
 
+MATMUL_PRECISIONS = ("highest", "high")
+
+
+@contextlib.contextmanager
+def matmul_precision(precision: str):
+    """Temporarily set torch's float32 matrix-product precision: "highest" (full float32) or
+    "high" (TF32 tensor cores on GPUs that have them, a 10-bit mantissa in the products and
+    float32 sums; no effect on a CPU); restored afterwards."""
+    if precision not in MATMUL_PRECISIONS:
+        raise ValueError(f"matmul precision: expected one of {', '.join(MATMUL_PRECISIONS)}, got {precision!r}")
+    old = torch.get_float32_matmul_precision()
+    torch.set_float32_matmul_precision(precision)
+    try:
+        yield
+    finally:
+        torch.set_float32_matmul_precision(old)
+
+
 @contextlib.contextmanager
 def cpu_threads(count: int | None, device: str):
     """Temporarily set torch's intra-op thread count (CPU only); restored afterwards."""

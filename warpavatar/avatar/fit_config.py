@@ -29,6 +29,11 @@ class FitConfig:
     # of the deformed SDF (0: off), rebuilt when this many steps old
     occupancy_grid: int = 0
     occupancy_refresh: int = 64
+    # float32 matrix products of the networks (interop.matmul_precision): "highest" (full float32)
+    # or "high" (TF32 tensor cores on a GPU; no effect on a CPU). Why: the full preset's MLPs are
+    # matrix products over 512-wide layers, which TF32 runs several times faster (docs/fit.md,
+    # "Speed on a GPU", measures the speed and the loss's deviation)
+    matmul_precision: str = "highest"
     checkpoint_every: int = 100  # write checkpoints/ckpt_NNNNNN.pt every K iterations (and at the end)
     keep_checkpoints: int = 2  # how many of the newest checkpoints to keep on disk
     image_every: int = 100  # render the validation frame every K iterations (0: only at the end)

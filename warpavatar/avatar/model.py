@@ -75,6 +75,16 @@ def gather_pixels(values: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
     return torch.gather(flat, 1, index)
 
 
+def terms_to_floats(terms: dict) -> dict[str, float]:
+    """Loss terms (scalar tensors) as floats, read back in one transfer: a ``float()`` per term
+    is a host sync each, and on a GPU every sync waits for the step's queue to drain."""
+    out = {k: float(v) for k, v in terms.items() if not torch.is_tensor(v)}
+    keys = [k for k, v in terms.items() if torch.is_tensor(v)]
+    if keys:
+        out.update(zip(keys, torch.stack([terms[k].detach().float().reshape(()) for k in keys]).tolist()))
+    return {k: out[k] for k in terms}
+
+
 def _device_generator(generator, device):
     """``generator`` when it lives on ``device`` (the ops draw on the vertices' device), else None."""
     if generator is None or torch.device(generator.device).type != torch.device(device).type:
@@ -641,4 +651,4 @@ class HeadAvatar(nn.Module):
         terms["total"].backward()
         for opt in optimizers:
             opt.step()
-        return {k: float(v.detach()) for k, v in terms.items()}
+        return terms_to_floats(terms)

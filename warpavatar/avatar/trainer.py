@@ -34,11 +34,12 @@ import torch
 from ..errors import UserError
 from ..data.sequence import sequence_fingerprint
 from ..fileio import read_json, remove_stale_temporaries
-from ..interop import cpu_threads
+from ..interop import MATMUL_PRECISIONS, cpu_threads, matmul_precision
 from ..progress import ProgressBar
 from ..viz import plot_loss_curve
 from .fit_config import FitConfig
 from .frames import FrameData, build_models, canonical_template, contact_gate
+from .model import terms_to_floats
 from .prior_choice import fit_prior
 from ..fileio import file_sha256
 from .provenance import check_model_belongs, check_resume
@@ -113,10 +114,12 @@ def build_avatar(config: FitConfig, frame_count: int, head, hand_faces, hand_can
 def make_optimizers(avatar, config: FitConfig):
     groups = avatar.parameter_groups()
     lr = avatar.config.learning_rate
-    opts = [torch.optim.Adam(groups["main"], lr=lr)]
+    # on a GPU the fused kernel: the same update, in a few launches instead of several per tensor
+    fused = str(config.device).startswith("cuda") or None
+    opts = [torch.optim.Adam(groups["main"], lr=lr, fused=fused)]
     if config.contact_net:
         c_lr = avatar.config.contact_learning_rate
-        opts.append(torch.optim.Adam(groups["contact"], lr=lr if c_lr is None else c_lr))
+        opts.append(torch.optim.Adam(groups["contact"], lr=lr if c_lr is None else c_lr, fused=fused))
     return opts
 
 
@@ -165,6 +168,8 @@ class Trainer:
             raise UserError("--device: cuda requested but no CUDA device is available")
         if config.iterations < 1:
             raise UserError(f"--iterations: expected >= 1, got {config.iterations}")
+        if config.matmul_precision not in MATMUL_PRECISIONS:
+            raise UserError(f"--matmul-precision: expected one of {', '.join(MATMUL_PRECISIONS)}, got {config.matmul_precision!r}")
         self.data = data
         self.config = config
         self.out = pathlib.Path(out)
@@ -190,7 +195,7 @@ class Trainer:
         else:
             # the warm starts are fits too: at torch's default thread count two fits sharing a 2-core
             # CPU took 322 s for 1000 geometry steps instead of 21 s
-            with cpu_threads(config.cpu_threads, config.device):
+            with cpu_threads(config.cpu_threads, config.device), matmul_precision(config.matmul_precision):
                 # a template-residual geometry starts on the template already: nothing to warm
                 if config.geometry_warmup > 0 and not self.avatar.config.geometry_template_residual:
                     self.geometry_warmup_info = warm_start_geometry(self.avatar, data, steps=config.geometry_warmup,
@@ -355,10 +360,11 @@ class Trainer:
             group["lr"] = self.main_learning_rate()
         for opt in self.optimizers:  # a held optimiser's gradients must not pile up
             opt.zero_grad(set_to_none=True)
-        if self.config.anchor_weight > 0:
-            logs = self._anchored_step(frame, optimizers)
-        else:
-            logs = self.avatar.training_step(frame, optimizers, generator=self.generator, occupancy=self.occupancy)
+        with matmul_precision(self.config.matmul_precision):
+            if self.config.anchor_weight > 0:
+                logs = self._anchored_step(frame, optimizers)
+            else:
+                logs = self.avatar.training_step(frame, optimizers, generator=self.generator, occupancy=self.occupancy)
         if self.occupancy is not None:
             self.occupancy.tick()
         self.iteration += 1
@@ -406,10 +412,10 @@ class Trainer:
         total.backward()
         for opt in optimizers:
             opt.step()
-        logs = {k: float(v.detach()) for k, v in terms.items() if k != "total"}
-        logs["anchor"] = float(anchor.detach()) * cfg.anchor_weight
-        logs["total"] = float(total.detach())
-        return logs
+        terms = {k: v for k, v in terms.items() if k != "total"}
+        terms["anchor"] = anchor * cfg.anchor_weight
+        terms["total"] = total
+        return terms_to_floats(terms)
 
     def fit(self, *, resume: bool = False, stop_after: int | None = None) -> list[dict]:
         """Train up to ``config.iterations`` (continuing a checkpoint with ``resume``).

@@ -238,7 +238,61 @@ def _cases(device: str, quick: bool, cuda: bool) -> list[BenchRow]:
         rows.append(BenchRow(f"fit_step:{phase}", size, rays, max(new[phase], 1e-9), "same phase before", max(old[phase], 1e-9)))
     rows.extend(_hash_grid_rows(device, rays, resolution, repeats, trainer))
     rows.extend(_occupancy_rows(device, rays, resolution, repeats, trainer))
+    if cuda:
+        rows.extend(_tf32_rows(device, rays, resolution, repeats, trainer))
+    else:
+        print("[fit_step] TF32 rows (matmul_precision high): GPU only, not run on this CPU", file=sys.stderr)
     rows.append(_tiny_geometry_row(device, resolution, repeats))
+    return rows
+
+
+def _tf32_rows(device: str, rays: int, resolution: int, repeats: int, plain) -> list[BenchRow]:
+    """The full preset's step with TF32 matrix products (``FitConfig.matmul_precision`` "high")
+    against full float32 (``plain``), and with TF32 and empty-space skipping together; first the
+    deviation TF32 makes: the loss of one state, and the deformed SDF at points around the head
+    (on a GPU without tensor cores both rows measure nothing)."""
+    from ..interop import matmul_precision
+
+    fast = _trainer(device, rays, resolution, fit_overrides={"matmul_precision": "high"})
+    blob = _snapshot(plain)
+    _restore(fast, blob)
+    losses = {}
+    for name, trainer in (("highest", plain), ("high", fast)):
+        _restore(trainer, blob)
+        losses[name] = trainer.step()["total"]
+    _restore(plain, blob)
+    frame = plain.data.batch(torch.tensor([0]), device)
+    state = plain.avatar.prepare(frame)
+    gen = torch.Generator(device="cpu").manual_seed(0)
+    pts = state.head_vertices[:, torch.randint(state.head_vertices.shape[1], (4096,), generator=gen).to(state.head_vertices.device)]
+    pts = pts + 0.01 * torch.randn(pts.shape, generator=gen).to(pts.device)
+    with torch.no_grad():
+        with matmul_precision("highest"):
+            f32 = plain.avatar.deformed_sdf(pts, state)
+        with matmul_precision("high"):
+            tf32 = plain.avatar.deformed_sdf(pts, state)
+    dev = (tf32 - f32).abs()
+    print(f"[fit_step] TF32 against float32 from one state: loss {losses['high']:.7g} vs {losses['highest']:.7g} "
+          f"(relative {abs(losses['high'] - losses['highest']) / max(abs(losses['highest']), 1e-30):.2e}); deformed SDF at 4096 "
+          f"points within 1 cm of the head: |difference| median {float(dev.median()) * 1e6:.2f} µm, max {float(dev.max()) * 1e6:.2f} µm",
+          file=sys.stderr)
+    both = _trainer(device, rays, resolution, fit_overrides={"matmul_precision": "high", "occupancy_grid": OCCUPANCY_GRID})
+    for trainer in (fast, both):
+        for _ in range(3 * trainer.data.frame_count):  # warm-up (and every frame's grid)
+            trainer.step()
+    t_fast, t_both, t_plain = [], [], []
+    for _ in range(repeats):
+        t_fast.append(_timed_step(fast, device))
+        t_both.append(_timed_step(both, device))
+        t_plain.append(_timed_step(plain, device))
+    step_plain = sorted(t_plain)[len(t_plain) // 2]
+    size = f"R={rays} S={fast.avatar.config.march_steps} {resolution}px"
+    rows = [BenchRow("fit_step:tf32", size, rays, sorted(t_fast)[len(t_fast) // 2], "float32 matrix products", step_plain),
+            BenchRow("fit_step:tf32+occupancy", f"{size} G={OCCUPANCY_GRID}", rays, sorted(t_both)[len(t_both) // 2],
+                     "float32, no grid", step_plain)]
+    new, old = _phases(fast, device), _phases(plain, device)
+    for phase in PHASES:
+        rows.append(BenchRow(f"fit_step:tf32:{phase}", size, rays, max(new[phase], 1e-9), "same phase, float32", max(old[phase], 1e-9)))
     return rows
 
 

@@ -1,4 +1,4 @@
-"""``python -m warpavatar.bench.time_to_quality [--variants V ...] [--minutes M] [--reference-factor K] [--evals N] [--kind K] [--frames T] [--resolution R] [--seed S] [--device cpu|cuda] [--export-resolution N] [--score-frames N] [--out DIR]``
+"""``python -m warpavatar.bench.time_to_quality [--variants V ...] [--minutes M] [--reference-factor K] [--evals N] [--kind K] [--frames T] [--resolution R] [--seed S] [--device cpu|cuda] [--export-resolution N] [--score-frames N] [--out DIR] [--time-limit S]``
 
 Time to quality of avatar fits: each variant trains on the same synthetic sequence (ground-truth
 parameters and sensor depth: the geometry's upper bound, as issue 24 asks) for a wall-clock
@@ -13,10 +13,14 @@ reference's time to it.
 
 Variants: ``full`` (the full preset), ``full-hashgrid`` (the full preset with hash-grid
 encodings, ``fit --encoding hashgrid``), ``full-occupancy`` (empty-space skipping of the march,
-``FitConfig.occupancy_grid`` 32), ``full-hashgrid-occupancy`` (both), ``tiny``,
+``FitConfig.occupancy_grid`` 32), ``full-hashgrid-occupancy`` (both), ``full-tf32``,
+``full-occupancy-tf32``, ``full-hashgrid-occupancy-tf32`` (TF32 matrix products,
+``FitConfig.matmul_precision`` "high"), ``tiny``,
 ``tiny-hashgrid``, ``tiny-occupancy``. With ``--out``: report.md,
 results.json and curves.png (face CD against training time); each variant's run folders stay
-under ``DIR/runs``.
+under ``DIR/runs``. With ``--time-limit S`` a call stops after S seconds and the same command
+continues it (the sequence, the finished variants and the running one's clock, curve and
+checkpoint are kept in ``DIR``): a GPU machine's calls may be shorter than the reference's run.
 """
 
 from __future__ import annotations
@@ -32,14 +36,20 @@ import time
 
 import numpy as np
 
+from ..errors import UserError
+
 _HASH = {"geometry_encoding": "hashgrid", "render_encoding": "hashgrid"}
 _SKIP = {"occupancy_grid": 32}
+_TF32 = {"matmul_precision": "high"}
 # name: (preset, AvatarConfig overrides, FitConfig overrides)
 VARIANTS = {
     "full": ("full", {}, {}),
     "full-hashgrid": ("full", _HASH, {}),
     "full-occupancy": ("full", {}, _SKIP),
     "full-hashgrid-occupancy": ("full", _HASH, _SKIP),
+    "full-tf32": ("full", {}, _TF32),
+    "full-occupancy-tf32": ("full", {}, {**_SKIP, **_TF32}),
+    "full-hashgrid-occupancy-tf32": ("full", _HASH, {**_SKIP, **_TF32}),
     "tiny": ("tiny", {}, {}),
     "tiny-hashgrid": ("tiny", _HASH, {}),
     "tiny-occupancy": ("tiny", {}, _SKIP),
@@ -90,14 +100,37 @@ def _score(trainer, run: pathlib.Path, seq, sequence_path, *, device: str, expor
     return out
 
 
+class TimeLimitReached(Exception):
+    """This call's ``--time-limit`` ran out; the variant's state is saved for the next call."""
+
+
+def _state_path(run: pathlib.Path) -> pathlib.Path:
+    return run / "ttq_state.json"
+
+
 def run_variant(name: str, seq, sequence_path, out: pathlib.Path, *, minutes: float, evals: int, device: str,
-                export_resolution: int, score_count: int = 4, log=print) -> dict:
-    """Train variant ``name`` for ``minutes`` of training time, scored ``evals`` times."""
+                export_resolution: int, score_count: int = 4, deadline: float | None = None, log=print) -> dict:
+    """Train variant ``name`` for ``minutes`` of training time, scored ``evals`` times.
+
+    The variant's clock, scorings and a checkpoint are kept in its run folder
+    (``ttq_state.json``, ``checkpoints/``): when ``deadline`` (a ``time.perf_counter()`` value)
+    passes, the state is saved and :class:`TimeLimitReached` raised, and the next call with the
+    same folder continues the clock and the curve from there (a finished variant is read back).
+    Why: a GPU call may be shorter than the reference's 40 minutes."""
     from ..avatar.fit_config import FitConfig
     from ..avatar.frames import build_models, frame_data_from_params, resolve_params
-    from ..avatar.trainer import Trainer
+    from ..avatar.trainer import Trainer, latest_checkpoint
+    from ..fileio import read_json, write_json
     from ..tracking.tracker import hand_side_of
 
+    run = out / name
+    saved = read_json(_state_path(run)) if _state_path(run).is_file() else None
+    if saved is not None and saved.get("minutes") != minutes:
+        raise UserError(f"{_state_path(run)}: variant {name} was started for {saved.get('minutes')} min, not {minutes}; "
+                        "use another --out")
+    if saved is not None and saved.get("done"):
+        log(f"[time_to_quality] {name}: finished in an earlier call ({saved['curve'][-1]['train_s']:.0f} s), read back")
+        return saved["result"]
     preset, avatar_overrides, fit_overrides = VARIANTS[name]
     config = FitConfig.preset_named(preset, device=device, depth="sensor", iterations=10**7, checkpoint_every=0, image_every=0,
                                     progress=False, params_source="ground_truth", **fit_overrides)
@@ -106,35 +139,60 @@ def run_variant(name: str, seq, sequence_path, out: pathlib.Path, *, minutes: fl
         config = dataclasses.replace(config, cpu_threads=None)
     head, hand = build_models(hand_side_of(seq))
     data = frame_data_from_params(seq, resolve_params(seq, "ground_truth"), head, hand, depth=config.depth)
-    run = out / name
-    trainer = Trainer(data, config, run, sequence_path=pathlib.Path(sequence_path).resolve(), head=head)
+    resuming = saved is not None and latest_checkpoint(run) is not None
+    trainer = Trainer(data, config, run, sequence_path=pathlib.Path(sequence_path).resolve(), head=head, resume=resuming)
     trainer.write_setup()
+    trained, curve = 0.0, []
+    if resuming:
+        trainer.resume()
+        trained, curve = float(saved["trained"]), list(saved["curve"])
+        log(f"[time_to_quality] {name}: continuing at {trained:.0f} s of training, step {trainer.iteration}")
     budget = 60.0 * minutes
     marks = [budget * (k + 1) / evals for k in range(evals)]
-    trained, curve = 0.0, []
     frames = score_frames(data.frame_count, trainer.validation_frame, score_count)
+
+    def save_state(done: bool = False, result: dict | None = None) -> None:
+        if not done:
+            trainer.save_checkpoint()
+        write_json(_state_path(run), {"variant": name, "minutes": minutes, "trained": trained, "curve": curve, "done": done,
+                                      "result": result})
+
     from ..interop import cpu_threads
     from .common import synchronize
 
     with cpu_threads(config.cpu_threads, device):
-        for mark in marks:
+        for mark in marks[len(curve):]:
             synchronize(device)
             t0 = time.perf_counter()
+            stopped = False
             while trained + (time.perf_counter() - t0) < mark:
+                if deadline is not None and time.perf_counter() >= deadline:
+                    stopped = True
+                    break
                 logs = trainer.step()
                 if not math.isfinite(logs["total"]):
                     raise RuntimeError(f"{name}: the loss became {logs['total']} at step {trainer.iteration}")
             synchronize(device)
             trained += time.perf_counter() - t0
+            if stopped:
+                save_state()
+                raise TimeLimitReached(f"{name}: stopped by --time-limit at {trained:.0f} s of {budget:.0f} s of training "
+                                       f"(step {trainer.iteration}); the same command continues it")
             t1 = time.perf_counter()
             point = {"train_s": round(trained, 2), "steps": trainer.iteration,
                      **_score(trainer, run, seq, sequence_path, device=device, export_resolution=export_resolution, frames=frames)}
             point["score_s"] = round(time.perf_counter() - t1, 1)
             curve.append(point)
+            save_state()
             log(f"[time_to_quality] {name}: {trained:.0f} s, {trainer.iteration} steps, face CD {point['chamfer_mm']:.2f} mm, "
                 f"contact CD {_fmt(point['contact_chamfer_mm'])} mm, PSNR {point['psnr_db']:.2f} dB (scored in {point['score_s']:.0f} s)")
-    return {"variant": name, "preset": preset, "avatar_overrides": avatar_overrides, "minutes": minutes, "score_frames": frames, "curve": curve,
-            "steps_per_s": curve[-1]["steps"] / max(curve[-1]["train_s"], 1e-9)}
+    result = {"variant": name, "preset": preset, "avatar_overrides": avatar_overrides, "fit_overrides": fit_overrides,
+              "minutes": minutes, "score_frames": frames, "curve": curve,
+              "steps_per_s": curve[-1]["steps"] / max(curve[-1]["train_s"], 1e-9)}
+    save_state(done=True, result=result)
+    for ckpt in (run / "checkpoints").glob("ckpt_*.pt"):  # finished: model.pt holds its last state
+        ckpt.unlink()
+    return result
 
 
 def _fmt(x, fmt=".2f"):
@@ -188,11 +246,36 @@ def _plot(results: list[dict], path: pathlib.Path) -> None:
     plt.close(fig)
 
 
-def main(argv=None) -> int:
+_SEQUENCE_ARGS = ("kind", "frames", "resolution", "seed")
+
+
+def _sequence(args, out: pathlib.Path) -> pathlib.Path:
+    """The synthetic sequence of ``args`` in ``out/sequence``: generated, or the one an earlier
+    call of the same kind, frames, resolution and seed left there (refused if it was another)."""
     from ..data.sequence import save_sequence
     from ..data.subject import make_subject
-    from ..data.synth import SEQUENCE_TYPES, generate_sequence
-    from ..errors import UserError
+    from ..data.synth import generate_sequence
+    from ..fileio import read_json, write_json
+
+    made = {k: getattr(args, k) for k in _SEQUENCE_ARGS}
+    record = out / "ttq_sequence.json"
+    if record.is_file() and (out / "sequence").is_dir():
+        old = read_json(record)
+        if old != made:
+            raise UserError(f"{record}: --out holds a sequence of other settings ({old}, not {made}); use another --out")
+        return out / "sequence"
+    t0 = time.perf_counter()
+    seq = generate_sequence(make_subject(args.seed), args.kind, frames=args.frames, resolution=args.resolution, seed=args.seed,
+                            device=args.device)
+    path = save_sequence(seq, out / "sequence", overwrite=True)
+    write_json(record, made)
+    print(f"[time_to_quality] sequence {args.kind} s{args.seed}, {args.frames} frames at {args.resolution} px "
+          f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+    return path
+
+
+def main(argv=None) -> int:
+    from ..data.synth import SEQUENCE_TYPES
 
     parser = argparse.ArgumentParser(prog="python -m warpavatar.bench.time_to_quality", description=__doc__.split("\n\n")[1])
     parser.add_argument("--variants", nargs="+", default=["full", "full-hashgrid"], choices=list(VARIANTS),
@@ -208,7 +291,11 @@ def main(argv=None) -> int:
     parser.add_argument("--export-resolution", type=int, default=128, help="marching-cubes cells for the scorings (default 128)")
     parser.add_argument("--score-frames", type=int, default=4, help="frames scored, spread over the sequence, the validation frame "
                         "among them (default 4)")
-    parser.add_argument("--out", type=pathlib.Path, default=None, help="folder for report.md, results.json, curves.png and the runs")
+    parser.add_argument("--out", type=pathlib.Path, default=None, help="folder for report.md, results.json, curves.png and the runs; "
+                        "a folder of an earlier call of the same settings is continued (its sequence, finished variants, "
+                        "the clock of an unfinished one)")
+    parser.add_argument("--time-limit", type=float, default=None, metavar="S",
+                        help="stop after S seconds of this call, saving the running variant's state in --out for the next call")
     args = parser.parse_args(argv)
     try:
         if args.kind not in SEQUENCE_TYPES:
@@ -220,21 +307,27 @@ def main(argv=None) -> int:
 
             if not torch.cuda.is_available():
                 raise UserError("--device: cuda requested but no CUDA device is available")
+        if args.time_limit is not None and not (args.time_limit > 0 and args.out is not None):
+            raise UserError("--time-limit: expected a number of seconds > 0, with --out (where the state is kept)")
+        deadline = None if args.time_limit is None else time.perf_counter() + args.time_limit
         with tempfile.TemporaryDirectory(prefix="warpavatar-ttq-") as tmp:
             out = args.out if args.out is not None else pathlib.Path(tmp)
             out.mkdir(parents=True, exist_ok=True)
-            t0 = time.perf_counter()
-            seq = generate_sequence(make_subject(args.seed), args.kind, frames=args.frames, resolution=args.resolution,
-                                    seed=args.seed, device=args.device)
-            seq_path = save_sequence(seq, out / "sequence", overwrite=True)
-            print(f"[time_to_quality] sequence {args.kind} s{args.seed}, {args.frames} frames at {args.resolution} px "
-                  f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+            seq_path = _sequence(args, out)
+            from ..data.sequence import load_sequence
+
+            seq = load_sequence(seq_path)
             results = []
-            for k, name in enumerate(args.variants):
-                minutes = args.minutes * (args.reference_factor if k == 0 else 1.0)
-                results.append(run_variant(name, seq, seq_path, out / "runs", minutes=minutes, evals=args.evals, device=args.device,
-                                           export_resolution=args.export_resolution, score_count=args.score_frames,
-                                           log=lambda s: print(s, file=sys.stderr, flush=True)))
+            try:
+                for k, name in enumerate(args.variants):
+                    minutes = args.minutes * (args.reference_factor if k == 0 else 1.0)
+                    results.append(run_variant(name, seq, seq_path, out / "runs", minutes=minutes, evals=args.evals, device=args.device,
+                                               export_resolution=args.export_resolution, score_count=args.score_frames,
+                                               deadline=deadline, log=lambda s: print(s, file=sys.stderr, flush=True)))
+            except TimeLimitReached as exc:
+                print(f"[time_to_quality] {exc}; finished so far: {', '.join(r['variant'] for r in results) or 'none'}",
+                      file=sys.stderr, flush=True)
+                return 0
             table = format_table(results)
             print(table)
             if args.out is not None:

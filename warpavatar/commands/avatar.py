@@ -38,6 +38,12 @@ def register(subparsers) -> None:
     p.add_argument("--encoding", default=None, choices=["frequency", "hashgrid"],
                    help="how the geometry and colour networks see the canonical point: positional encoding alone, or also a "
                    "multi-resolution hash grid (Warp kernels; preset default frequency)")
+    p.add_argument("--occupancy-grid", type=int, default=None, metavar="G",
+                   help="empty-space skipping of the march: G cells per side of each frame's grid of the deformed SDF "
+                   "(default 0: off; the GPU measurements in docs/fit.md used 32)")
+    p.add_argument("--frames-per-step", type=int, default=None, help="frames drawn per optimisation step (default 1)")
+    p.add_argument("--matmul-precision", default=None, choices=["highest", "high"],
+                   help="float32 matrix products: highest (full float32, default) or high (TF32 tensor cores on a GPU)")
     p.add_argument("--no-contact-gate", action="store_true",
                    help="let every frame deform (default: frames whose hand stays over 2 mm off the head get no contact deformation)")
     p.add_argument("--depth", default="none", choices=["none", "sensor", "estimate"],
@@ -183,6 +189,16 @@ def _cmd_fit(args: argparse.Namespace) -> None:
         if not 0.0 < args.main_lr_final <= 1.0:
             raise UserError(f"--main-lr-final: expected a fraction in (0, 1], got {args.main_lr_final}")
         overrides["main_lr_final"] = args.main_lr_final
+    if args.occupancy_grid is not None:
+        if args.occupancy_grid != 0 and args.occupancy_grid < 2:
+            raise UserError(f"--occupancy-grid: expected 0 (off) or >= 2 cells per side, got {args.occupancy_grid}")
+        overrides["occupancy_grid"] = args.occupancy_grid
+    if args.frames_per_step is not None:
+        if args.frames_per_step < 1:
+            raise UserError(f"--frames-per-step: expected >= 1, got {args.frames_per_step}")
+        overrides["frames_per_step"] = args.frames_per_step
+    if args.matmul_precision is not None:
+        overrides["matmul_precision"] = args.matmul_precision
     for key, v in (("iterations", args.iterations), ("checkpoint_every", args.checkpoint_every), ("image_every", args.image_every)):
         if v is not None:
             overrides[key] = v
