@@ -94,6 +94,9 @@ def _score(trainer, run: pathlib.Path, seq, sequence_path, *, device: str, expor
     finally:
         trainer.avatar.train(was)
     out = {k: metrics["mean"].get(k) for k, _ in KEYS}
+    # every mean figure of eval (F5, the posed template's CDs beside the fit's, ...): the full
+    # preset's table of a run (issue 23) comes from the same scorings
+    out["eval"] = {k: v for k, v in metrics["mean"].items() if v is None or isinstance(v, (int, float))}
     # over the true face pixels: the avatar renders no background, so a whole-image PSNR would
     # measure the backdrop (measured: 6.6 dB at every scoring of a first GPU run)
     out["psnr_db"] = psnr(rgb, trainer.data.images[i].numpy(), trainer.data.face_masks[i].numpy())
