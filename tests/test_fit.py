@@ -960,6 +960,14 @@ def test_run_chain_keeps_only_the_final_model(seq_dir, tmp_path):
     after = torch.load(out / "fit" / "model.pt", weights_only=True)
     assert after["iteration"] == before["iteration"] == 2 and len(after["history"]) == 2
     assert all(torch.equal(before["model"][k], after["model"][k]) for k in before["model"])
+    # a fit of other settings is refused, or (the demo's folder) fitted afresh
+    from warpavatar.errors import ProvenanceMismatch
+
+    with pytest.raises(ProvenanceMismatch, match="other settings"):
+        run_chain(seq_dir, out, iterations=2, skip_track=True, export_resolution=24, depth="sensor")
+    run_chain(seq_dir, out, iterations=2, skip_track=True, export_resolution=24, depth="sensor", refit_changed=True)
+    assert json.loads((out / "fit" / "fit_config.json").read_text())["fit"]["depth"] == "sensor"
+    assert torch.load(out / "fit" / "model.pt", weights_only=True)["iteration"] == 2
 
 
 def test_run_chain_passes_the_depth_choice_to_track_and_fit(seq_dir, tmp_path):

@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from .errors import UserError
+from .errors import ProvenanceMismatch, UserError
 
 __all__ = ["fit_sequence", "run_chain", "synthetic_demo", "run_fit_ablation", "ABLATIONS", "format_ablation_table"]
 
@@ -93,12 +93,14 @@ def _loadavg() -> list[float] | None:
 
 def run_chain(sequence_path, out, *, preset: str = "tiny", iterations: int | None = None, device: str = "cpu",
               track_iterations: int | None = None, export_resolution: int | None = None, skip_track: bool = False,
-              extra_timings: dict | None = None, force: bool = False, depth: str = "none") -> dict:
+              extra_timings: dict | None = None, force: bool = False, depth: str = "none", refit_changed: bool = False) -> dict:
     """track → fit → export → eval (eval when the sequence has ground truth). Returns run.json.
     ``depth``: "sensor" tracks and fits with the sequence's metric depth/ maps, "estimate" fits
     with its monocular depth_estimate/ as well (tracking always reads it), "none" (docs/fit.md, "Depth").
     A fit already in OUT/fit is resumed only when it was made from the same sequence and settings,
-    unless ``force`` (:mod:`warpavatar.avatar.provenance`)."""
+    unless ``force`` (:mod:`warpavatar.avatar.provenance`); with ``refit_changed`` one made from
+    other inputs is deleted and fitted afresh instead of refused (the demo's own folder, whose
+    inputs change with the code that makes them)."""
     from .avatar.evaluate import evaluate_run
     from .avatar.export import export_run
     from .fileio import write_json
@@ -127,8 +129,15 @@ def run_chain(sequence_path, out, *, preset: str = "tiny", iterations: int | Non
     if preset == "full" and device == "cpu":
         config = dataclasses.replace(config, cpu_threads=None)
     fit_dir = out / "fit"
-    fit_sequence(sequence_path, fit_dir, config, tracked=tracked, sequence=seq,
-                 resume=(fit_dir / "checkpoints").exists() or (fit_dir / "model.pt").exists(), force=force)
+    try:
+        fit_sequence(sequence_path, fit_dir, config, tracked=tracked, sequence=seq,
+                     resume=(fit_dir / "checkpoints").exists() or (fit_dir / "model.pt").exists(), force=force)
+    except ProvenanceMismatch as exc:
+        if not refit_changed:
+            raise
+        print(f"run: {fit_dir} was made from other inputs ({exc}); fitting afresh", file=sys.stderr)
+        shutil.rmtree(fit_dir)
+        fit_sequence(sequence_path, fit_dir, config, tracked=tracked, sequence=seq, force=force)
     if (fit_dir / "model.pt").exists():
         # the finished fit's model.pt is all that export and eval read, and a rerun resumes from
         # it; the intermediate checkpoints (two more copies of model and optimiser) only serve
@@ -164,13 +173,27 @@ def synthetic_demo(out, *, preset: str = "tiny", iterations: int | None = None, 
     seq_dir = out / "sequence"
     t0 = time.perf_counter()
     load0 = _loadavg()
-    if not (seq_dir / "sequence.json").exists():
-        seq = generate_sequence(make_subject(DEMO["subject"], difficulty=DEMO["difficulty"]), DEMO["sequence"], frames=frames or DEMO["frames"],
-                                resolution=resolution or DEMO["resolution"], seed=DEMO["seed"], device=device)
+    seq = generate_sequence(make_subject(DEMO["subject"], difficulty=DEMO["difficulty"]), DEMO["sequence"], frames=frames or DEMO["frames"],
+                            resolution=resolution or DEMO["resolution"], seed=DEMO["seed"], device=device)
+    if (seq_dir / "sequence.json").exists():
+        # a demo folder of another version: its sequence stays only if this code makes the same
+        # one (then the fit resumes); otherwise it is replaced, and run_chain fits afresh
+        from .data.sequence import sequence_fingerprint
+
+        fresh = out / "sequence.new"
+        shutil.rmtree(fresh, ignore_errors=True)
+        save_sequence(seq, fresh, overwrite=False)
+        if sequence_fingerprint(fresh) == sequence_fingerprint(seq_dir):
+            shutil.rmtree(fresh)
+        else:
+            print(f"run: {seq_dir} was made by other code; replaced by this version's", file=sys.stderr)
+            shutil.rmtree(seq_dir)
+            fresh.rename(seq_dir)
+    else:
         save_sequence(seq, seq_dir, overwrite=False)
     synth_s = time.perf_counter() - t0
     info = run_chain(seq_dir, out, preset=preset, iterations=iterations, device=device, track_iterations=track_iterations,
-                     export_resolution=export_resolution, extra_timings={"synth_s": synth_s}, depth=depth)
+                     export_resolution=export_resolution, extra_timings={"synth_s": synth_s}, depth=depth, refit_changed=True)
     info["load_average_start"] = load0
     from .fileio import write_json
 

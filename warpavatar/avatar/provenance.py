@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import pathlib
 
-from ..errors import UserError
+from ..errors import ProvenanceMismatch, UserError
 
 __all__ = ["check_sequence", "check_tracked_sequence", "check_resume", "check_model_belongs", "RESUME_FREE_FIELDS"]
 
@@ -26,7 +26,7 @@ RESUME_FREE_FIELDS = frozenset({"iterations", "checkpoint_every", "image_every",
 
 def _refuse(message: str, force: bool) -> None:
     if not force:
-        raise UserError(message + "; pass --force to go on anyway")
+        raise ProvenanceMismatch(message + "; pass --force to go on anyway")
 
 
 def check_sequence(recorded: str | None, sequence_path, *, subject: str, force: bool = False) -> None:
