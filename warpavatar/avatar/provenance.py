@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import pathlib
 
-from ..errors import ProvenanceMismatch, UserError
+from ..errors import ProvenanceMismatch
 
 __all__ = ["check_sequence", "check_tracked_sequence", "check_resume", "check_model_belongs", "RESUME_FREE_FIELDS"]
 
