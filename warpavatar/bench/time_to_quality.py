@@ -15,7 +15,8 @@ Variants: ``full`` (the full preset), ``full-hashgrid`` (the full preset with ha
 encodings, ``fit --encoding hashgrid``), ``full-occupancy`` (empty-space skipping of the march,
 ``FitConfig.occupancy_grid`` 32), ``full-hashgrid-occupancy`` (both), ``full-tf32``,
 ``full-occupancy-tf32``, ``full-hashgrid-occupancy-tf32`` (TF32 matrix products,
-``FitConfig.matmul_precision`` "high"), ``tiny``,
+``FitConfig.matmul_precision`` "high"), ``full-occupancy-rays8k`` (the grid and 8192 rays a
+step instead of 2048), ``tiny``,
 ``tiny-hashgrid``, ``tiny-occupancy``. With ``--out``: report.md,
 results.json and curves.png (face CD against training time); each variant's run folders stay
 under ``DIR/runs``. With ``--time-limit S`` a call stops after S seconds and the same command
@@ -50,6 +51,7 @@ VARIANTS = {
     "full-tf32": ("full", {}, _TF32),
     "full-occupancy-tf32": ("full", {}, {**_SKIP, **_TF32}),
     "full-hashgrid-occupancy-tf32": ("full", _HASH, {**_SKIP, **_TF32}),
+    "full-occupancy-rays8k": ("full", {"rays_per_frame": 8192}, _SKIP),
     "tiny": ("tiny", {}, {}),
     "tiny-hashgrid": ("tiny", _HASH, {}),
     "tiny-occupancy": ("tiny", {}, _SKIP),
