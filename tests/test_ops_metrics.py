@@ -54,6 +54,15 @@ def test_closest_points_match_trimesh(device):
     np.testing.assert_allclose(dist.cpu().numpy(), ref_dist, atol=1e-6)
     np.testing.assert_allclose(closest.cpu().numpy(), ref_closest, atol=1e-5)
     assert face.min() >= 0 and face.max() < len(mesh.faces)
+    # a BVH built once for many queries (rigid_icp's) answers the same; another surface's is refused
+    from warpavatar.interop import WarpMesh
+
+    verts, faces = _t(mesh, device)
+    bvh = WarpMesh(verts, faces, support_winding_number=False)
+    again = closest_points_on_mesh(torch.tensor(pts, dtype=torch.float32, device=device), verts, faces, mesh=bvh)
+    assert torch.equal(again[0], dist) and torch.equal(again[1], face) and torch.equal(again[2], closest)
+    with pytest.raises(ValueError, match="mesh: expected the BVH"):
+        closest_points_on_mesh(torch.tensor(pts, dtype=torch.float32, device=device), verts[:-1], faces, mesh=bvh)
 
 
 @pytest.mark.parametrize("mode", ["surface", "points"])

@@ -302,7 +302,8 @@ def evaluate_run(run, gt_sequence, *, out=None, samples: int = 20_000, device: s
 
             def aligned_metrics(v, f):
                 """region_metrics and vertex errors of mesh (v, f) after its rigid alignment to the gt face region."""
-                R, shift, icp = rigid_icp(torch.as_tensor(np.asarray(v), dtype=torch.float64), gv, gt_faces, face_mask=face_triangles)
+                R, shift, icp = rigid_icp(torch.as_tensor(np.asarray(v), dtype=torch.float64), gv, gt_faces, face_mask=face_triangles,
+                                          device=device)
                 va = (np.asarray(v, dtype=np.float64) @ R.T + shift).astype(np.float32)
                 e = vertex_error_mm(gv, va, f)
                 from scipy.spatial.transform import Rotation

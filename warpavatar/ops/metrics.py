@@ -82,12 +82,14 @@ def nearest_points(queries: torch.Tensor, points: torch.Tensor, *, cell_size: fl
     return result, distance
 
 
-def closest_points_on_mesh(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def closest_points_on_mesh(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor, *,
+                           mesh: WarpMesh | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Unsigned distance from each point to a triangle mesh's surface (Warp BVH).
 
     points [N, 3] (m); vertices [V, 3] (m); faces [F, 3] integer. Returns (distance [N] [m],
     face [N] long id of the closest triangle, closest [N, 3] closest surface point). Not
-    differentiable.
+    differentiable. ``mesh``: the BVH of (vertices, faces) on the points' device, built by the
+    caller for many queries of one surface (None: built here).
     """
     _check_points(points, "points")
     _check_points(vertices, "vertices")
@@ -102,7 +104,10 @@ def closest_points_on_mesh(points: torch.Tensor, vertices: torch.Tensor, faces: 
     face = torch.empty(N, dtype=torch.int32, device=device)
     closest = torch.empty((N, 3), dtype=torch.float32, device=device)
     distance = torch.empty(N, dtype=torch.float32, device=device)
-    mesh = WarpMesh(vertices.to(device), faces, support_winding_number=False)
+    if mesh is None:
+        mesh = WarpMesh(vertices.to(device), faces, support_winding_number=False)
+    elif mesh.device != device or mesh.vertex_count != vertices.shape[0]:
+        raise ValueError(f"mesh: expected the BVH of the {vertices.shape[0]} vertices on {device}, got {mesh.vertex_count} on {mesh.device}")
     if N:
         with torch_stream(device):
             wp.launch(
@@ -119,7 +124,7 @@ def closest_points_on_mesh(points: torch.Tensor, vertices: torch.Tensor, faces: 
 
 
 def rigid_icp(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor, *, face_mask: torch.Tensor | None = None,
-              iterations: int = 60, tolerance: float = 1e-7, reject: float = 3.0) -> tuple[np.ndarray, np.ndarray, dict]:
+              iterations: int = 60, tolerance: float = 1e-7, reject: float = 3.0, device=None) -> tuple[np.ndarray, np.ndarray, dict]:
     """The rigid motion (R [3, 3], t [3], float64) that best moves ``points`` [N, 3] onto the
     surface (``vertices``, ``faces``): point-to-plane ICP (Chen & Medioni), the closest surface
     point of each point and its triangle's normal as its partner, the linearised least-squares
@@ -131,8 +136,12 @@ def rigid_icp(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor,
     region, so that the neck stump or the back of the head cannot pull the alignment); pairs
     farther than ``reject`` × their median distance are dropped each iteration (a dent, or a
     surface the other mesh lacks). Returns (R, t, info {"iterations", "rms_mm" before and
-    after over the kept pairs, "pairs"}); the aligned points are ``points @ R.T + t``."""
+    after over the kept pairs, "pairs"}); the aligned points are ``points @ R.T + t``.
+    ``device``: where the closest-point queries run (None: the vertices' device); the surface's
+    BVH is built there once."""
     _check_points(points, "points")
+    device = vertices.device if device is None else torch.device(device)
+    surface = WarpMesh(vertices.detach().to(device=device, dtype=torch.float32), faces.to(device), support_winding_number=False)
     src = points.detach().double().cpu()
     fv = vertices.detach().double().cpu().numpy()[faces.cpu().numpy()]
     normals = np.cross(fv[:, 1] - fv[:, 0], fv[:, 2] - fv[:, 0])
@@ -141,8 +150,9 @@ def rigid_icp(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor,
     first_rms, last_rms, pairs, it = None, None, 0, 0
     for it in range(1, int(iterations) + 1):
         moved = src.numpy() @ R.T + t
-        dist, face, closest = closest_points_on_mesh(torch.as_tensor(moved, dtype=torch.float32), vertices, faces)
-        d, face, closest = dist.double().numpy(), face.numpy(), closest.double().numpy()
+        dist, face, closest = closest_points_on_mesh(torch.as_tensor(moved, dtype=torch.float32, device=device), vertices, faces,
+                                                     mesh=surface)
+        d, face, closest = dist.double().cpu().numpy(), face.cpu().numpy(), closest.double().cpu().numpy()
         keep = np.ones(len(d), bool) if face_mask is None else face_mask.cpu().numpy()[face]
         if keep.sum() < 3:
             break
