@@ -13,6 +13,7 @@ import pathlib
 import re
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -1096,13 +1097,22 @@ def test_time_to_quality_continues_a_stopped_variant_where_it_stopped(tmp_path, 
 
     with pytest.raises(Interrupted):
         ttq.run_variant("tiny-cold", seq, seq_path, tmp_path / "runs", log=stop_after_first, **run)
-    first = json.loads((tmp_path / "runs" / "tiny-cold" / "ttq_state.json").read_text())
+    state_file = tmp_path / "runs" / "tiny-cold" / "ttq_state.json"
+    first = json.loads(state_file.read_text())
     assert len(first["curve"]) == 1 and not first["done"] and first["trained"] >= 1.5
+    # a scoring that would outlast the call's deadline (judged by the last one's length) is left
+    # to the next call, which scores at once
+    slow = {**first, "curve": [{**first["curve"][0], "score_s": 1e9}]}
+    state_file.write_text(json.dumps(slow))
     lines = []
+    with pytest.raises(ttq.TimeLimitReached):
+        ttq.run_variant("tiny-cold", seq, seq_path, tmp_path / "runs", log=lines.append, deadline=time.perf_counter() + 1e6, **run)
+    held = json.loads(state_file.read_text())
+    assert "continuing at" in lines[0] and len(held["curve"]) == 1 and held["trained"] >= 3.0
+    state_file.write_text(json.dumps({**held, "curve": first["curve"]}))
     result = ttq.run_variant("tiny-cold", seq, seq_path, tmp_path / "runs", log=lines.append, **run)
-    assert "continuing at" in lines[0]
     assert result["curve"][0] == first["curve"][0] and len(result["curve"]) == 2
-    assert result["curve"][1]["train_s"] >= 3.0 and result["curve"][1]["steps"] > first["curve"][0]["steps"]
+    assert result["curve"][1]["train_s"] == round(held["trained"], 2) and result["curve"][1]["steps"] > first["curve"][0]["steps"]
     assert not list((tmp_path / "runs" / "tiny-cold" / "checkpoints").glob("ckpt_*.pt"))
 
     def no_training(*args, **kwargs):

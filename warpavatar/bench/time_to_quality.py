@@ -179,7 +179,10 @@ def run_variant(name: str, seq, sequence_path, out: pathlib.Path, *, minutes: fl
                     raise RuntimeError(f"{name}: the loss became {logs['total']} at step {trainer.iteration}")
             synchronize(device)
             trained += time.perf_counter() - t0
-            if stopped:
+            # a scoring that the deadline would cut off (as long as the last one) is left to the
+            # next call, which scores at once: it finds the clock at this mark
+            expected = curve[-1]["score_s"] if curve else 0.0
+            if stopped or (deadline is not None and time.perf_counter() + expected > deadline):
                 save_state()
                 raise TimeLimitReached(f"{name}: stopped by --time-limit at {trained:.0f} s of {budget:.0f} s of training "
                                        f"(step {trainer.iteration}); the same command continues it")
