@@ -16,7 +16,8 @@ encodings, ``fit --encoding hashgrid``), ``full-occupancy`` (empty-space skippin
 ``FitConfig.occupancy_grid`` 32), ``full-hashgrid-occupancy`` (both), ``full-tf32``,
 ``full-occupancy-tf32``, ``full-hashgrid-occupancy-tf32`` (TF32 matrix products,
 ``FitConfig.matmul_precision`` "high"), ``full-occupancy-rays8k`` (the grid and 8192 rays a
-step instead of 2048), ``tiny``,
+step instead of 2048), ``full-rays8k`` (8192 rays), ``full-frames4`` (four frames of 2048 rays a
+step), ``tiny``,
 ``tiny-hashgrid``, ``tiny-occupancy``. With ``--out``: report.md,
 results.json and curves.png (face CD against training time); each variant's run folders stay
 under ``DIR/runs``. With ``--time-limit S`` a call stops after S seconds and the same command
@@ -52,6 +53,9 @@ VARIANTS = {
     "full-occupancy-tf32": ("full", {}, {**_SKIP, **_TF32}),
     "full-hashgrid-occupancy-tf32": ("full", _HASH, {**_SKIP, **_TF32}),
     "full-occupancy-rays8k": ("full", {"rays_per_frame": 8192}, _SKIP),
+    # the GPU step is launch-bound (docs/fit.md, "Speed on a GPU"): more rays a step cost little
+    "full-rays8k": ("full", {"rays_per_frame": 8192}, {}),
+    "full-frames4": ("full", {}, {"frames_per_step": 4}),
     "tiny": ("tiny", {}, {}),
     "tiny-hashgrid": ("tiny", _HASH, {}),
     "tiny-occupancy": ("tiny", {}, _SKIP),
