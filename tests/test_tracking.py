@@ -249,6 +249,28 @@ def test_cli_track_writes_documented_files(tiny_sequence, tmp_path, capsys):
     assert "track [" in capsys.readouterr().err  # the progress bar
 
 
+def test_tracked_params_file_is_the_same_bytes_under_any_hash_seed(tiny_sequence, tmp_path):
+    # a fit's resume compares the tracked file's sha256, so two trackings of one sequence must
+    # write the same bytes; the loss history's key order once followed a set's, which changes
+    # with PYTHONHASHSEED (every `make demo` rerun then refused to resume its fit)
+    import hashlib
+    import os
+    import subprocess
+    import sys
+
+    seq_dir = tmp_path / "seq"
+    _save(tiny_sequence, seq_dir)
+    digests = []
+    for seed in ("1", "2"):
+        out = tmp_path / f"out{seed}"
+        env = {**os.environ, "PYTHONHASHSEED": seed}
+        r = subprocess.run([sys.executable, "-m", "warpavatar.cli", "track", str(seq_dir), "--out", str(out), "--iterations", "6",
+                            "--no-video"], capture_output=True, text=True, env=env, timeout=300)
+        assert r.returncode == 0, r.stderr
+        digests.append(hashlib.sha256((out / "tracked_params.json").read_bytes()).hexdigest())
+    assert digests[0] == digests[1]
+
+
 def test_cli_track_malformed_sequence_one_line_exit_2(tmp_path, capsys):
     from warpavatar.cli import main
 

@@ -567,7 +567,9 @@ class HandFaceTracker:
                 if lo is not None:
                     with torch.no_grad():
                         var["hand_art"].copy_(torch.maximum(torch.minimum(var["hand_art"], hi), lo))
-                for k in set(history) | set(terms):
+                # in a fixed order (a set's order changes with PYTHONHASHSEED): the key order reaches
+                # tracked_params.json, whose hash a later fit's resume compares
+                for k in list(history) + [k for k in terms if k not in history]:
                     history.setdefault(k, [float("nan")] * it)
                     history[k].append(float(terms[k].detach()) if k in terms else float("nan"))
                 it += 1
