@@ -560,6 +560,19 @@ def test_speed_options_reach_the_step_and_the_run_record(seq_dir, tmp_path, monk
     assert torch.get_float32_matmul_precision() == before
 
 
+
+def test_loss_terms_read_back_in_one_transfer_equal_one_float_each(device):
+    # interop.terms_to_floats (the fit's and the tracker's logs): the values float() gives per
+    # term, float32 and float64 alike, plain numbers passed through, in the terms' order
+    from warpavatar.interop import terms_to_floats
+
+    terms = {"b": torch.tensor(1 / 3, device=device), "a": torch.tensor(1 / 3, dtype=torch.float64, device=device),
+             "n": 2, "z": torch.tensor([[0.1]], device=device)}
+    out = terms_to_floats(terms)
+    assert list(out) == ["b", "a", "n", "z"]
+    assert out == {"b": float(terms["b"]), "a": 1 / 3, "n": 2.0, "z": float(terms["z"].reshape(()))}
+
+
 def test_geometry_warm_start_fits_the_template_sdf(seq_dir, tmp_path):
     """The geometry warm start moves the canonical SDF from the initial sphere onto the canonical
     template: the reported mean |f| at the template's vertices is recomputed here and far below the

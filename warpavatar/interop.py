@@ -170,6 +170,17 @@ class WarpMesh:
             self.mesh.refit()
 
 
+def terms_to_floats(terms: dict) -> dict[str, float]:
+    """Loss terms (scalar tensors) as floats, read back in one transfer: a ``float()`` per term
+    is a host sync each, and on a GPU every sync waits for the step's queue to drain."""
+    out = {k: float(v) for k, v in terms.items() if not torch.is_tensor(v)}
+    keys = [k for k, v in terms.items() if torch.is_tensor(v)]
+    if keys:
+        # float64: exact for float32 and float64 terms alike (what float() of each would give)
+        out.update(zip(keys, torch.stack([terms[k].detach().double().reshape(()) for k in keys]).tolist()))
+    return {k: out[k] for k in terms}
+
+
 MATMUL_PRECISIONS = ("highest", "high")
 
 

@@ -26,6 +26,7 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
+from ..interop import terms_to_floats
 from ..ops.mesh_sdf import MeshSequence, mesh_sdf
 from ..ops.raycast import render
 from ..ops.sampling import interpolate_surface, sample_surface
@@ -73,16 +74,6 @@ def gather_pixels(values: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
     flat = values.reshape(B, H * W, *values.shape[3:])
     index = pixels.reshape(B, -1, *([1] * (flat.ndim - 2))).expand(-1, -1, *flat.shape[2:])
     return torch.gather(flat, 1, index)
-
-
-def terms_to_floats(terms: dict) -> dict[str, float]:
-    """Loss terms (scalar tensors) as floats, read back in one transfer: a ``float()`` per term
-    is a host sync each, and on a GPU every sync waits for the step's queue to drain."""
-    out = {k: float(v) for k, v in terms.items() if not torch.is_tensor(v)}
-    keys = [k for k, v in terms.items() if torch.is_tensor(v)]
-    if keys:
-        out.update(zip(keys, torch.stack([terms[k].detach().float().reshape(()) for k in keys]).tolist()))
-    return {k: out[k] for k in terms}
 
 
 def _device_generator(generator, device):

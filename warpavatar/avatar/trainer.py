@@ -34,12 +34,11 @@ import torch
 from ..errors import UserError
 from ..data.sequence import sequence_fingerprint
 from ..fileio import read_json, remove_stale_temporaries
-from ..interop import MATMUL_PRECISIONS, cpu_threads, matmul_precision
+from ..interop import MATMUL_PRECISIONS, cpu_threads, matmul_precision, terms_to_floats
 from ..progress import ProgressBar
 from ..viz import plot_loss_curve
 from .fit_config import FitConfig
 from .frames import FrameData, build_models, canonical_template, contact_gate
-from .model import terms_to_floats
 from .prior_choice import fit_prior
 from ..fileio import file_sha256
 from .provenance import check_model_belongs, check_resume

@@ -46,6 +46,7 @@ import numpy as np
 import torch
 
 from ..errors import UserError
+from ..interop import terms_to_floats
 from ..progress import ProgressBar
 
 __all__ = ["TrackingConfig", "TrackingResult", "HandFaceTracker", "PRESETS", "config_preset", "pose_models", "contact_evidence", "calibrate_depth_estimate", "landmark_loss", "smoothness_loss", "penetration_loss", "evaluate_tracking", "evaluate_params", "initial_params", "hand_side_of", "ABLATION"]
@@ -569,12 +570,13 @@ class HandFaceTracker:
                         var["hand_art"].copy_(torch.maximum(torch.minimum(var["hand_art"], hi), lo))
                 # in a fixed order (a set's order changes with PYTHONHASHSEED): the key order reaches
                 # tracked_params.json, whose hash a later fit's resume compares
+                values = terms_to_floats(terms)  # one transfer, not a host sync per term
                 for k in list(history) + [k for k in terms if k not in history]:
                     history.setdefault(k, [float("nan")] * it)
-                    history[k].append(float(terms[k].detach()) if k in terms else float("nan"))
+                    history[k].append(values.get(k, float("nan")))
                 it += 1
                 if bar:
-                    bar.update(it, float(terms["total"].detach()), text=f"stage {stage}")
+                    bar.update(it, values["total"], text=f"stage {stage}")
         if bar:
             bar.close()
 
