@@ -25,6 +25,12 @@ Rows:
   reference is the step (phase) without. ``fit_step:occupancy:rebuild``: a step that rebuilds
   its frame's grid (paid once per ``occupancy_refresh`` steps and frame).
 
+* ``fit_step:tf32`` and ``fit_step:tf32+occupancy`` (GPU only: TF32 changes nothing on a CPU):
+  the same step with TF32 matrix products (``FitConfig.matmul_precision`` "high"), alone and
+  with the occupancy grid, against the float32 step, then split in phases (``fit_step:tf32:*``);
+  before them the loss of one state and the deformed SDF at 4096 points near the head under both
+  precisions are printed to stderr.
+
 * ``tiny_step:template_residual``: median wall time of a step of the tiny preset (its 256
   rays, the CPU fit's size) with the template-residual geometry (the preset's default); the
   reference is the same step with the free geometry network (``--geometry free``), two trainers
