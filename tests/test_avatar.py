@@ -209,6 +209,44 @@ def test_march_secant_and_implicit_gradient_on_analytic_sphere():
     assert torch.allclose(one, -radius.detach() / root[0, 3], rtol=1e-5)
 
 
+def test_march_bracket_refinement_finds_the_same_hits_in_fewer_evaluations():
+    # AvatarConfig.march_refine: the first bracket cut into K parts in one pass, then the secant
+    # steps; on the analytic sphere 8 parts and 2 steps (3 SDF calls after the samples, not 8)
+    # land within 1e-8 m of the first intersection (measured 2.6e-9; 8 secant steps 7e-16)
+    dt = torch.float64
+    c = torch.tensor([0.01, -0.02, 0.0], dtype=dt)
+    r = 0.1
+    o = torch.tensor([0.0, 0.0, 0.6], dtype=dt).expand(1, 64, 3).contiguous()
+    d = torch.nn.functional.normalize(c + 0.08 * (torch.rand(64, 3, dtype=dt) - 0.5) - o[0], dim=-1)[None]
+    near, far = ray_sphere_interval(o, d, c[None], torch.tensor([0.2], dtype=dt))
+    calls = []
+
+    def sdf_fn(p):
+        calls.append(p.shape[1])
+        return (p - c).norm(dim=-1) - r
+
+    oc = c - o
+    b = (oc * d).sum(-1)
+    t_true = b - torch.sqrt(b * b - (oc * oc).sum(-1) + r * r)
+    plain = march_rays(sdf_fn, o, d, near, far, steps=24, secant_steps=8)
+    plain_calls, calls[:] = len(calls), []
+    refined = march_rays(sdf_fn, o, d, near, far, steps=24, secant_steps=2, refine=8)
+    assert refined.hit.all() and plain.hit.all()
+    assert (refined.t - t_true).abs().max() < 1e-8 and (plain.t - t_true).abs().max() < 1e-9
+    assert len(calls) == plain_calls - 5
+    # a bracket that holds two surfaces (a 8 mm plate 2.6 cm in front of a ball, samples 5 cm
+    # apart): the refined march stops at the plate's front, the first crossing along the ray
+    o1 = torch.tensor([[[0.0, 0.0, 0.3]]], dtype=dt)
+    d1 = torch.tensor([[[0.0, 0.0, -1.0]]], dtype=dt)
+
+    def plate_and_ball(p):
+        return torch.minimum((p[..., 2] - 0.12).abs() - 0.004, p.norm(dim=-1) - 0.1)
+
+    near1, far1 = torch.tensor([[0.15]], dtype=dt), torch.tensor([[0.2015]], dtype=dt)  # z from 0.15 down to 0.0985
+    res = march_rays(plate_and_ball, o1, d1, near1, far1, steps=2, secant_steps=4, refine=8)
+    assert res.hit.all() and abs(float(res.t[0, 0]) - (0.3 - 0.124)) < 1e-9
+
+
 def test_march_misses_and_min_sdf():
     o = torch.zeros(1, 2, 3)
     d = torch.tensor([[[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]]])

@@ -25,7 +25,7 @@ _POSITIVE_INTS = (
     "hash_log2_table", "hash_base_resolution", "hash_max_resolution",
 )
 _NON_NEGATIVE_INTS = ("geometry_frequencies", "deformer_frequencies", "render_frequencies", "hand_frequencies",
-                      "contact_frequencies", "secant_steps")
+                      "contact_frequencies", "secant_steps", "march_refine")
 _POSITIVE_FLOATS = ("softplus_beta", "bound_margin", "bound_scale", "mask_alpha", "learning_rate", "depth_scale", "hash_bound")
 ENCODINGS = ("frequency", "hashgrid")
 _NON_NEGATIVE_FLOATS = (
@@ -94,6 +94,10 @@ class AvatarConfig:
     rays_per_frame: int = 2048  # rays drawn per frame and training step
     march_steps: int = 100  # uniform samples per ray between near and far
     secant_steps: int = 8  # secant (regula falsi) refinements of the first sign change
+    # the first sign change's bracket cut into this many equal parts, all evaluated in one pass,
+    # before the secant steps (0: off). Why: on a GPU the step is launch-bound and every secant
+    # step is one small evaluation of the networks (docs/fit.md, "Speed on a GPU")
+    march_refine: int = 0
     bound_scale: float = 1.15  # bounding sphere = scale x the posed head mesh's bounding sphere
     chunk_size: int = 65536  # points per network evaluation while marching (memory bound)
 

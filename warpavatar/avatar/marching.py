@@ -117,6 +117,7 @@ def march_rays(
     steps: int,
     secant_steps: int,
     proxy: Callable[[torch.Tensor], tuple] | None = None,
+    refine: int = 0,
 ) -> MarchResult:
     """First outside-to-inside crossing of ``sdf_fn`` along each ray.
 
@@ -132,6 +133,9 @@ def march_rays(
             value stands for the SDF (it must have the SDF's sign and not exceed its magnitude)
             and ``sdf_fn`` is not called. The crossing found is the same; the ends of its bracket
             are evaluated by ``sdf_fn`` before the secant steps.
+        refine: with K >= 2, the first bracket is cut into K equal parts, their K − 1 inner
+            points evaluated in one pass, and the secant steps start from the first sign change
+            among them (a K-fold narrower bracket for one evaluation); 0 or 1: off.
 
     Returns:
         :class:`MarchResult`. A ray counts as a hit when some sample pair goes from f > 0 to
@@ -173,7 +177,7 @@ def march_rays(
             lo = max(0, s0 - 1)  # the pair across the block boundary counts too
             found = ((f[..., lo : s1 - 1] > 0) & (f[..., lo + 1 : s1] <= 0)).any(-1)
             marching = marching & ~found
-    return _first_crossing(sdf_fn, origins, directions, t, f, ranged, secant_steps, proxied)
+    return _first_crossing(sdf_fn, origins, directions, t, f, ranged, secant_steps, proxied, refine)
 
 
 def _evaluate_points(sdf_fn, points: torch.Tensor, mask: torch.Tensor, fill: float) -> torch.Tensor:
@@ -191,7 +195,7 @@ def _evaluate_points(sdf_fn, points: torch.Tensor, mask: torch.Tensor, fill: flo
     return out.scatter_(1, order, torch.where(valid, f, torch.full_like(f, fill)))
 
 
-def _first_crossing(sdf_fn, origins, directions, t, f, ranged, secant_steps, proxied=None) -> MarchResult:
+def _first_crossing(sdf_fn, origins, directions, t, f, ranged, secant_steps, proxied=None, refine=0) -> MarchResult:
     """The result of sampled rays: samples t and values f [B, R, S], ``ranged`` [B, R] (rays with
     a non-empty range); the first f > 0 → f <= 0 pair of each ranged ray is refined by
     :func:`_secant`, the others keep their min-SDF sample. ``proxied`` [B, R, S]: samples whose
@@ -209,10 +213,27 @@ def _first_crossing(sdf_fn, origins, directions, t, f, ranged, secant_steps, pro
             redo = hit & torch.gather(proxied, -1, idx[..., None])[..., 0]
             exact = _RaySubset(redo).sdf(sdf_fn, origins, directions, tt[..., None], 1.0)[..., 0].to(ff.dtype)
             ff.copy_(torch.where(redo, exact, ff))
+    if refine >= 2:
+        t_lo, t_hi, f_lo, f_hi = _refine_bracket(sdf_fn, origins, directions, t_lo, t_hi, f_lo, f_hi, int(refine), hit)
     sdf_min, arg_min = f.min(-1)
     t_min = torch.gather(t, -1, arg_min[..., None])[..., 0]
     t_hit = _secant(sdf_fn, origins, directions, t_lo, t_hi, f_lo, f_hi, secant_steps, hit)
     return MarchResult(t=torch.where(hit, t_hit, t_min), hit=hit, sdf_min=sdf_min)
+
+
+def _refine_bracket(sdf_fn, origins, directions, t_lo, t_hi, f_lo, f_hi, parts: int, active):
+    """The bracket [t_lo, t_hi] of each ``active`` ray cut into ``parts`` equal parts, the inner
+    points evaluated in one pass; returns the first part whose ends go from f > 0 to f <= 0
+    (one exists: f_lo > 0 >= f_hi). Inactive rays keep their bracket."""
+    frac = torch.arange(1, parts, dtype=t_lo.dtype, device=t_lo.device) / parts
+    t_in = t_lo[..., None] + (t_hi - t_lo)[..., None] * frac  # [B, R, parts - 1]
+    f_in = _RaySubset(active).sdf(sdf_fn, origins, directions, t_in, 1.0).to(f_lo.dtype)
+    ts = torch.cat([t_lo[..., None], t_in, t_hi[..., None]], -1)
+    fs = torch.cat([f_lo[..., None], f_in, f_hi[..., None]], -1)
+    first = torch.argmax(((fs[..., :-1] > 0) & (fs[..., 1:] <= 0)).to(torch.uint8), dim=-1)[..., None]
+    lo, hi = first, first + 1
+    return (torch.where(active, torch.gather(ts, -1, lo)[..., 0], t_lo), torch.where(active, torch.gather(ts, -1, hi)[..., 0], t_hi),
+            torch.where(active, torch.gather(fs, -1, lo)[..., 0], f_lo), torch.where(active, torch.gather(fs, -1, hi)[..., 0], f_hi))
 
 
 def _secant(sdf_fn, origins, directions, t_lo, t_hi, f_lo, f_hi, iterations, active):

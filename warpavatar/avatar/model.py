@@ -386,7 +386,8 @@ class HeadAvatar(nn.Module):
             index = state.frame.frame_index
             occupancy.update(index, state.center, state.radius, sdf_world)
             proxy = lambda p: occupancy.proxy(index, p)  # noqa: E731
-        march = march_rays(sdf_world, o, d, near, far, steps=cfg.march_steps, secant_steps=cfg.secant_steps, proxy=proxy)
+        march = march_rays(sdf_world, o, d, near, far, steps=cfg.march_steps, secant_steps=cfg.secant_steps, proxy=proxy,
+                           refine=cfg.march_refine)
         frozen = not cfg.render_trains_contact
         x0 = march.points(o, d).detach().requires_grad_(True)
         with torch.enable_grad():

@@ -25,6 +25,10 @@ Rows:
   reference is the step (phase) without. ``fit_step:occupancy:rebuild``: a step that rebuilds
   its frame's grid (paid once per ``occupancy_refresh`` steps and frame).
 
+* ``fit_step:refine`` and ``fit_step:refine:march``: the same step (and its march) with the
+  first bracket cut into 8 parts in one pass and 2 secant steps (``AvatarConfig.march_refine``
+  8, ``secant_steps`` 2) against the preset's 8 secant steps.
+
 * ``fit_step:tf32`` and ``fit_step:tf32+occupancy`` (GPU only: TF32 changes nothing on a CPU):
   the same step with TF32 matrix products (``FitConfig.matmul_precision`` "high"), alone and
   with the occupancy grid, against the float32 step, then split in phases (``fit_step:tf32:*``);
@@ -244,11 +248,32 @@ def _cases(device: str, quick: bool, cuda: bool) -> list[BenchRow]:
         rows.append(BenchRow(f"fit_step:{phase}", size, rays, max(new[phase], 1e-9), "same phase before", max(old[phase], 1e-9)))
     rows.extend(_hash_grid_rows(device, rays, resolution, repeats, trainer))
     rows.extend(_occupancy_rows(device, rays, resolution, repeats, trainer))
+    rows.extend(_refine_rows(device, rays, resolution, repeats, trainer))
     if cuda:
         rows.extend(_tf32_rows(device, rays, resolution, repeats, trainer))
     else:
         print("[fit_step] TF32 rows (matmul_precision high): GPU only, not run on this CPU", file=sys.stderr)
     rows.append(_tiny_geometry_row(device, resolution, repeats))
+    return rows
+
+
+REFINE = {"march_refine": 8, "secant_steps": 2}
+
+
+def _refine_rows(device: str, rays: int, resolution: int, repeats: int, plain) -> list[BenchRow]:
+    """The full preset's step with the first bracket cut into 8 parts in one pass and 2 secant
+    steps (``AvatarConfig.march_refine``) against its 8 secant steps (``plain``), timed
+    alternately; then the march phase of both."""
+    refined = _trainer(device, rays, resolution, overrides=dict(REFINE))
+    refined.step()
+    t_new, t_old = [], []
+    for _ in range(repeats):
+        t_new.append(_timed_step(refined, device))
+        t_old.append(_timed_step(plain, device))
+    size = f"R={rays} S={refined.avatar.config.march_steps} {resolution}px K=8+2"
+    rows = [BenchRow("fit_step:refine", size, rays, sorted(t_new)[len(t_new) // 2], "8 secant steps", sorted(t_old)[len(t_old) // 2])]
+    new, old = _phases(refined, device), _phases(plain, device)
+    rows.append(BenchRow("fit_step:refine:march", size, rays, max(new["march"], 1e-9), "march with 8 secant steps", max(old["march"], 1e-9)))
     return rows
 
 

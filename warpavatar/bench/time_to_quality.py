@@ -17,7 +17,7 @@ encodings, ``fit --encoding hashgrid``), ``full-occupancy`` (empty-space skippin
 ``full-occupancy-tf32``, ``full-hashgrid-occupancy-tf32`` (TF32 matrix products,
 ``FitConfig.matmul_precision`` "high"), ``full-occupancy-rays8k`` (the grid and 8192 rays a
 step instead of 2048), ``full-rays8k`` (8192 rays), ``full-frames4`` (four frames of 2048 rays a
-step), ``tiny``,
+step), ``full-refine8`` (the first bracket in 8 parts, 2 secant steps), ``tiny``,
 ``tiny-hashgrid``, ``tiny-occupancy``. With ``--out``: report.md,
 results.json and curves.png (face CD against training time); each variant's run folders stay
 under ``DIR/runs``. With ``--time-limit S`` a call stops after S seconds and the same command
@@ -56,6 +56,7 @@ VARIANTS = {
     # the GPU step is launch-bound (docs/fit.md, "Speed on a GPU"): more rays a step cost little
     "full-rays8k": ("full", {"rays_per_frame": 8192}, {}),
     "full-frames4": ("full", {}, {"frames_per_step": 4}),
+    "full-refine8": ("full", {"march_refine": 8, "secant_steps": 2}, {}),
     "tiny": ("tiny", {}, {}),
     "tiny-hashgrid": ("tiny", _HASH, {}),
     "tiny-occupancy": ("tiny", {}, _SKIP),
