@@ -1135,3 +1135,14 @@ def test_time_to_quality_continues_a_stopped_variant_where_it_stopped(tmp_path, 
     assert ttq.run_variant("tiny-cold", seq, seq_path, tmp_path / "runs", log=lines.append, **run) == result
     with pytest.raises(UserError, match="started for 0.05 min"):
         ttq.run_variant("tiny-cold", seq, seq_path, tmp_path / "runs", **{**run, "minutes": 0.1})
+
+
+def test_fit_bench_reference_step_takes_every_march_option():
+    # bench fit times the step against a copy of the march before its speed-ups, called with the
+    # library's keyword arguments: it must accept each (march_refine once crashed `bench fit`)
+    from warpavatar.bench.fit_step import _step_before, _trainer
+
+    trainer = _trainer("cpu", None, 32, preset="tiny", overrides={"march_refine": 4, "secant_steps": 2})
+    with _step_before():
+        logs = trainer.step()
+    assert math.isfinite(logs["total"]) and trainer.iteration == 1

@@ -65,7 +65,7 @@ PHASES = ("march", "hand_hits", "render_rest", "lbs", "contact", "eikonal", "bac
 
 
 @torch.no_grad()
-def _march_rays_before(sdf_fn, origins, directions, near, far, *, steps, secant_steps, proxy=None):
+def _march_rays_before(sdf_fn, origins, directions, near, far, *, steps, secant_steps, proxy=None, refine=0):
     """march_rays before the block-wise early stop: every ray takes all ``steps`` samples in one
     pass (the bracket and its refinement are the library's, secant on hit rays included); the
     trainers this path times have no occupancy grid (``proxy`` is None)."""
@@ -77,7 +77,7 @@ def _march_rays_before(sdf_fn, origins, directions, near, far, *, steps, secant_
     t = near[..., None] + (far - near)[..., None] * frac
     pts = origins[:, :, None, :] + t[..., None] * directions[:, :, None, :]
     f = sdf_fn(pts.reshape(B, R * steps, 3)).reshape(B, R, steps).to(origins.dtype)
-    return _first_crossing(sdf_fn, origins, directions, t, f, far > near, secant_steps)
+    return _first_crossing(sdf_fn, origins, directions, t, f, far > near, secant_steps, None, refine)
 
 
 def _hand_sdf_before(self, points, hand_vertices):
