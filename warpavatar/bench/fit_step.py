@@ -185,6 +185,16 @@ def _timed_step(trainer, device: str) -> float:
     return time.perf_counter() - t0
 
 
+def _alternated_medians(device: str, repeats: int, *trainers) -> list[float]:
+    """Median step time of each trainer, their steps timed in turn ``repeats`` times (so that
+    drifts of a shared machine hit all alike)."""
+    times = [[] for _ in trainers]
+    for _ in range(repeats):
+        for t, trainer in zip(times, trainers):
+            t.append(_timed_step(trainer, device))
+    return [sorted(t)[len(t) // 2] for t in times]
+
+
 def _snapshot(trainer) -> bytes:
     buf = io.BytesIO()
     torch.save(trainer.state_dict(), buf)
@@ -266,12 +276,9 @@ def _refine_rows(device: str, rays: int, resolution: int, repeats: int, plain) -
     alternately; then the march phase of both."""
     refined = _trainer(device, rays, resolution, overrides=dict(REFINE))
     refined.step()
-    t_new, t_old = [], []
-    for _ in range(repeats):
-        t_new.append(_timed_step(refined, device))
-        t_old.append(_timed_step(plain, device))
+    t_new, t_old = _alternated_medians(device, repeats, refined, plain)
     size = f"R={rays} S={refined.avatar.config.march_steps} {resolution}px K=8+2"
-    rows = [BenchRow("fit_step:refine", size, rays, sorted(t_new)[len(t_new) // 2], "8 secant steps", sorted(t_old)[len(t_old) // 2])]
+    rows = [BenchRow("fit_step:refine", size, rays, t_new, "8 secant steps", t_old)]
     new, old = _phases(refined, device), _phases(plain, device)
     rows.append(BenchRow("fit_step:refine:march", size, rays, max(new["march"], 1e-9), "march with 8 secant steps", max(old["march"], 1e-9)))
     return rows
@@ -286,7 +293,6 @@ def _tf32_rows(device: str, rays: int, resolution: int, repeats: int, plain) -> 
 
     fast = _trainer(device, rays, resolution, fit_overrides={"matmul_precision": "high"})
     blob = _snapshot(plain)
-    _restore(fast, blob)
     losses = {}
     for name, trainer in (("highest", plain), ("high", fast)):
         _restore(trainer, blob)
@@ -311,15 +317,10 @@ def _tf32_rows(device: str, rays: int, resolution: int, repeats: int, plain) -> 
     for trainer in (fast, both):
         for _ in range(3 * trainer.data.frame_count):  # warm-up (and every frame's grid)
             trainer.step()
-    t_fast, t_both, t_plain = [], [], []
-    for _ in range(repeats):
-        t_fast.append(_timed_step(fast, device))
-        t_both.append(_timed_step(both, device))
-        t_plain.append(_timed_step(plain, device))
-    step_plain = sorted(t_plain)[len(t_plain) // 2]
+    t_fast, t_both, step_plain = _alternated_medians(device, repeats, fast, both, plain)
     size = f"R={rays} S={fast.avatar.config.march_steps} {resolution}px"
-    rows = [BenchRow("fit_step:tf32", size, rays, sorted(t_fast)[len(t_fast) // 2], "float32 matrix products", step_plain),
-            BenchRow("fit_step:tf32+occupancy", f"{size} G={OCCUPANCY_GRID}", rays, sorted(t_both)[len(t_both) // 2],
+    rows = [BenchRow("fit_step:tf32", size, rays, t_fast, "float32 matrix products", step_plain),
+            BenchRow("fit_step:tf32+occupancy", f"{size} G={OCCUPANCY_GRID}", rays, t_both,
                      "float32, no grid", step_plain)]
     new, old = _phases(fast, device), _phases(plain, device)
     for phase in PHASES:
@@ -339,13 +340,9 @@ def _occupancy_rows(device: str, rays: int, resolution: int, repeats: int, plain
     frames = skipping.data.frame_count
     for _ in range(3 * frames):  # warm-up until the frames drawn have their grids
         skipping.step()
-    t_skip, t_plain = [], []
-    for _ in range(repeats):
-        t_skip.append(_timed_step(skipping, device))
-        t_plain.append(_timed_step(plain, device))
+    t_skip, step_plain = _alternated_medians(device, repeats, skipping, plain)
     size = f"R={rays} S={skipping.avatar.config.march_steps} {resolution}px G={OCCUPANCY_GRID}"
-    step_plain = sorted(t_plain)[len(t_plain) // 2]
-    rows = [BenchRow("fit_step:occupancy", size, rays, sorted(t_skip)[len(t_skip) // 2], "step without the grid", step_plain)]
+    rows = [BenchRow("fit_step:occupancy", size, rays, t_skip, "step without the grid", step_plain)]
     new, old = _phases(skipping, device), _phases(plain, device)
     rows.append(BenchRow("fit_step:occupancy:march", size, rays, max(new["march"], 1e-9), "march without the grid", max(old["march"], 1e-9)))
     skipping.occupancy.clock += skipping.occupancy.refresh_every  # every grid stale: the next step rebuilds its frame's
@@ -360,13 +357,9 @@ def _hash_grid_rows(device: str, rays: int, resolution: int, repeats: int, frequ
     (``frequency``, the trainer of the rows above), timed alternately; then both split in phases."""
     hashed = _trainer(device, rays, resolution, overrides={"geometry_encoding": "hashgrid", "render_encoding": "hashgrid"})
     hashed.step()  # warm-up: the hash-grid kernels' module load
-    t_hash, t_freq = [], []
-    for _ in range(repeats):
-        t_hash.append(_timed_step(hashed, device))
-        t_freq.append(_timed_step(frequency, device))
+    t_hash, t_freq = _alternated_medians(device, repeats, hashed, frequency)
     size = f"R={rays} S={hashed.avatar.config.march_steps} {resolution}px"
-    rows = [BenchRow("fit_step:hashgrid", size, rays, sorted(t_hash)[len(t_hash) // 2], "positional encoding alone (frequency)",
-                     sorted(t_freq)[len(t_freq) // 2])]
+    rows = [BenchRow("fit_step:hashgrid", size, rays, t_hash, "positional encoding alone (frequency)", t_freq)]
     new, old = _phases(hashed, device), _phases(frequency, device)
     for phase in PHASES:
         rows.append(BenchRow(f"fit_step:hashgrid:{phase}", size, rays, max(new[phase], 1e-9), "same phase, frequency", max(old[phase], 1e-9)))
@@ -379,11 +372,8 @@ def _tiny_geometry_row(device: str, resolution: int, repeats: int) -> BenchRow:
     free = _trainer(device, None, resolution, preset="tiny", overrides={"geometry_template_residual": False})
     for trainer in (residual, free):  # warm-up: Warp module loads, BVHs
         trainer.step()
-    t_residual, t_free = [], []
-    for _ in range(3 * repeats):  # the tiny step is short: more samples for a stable median
-        t_residual.append(_timed_step(residual, device))
-        t_free.append(_timed_step(free, device))
+    # the tiny step is short: more samples for a stable median
+    t_residual, t_free = _alternated_medians(device, 3 * repeats, residual, free)
     rays = residual.avatar.config.rays_per_frame
     size = f"R={rays} S={residual.avatar.config.march_steps} {resolution}px tiny"
-    return BenchRow("tiny_step:template_residual", size, rays, sorted(t_residual)[len(t_residual) // 2],
-                    "free geometry network (--geometry free)", sorted(t_free)[len(t_free) // 2])
+    return BenchRow("tiny_step:template_residual", size, rays, t_residual, "free geometry network (--geometry free)", t_free)
